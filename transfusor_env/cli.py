@@ -1,0 +1,185 @@
+"""The `transfusor` command line: synth | extract | stats | train | sample | evaluate | figures."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+
+def _print_json(document: object) -> None:
+    json.dump(document, sys.stdout, indent=2)
+    sys.stdout.write("\n")
+
+
+# --- data commands -------------------------------------------------------------------------
+
+
+def _add_synth(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser("synth", help="write a calibrated synthetic highD-format corpus")
+    parser.add_argument("--out", required=True, help="folder for the NN_*.csv recordings")
+    parser.add_argument("--recordings", type=int, default=None, help="number of recordings")
+    parser.add_argument("--seed", type=int, default=0, help="random seed")
+    parser.set_defaults(handler=_run_synth)
+
+
+def _run_synth(args: argparse.Namespace) -> int:
+    raise NotImplementedError
+
+
+def _add_extract(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser("extract", help="extract labelled lane changes from highD files")
+    parser.set_defaults(handler=_run_extract)
+
+
+def _run_extract(args: argparse.Namespace) -> int:
+    raise NotImplementedError
+
+
+def _add_stats(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser("stats", help="print the paper's Table 1 for a dataset")
+    parser.set_defaults(handler=_run_stats)
+
+
+def _run_stats(args: argparse.Namespace) -> int:
+    raise NotImplementedError
+
+
+# --- model commands ------------------------------------------------------------------------
+
+
+def _add_train(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser("train", help="train the Transfusor or the CVAE baseline")
+    parser.add_argument("--data", required=True, help="lane-change dataset npz (training split)")
+    parser.add_argument("--model", choices=("transfusor", "cvae"), default="transfusor",
+                        help="which model to train")
+    parser.add_argument("--speed-conditioned", action="store_true",
+                        help="condition on the initial speed too")
+    parser.add_argument("--out", required=True, help="checkpoint folder, e.g. checkpoints/NAME")
+    parser.add_argument("--epochs", type=int, default=200, help="(maximum) epochs")
+    parser.add_argument("--minutes", type=float, default=None,
+                        help="time budget; the LR schedule follows it and training stops after it")
+    parser.add_argument("--seed", type=int, default=0, help="random seed")
+    parser.add_argument("--batch-size", type=int, default=128, help="trajectories per step")
+    parser.add_argument("--lr", type=float, default=1e-3, help="peak Adam learning rate")
+    parser.add_argument("--warmup-steps", type=int, default=200, help="LR warm-up steps")
+    parser.add_argument("--ema-decay", type=float, default=0.999, help="EMA decay of the weights")
+    parser.add_argument("--class-balance", type=float, default=0.0,
+                        help="sample weight count(class)**-x: 0 uniform, 1 class-balanced")
+    parser.add_argument("--gate", choices=("condition", "x"), default="condition",
+                        help="gate of the condition-induced layers")
+    parser.add_argument("--schedule", choices=("linear", "cosine"), default="linear",
+                        help="beta schedule of the diffusion")
+    parser.add_argument("--checkpoint-every", type=int, default=25,
+                        help="epochs between checkpoints")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.set_defaults(handler=_run_train)
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    import torch
+
+    from transfusor_env.train import TrainingDiverged, TrainOptions, train
+
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {args.threads}")
+        torch.set_num_threads(args.threads)
+    options = TrainOptions(
+        model=args.model, speed_conditioned=args.speed_conditioned, epochs=args.epochs,
+        minutes=args.minutes, batch_size=args.batch_size, learning_rate=args.lr,
+        warmup_steps=args.warmup_steps, ema_decay=args.ema_decay, seed=args.seed,
+        class_balance=args.class_balance, checkpoint_every=args.checkpoint_every,
+        gate=args.gate, schedule=args.schedule,
+    )
+    command = "transfusor " + " ".join(sys.argv[1:]) if sys.argv[1:] else None
+    try:
+        out = train(args.data, args.out, options, resume=args.resume, command=command,
+                    progress=not args.no_progress)
+    except TrainingDiverged as error:
+        print(f"transfusor train: {error}", file=sys.stderr)
+        return 1
+    print(f"checkpoint written to {out}")
+    return 0
+
+
+def _add_sample(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser("sample", help="generate lane changes from a checkpoint")
+    parser.add_argument("--label", required=True, help="class such as car-left-over")
+    parser.add_argument("--n", type=int, default=20, help="number of trajectories")
+    parser.add_argument("--speed", type=float, default=None,
+                        help="initial speed in m/s (speed-conditioned checkpoints)")
+    parser.add_argument("--checkpoint", default=None,
+                        help="checkpoint folder or shipped name (default: transfusor)")
+    parser.add_argument("--steps", type=int, default=None, help="fast-sampler steps")
+    parser.add_argument("--guidance", type=float, default=None, help="guidance scale")
+    parser.add_argument("--sampler", choices=("dpmsolver++", "ddim", "ddpm"), default=None,
+                        help="diffusion sampler (ddpm = the paper's)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed")
+    parser.add_argument("--out", required=True, help="npz file for positions (n, 15, 2)")
+    parser.add_argument("--plot", default=None, help="optional image of the trajectories")
+    parser.set_defaults(handler=_run_sample)
+
+
+def _run_sample(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import numpy as np
+
+    from transfusor_env.labels import Label
+    from transfusor_env.sampler import TrajectorySampler
+
+    label = str(Label.parse(args.label))
+    sampler = TrajectorySampler.from_checkpoint(args.checkpoint)
+    positions = sampler.sample(label, n=args.n, initial_speed=args.speed, seed=args.seed,
+                               steps=args.steps, guidance=args.guidance, sampler=args.sampler)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out, positions=positions, label=np.array(label),
+                        checkpoint=np.array(str(sampler.checkpoint.path)))
+    print(f"{len(positions)} trajectories of {label} written to {out}")
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        figure, axes = plt.subplots(figsize=(8, 3))
+        for trajectory in positions:
+            axes.plot(np.r_[0, trajectory[:, 0]], np.r_[0, trajectory[:, 1]], lw=0.8)
+        axes.set_xlabel("x along the road (m)")
+        axes.set_ylabel("y to the left (m)")
+        axes.set_title(f"{label}, {sampler.checkpoint.path.name}")
+        figure.tight_layout()
+        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
+        figure.savefig(args.plot, dpi=120)
+        plt.close(figure)
+        print(f"plot written to {args.plot}")
+    return 0
+
+
+# --- entry point ---------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="transfusor", description=__doc__)
+    commands = parser.add_subparsers(dest="command", required=True)
+    for add in (_add_synth, _add_extract, _add_stats, _add_train, _add_sample):
+        add(commands)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.handler(args) or 0)
+    except (ValueError, FileNotFoundError) as error:
+        print(f"transfusor {args.command}: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

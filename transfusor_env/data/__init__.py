@@ -1,0 +1,1 @@
+"""highD-format recordings -> lane changes -> labelled dataset."""

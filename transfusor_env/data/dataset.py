@@ -1,0 +1,217 @@
+"""LaneChangeDataset: labelled lane changes in the vehicle frame, npz save/load, splits.
+
+Positions are (N, 15, 2) in metres in the vehicle frame (origin at the window's first frame,
++x along the driving direction, +y to the driver's left), one point every ``time_step``
+seconds after the origin. Increments are point k minus point k-1, the first minus the origin.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from transfusor_env.data.labelling import AggressivenessThresholds, table1_rows
+from transfusor_env.labels import DIRECTIONS, LABELS, VEHICLE_TYPES, Label
+
+FORMAT_VERSION = 1
+WINDOW_KINDS = ("fixed", "dynamic")
+_ARRAY_FIELDS = (
+    "positions",
+    "vehicle_type",
+    "direction",
+    "speed_ratio",
+    "recording_id",
+    "vehicle_id",
+    "cbt_frame",
+    "duration",
+)
+
+
+@dataclass
+class LaneChangeDataset:
+    """Labelled lane changes.
+
+    :param positions: (N, 15, 2) points in metres in the vehicle frame, origin excluded
+    :param vehicle_type: (N,) 'car' or 'truck'
+    :param direction: (N,) 'left' or 'right'
+    :param speed_ratio: (N,) mean(|v_lat|) / mean(v_lon) over the window
+    :param recording_id: (N,) highD recording id
+    :param vehicle_id: (N,) highD track id
+    :param cbt_frame: (N,) frame of the crossing-boundary time
+    :param duration: (N,) window length in seconds (6.0 for the default fixed window)
+    :param window: 'fixed' or 'dynamic'
+    :param thresholds: aggressiveness thresholds; None fits them on this data
+    :param extraction: how the lane changes were extracted (settings and skip counts)
+    """
+
+    positions: np.ndarray
+    vehicle_type: np.ndarray
+    direction: np.ndarray
+    speed_ratio: np.ndarray
+    recording_id: np.ndarray
+    vehicle_id: np.ndarray
+    cbt_frame: np.ndarray
+    duration: np.ndarray
+    window: str = "fixed"
+    thresholds: AggressivenessThresholds | None = None
+    extraction: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.window not in WINDOW_KINDS:
+            raise ValueError(f"unknown window kind {self.window!r}; valid: {', '.join(WINDOW_KINDS)}")
+        self.positions = np.asarray(self.positions, dtype=np.float32).reshape(-1, 15, 2)
+        n = len(self.positions)
+        self.vehicle_type = np.asarray(self.vehicle_type, dtype="<U5")
+        self.direction = np.asarray(self.direction, dtype="<U5")
+        self.speed_ratio = np.asarray(self.speed_ratio, dtype=np.float64)
+        self.recording_id = np.asarray(self.recording_id, dtype=np.int64)
+        self.vehicle_id = np.asarray(self.vehicle_id, dtype=np.int64)
+        self.cbt_frame = np.asarray(self.cbt_frame, dtype=np.int64)
+        self.duration = np.asarray(self.duration, dtype=np.float64)
+        for name in _ARRAY_FIELDS[1:]:
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"{name} has {len(getattr(self, name))} entries, positions has {n}")
+        for name, values, choices in (
+            ("vehicle_type", self.vehicle_type, VEHICLE_TYPES),
+            ("direction", self.direction, DIRECTIONS),
+        ):
+            bad = sorted(set(values.tolist()) - set(choices))
+            if bad:
+                raise ValueError(f"unknown {name} {bad}; valid choices: {', '.join(choices)}")
+        if self.thresholds is None and n:
+            self.thresholds = AggressivenessThresholds.fit(
+                self.speed_ratio, self.vehicle_type, self.direction
+            )
+        self.aggressiveness = (
+            self.thresholds.classify(self.speed_ratio, self.vehicle_type, self.direction)
+            if n
+            else np.zeros(0, dtype="<U6")
+        )
+        self.labels = np.array(
+            [
+                LABELS.index(f"{t}-{d}-{a}")
+                for t, d, a in zip(self.vehicle_type, self.direction, self.aggressiveness, strict=True)
+            ],
+            dtype=np.int64,
+        )
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+    @property
+    def time_step(self) -> np.ndarray:
+        """(N,) seconds between consecutive points."""
+        return self.duration / 15.0
+
+    @property
+    def increments(self) -> np.ndarray:
+        """(N, 15, 2) point k minus point k-1; the first increment is the first point itself."""
+        return np.diff(self.positions, axis=1, prepend=np.zeros_like(self.positions[:, :1]))
+
+    @property
+    def initial_speed(self) -> np.ndarray:
+        """(N,) longitudinal speed of the first increment in m/s."""
+        return self.positions[:, 0, 0] / self.time_step
+
+    @property
+    def label_strings(self) -> np.ndarray:
+        return np.array(LABELS)[self.labels] if len(self) else np.zeros(0, dtype="<U20")
+
+    def subset(self, mask_or_index: np.ndarray) -> LaneChangeDataset:
+        """The lane changes selected by a boolean mask or index array, same thresholds."""
+        return replace(
+            self, **{name: getattr(self, name)[mask_or_index] for name in _ARRAY_FIELDS}
+        )
+
+    def relabelled(self, thresholds: AggressivenessThresholds) -> LaneChangeDataset:
+        """The same lane changes labelled with other thresholds (e.g. a training split's)."""
+        return replace(self, thresholds=thresholds)
+
+    def of_label(self, label: str | Label) -> LaneChangeDataset:
+        return self.subset(self.labels == Label.parse(label).index)
+
+    def split_by_recording(
+        self, test_fraction: float = 0.2, seed: int = 0
+    ) -> tuple[LaneChangeDataset, LaneChangeDataset]:
+        """(train, test) with no recording on both sides; both labelled with train's thresholds."""
+        if not 0 < test_fraction < 1:
+            raise ValueError(f"test_fraction must be in (0, 1), got {test_fraction}")
+        recordings = np.unique(self.recording_id)
+        if len(recordings) < 2:
+            raise ValueError(
+                f"a split by recording needs at least 2 recordings, the data has {len(recordings)}"
+            )
+        rng = np.random.default_rng(seed)
+        n_test = min(max(1, round(test_fraction * len(recordings))), len(recordings) - 1)
+        test_recordings = rng.choice(recordings, size=n_test, replace=False)
+        is_test = np.isin(self.recording_id, test_recordings)
+        train = self.subset(~is_test)
+        train = train.relabelled(
+            AggressivenessThresholds.fit(train.speed_ratio, train.vehicle_type, train.direction)
+        )
+        return train, self.subset(is_test).relabelled(train.thresholds)
+
+    def table1(self) -> list[dict]:
+        """The paper's Table 1 rows for this data."""
+        return table1_rows(self.speed_ratio, self.vehicle_type, self.direction, self.aggressiveness)
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = {
+            "format_version": FORMAT_VERSION,
+            "window": self.window,
+            "labels": list(LABELS),
+            "thresholds": self.thresholds.to_json() if self.thresholds else [],
+            "extraction": self.extraction,
+        }
+        with path.open("wb") as handle:
+            np.savez_compressed(
+                handle,
+                meta=np.array(json.dumps(meta)),
+                **{name: getattr(self, name) for name in _ARRAY_FIELDS},
+            )
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> LaneChangeDataset:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"lane-change dataset {path} does not exist")
+        try:
+            with np.load(path, allow_pickle=False) as archive:
+                arrays = {name: archive[name] for name in archive.files}
+        except (ValueError, OSError) as error:
+            raise ValueError(f"{path} is not a lane-change dataset npz: {error}") from None
+        missing = [name for name in ("meta", *_ARRAY_FIELDS) if name not in arrays]
+        if missing:
+            raise ValueError(f"{path} is not a lane-change dataset: missing arrays {missing}")
+        meta = json.loads(str(arrays.pop("meta")))
+        if meta.get("format_version") != FORMAT_VERSION:
+            raise ValueError(
+                f"{path} has dataset format version {meta.get('format_version')}, "
+                f"this transfusor-env reads version {FORMAT_VERSION}"
+            )
+        if meta.get("labels") != list(LABELS):
+            raise ValueError(f"{path} uses class order {meta.get('labels')}, expected {list(LABELS)}")
+        thresholds = AggressivenessThresholds.from_json(meta["thresholds"]) if meta["thresholds"] else None
+        return cls(
+            **arrays, window=meta["window"], thresholds=thresholds, extraction=meta["extraction"]
+        )
+
+    @classmethod
+    def concatenate(cls, parts: list[LaneChangeDataset]) -> LaneChangeDataset:
+        """Join datasets of one window kind; thresholds are fitted anew on the union."""
+        if not parts:
+            raise ValueError("nothing to concatenate")
+        windows = {part.window for part in parts}
+        if len(windows) > 1:
+            raise ValueError(f"cannot join datasets of different window kinds {sorted(windows)}")
+        arrays = {
+            name: np.concatenate([getattr(part, name) for part in parts]) for name in _ARRAY_FIELDS
+        }
+        arrays["positions"] = arrays["positions"].reshape(-1, 15, 2)
+        return cls(**arrays, window=windows.pop())

@@ -1,0 +1,77 @@
+"""The 12 lane-change classes: vehicle type x direction x aggressiveness.
+
+The class index order is fixed (it is stored in every dataset and checkpoint):
+vehicle type, then direction, then aggressiveness, each in the order below.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+VEHICLE_TYPES: tuple[str, ...] = ("car", "truck")
+DIRECTIONS: tuple[str, ...] = ("left", "right")
+AGGRESSIVENESS: tuple[str, ...] = ("less", "normal", "over")
+
+# The paper also calls the levels low/normal/high.
+AGGRESSIVENESS_ALIASES: dict[str, str] = {"low": "less", "high": "over"}
+
+
+@dataclass(frozen=True, order=True)
+class Label:
+    """One lane-change class, e.g. ``Label("car", "left", "over")``."""
+
+    vehicle_type: str
+    direction: str
+    aggressiveness: str
+
+    def __post_init__(self) -> None:
+        for value, choices, what in (
+            (self.vehicle_type, VEHICLE_TYPES, "vehicle type"),
+            (self.direction, DIRECTIONS, "direction"),
+            (self.aggressiveness, AGGRESSIVENESS, "aggressiveness"),
+        ):
+            if value not in choices:
+                raise ValueError(f"unknown {what} {value!r}; valid choices: {', '.join(choices)}")
+
+    @classmethod
+    def parse(cls, text: str | Label) -> Label:
+        """Parse ``"car-left-over"`` (aliases ``low``/``high`` accepted) into a Label."""
+        if isinstance(text, Label):
+            return text
+        parts = str(text).strip().lower().split("-")
+        if len(parts) != 3:
+            raise ValueError(
+                f"bad label {text!r}: expected 'vehicle_type-direction-aggressiveness', "
+                f"one of: {', '.join(LABELS)}"
+            )
+        vehicle_type, direction, aggressiveness = parts
+        aggressiveness = AGGRESSIVENESS_ALIASES.get(aggressiveness, aggressiveness)
+        try:
+            return cls(vehicle_type, direction, aggressiveness)
+        except ValueError as error:
+            raise ValueError(f"bad label {text!r}: {error}") from None
+
+    @property
+    def index(self) -> int:
+        """Position of this class in :data:`LABELS`."""
+        return LABELS.index(str(self))
+
+    @classmethod
+    def from_index(cls, index: int) -> Label:
+        if not 0 <= int(index) < len(LABELS):
+            raise ValueError(f"class index {index} out of range 0..{len(LABELS) - 1}")
+        return cls.parse(LABELS[int(index)])
+
+    def __str__(self) -> str:
+        return f"{self.vehicle_type}-{self.direction}-{self.aggressiveness}"
+
+
+LABELS: tuple[str, ...] = tuple(
+    "-".join(parts) for parts in itertools.product(VEHICLE_TYPES, DIRECTIONS, AGGRESSIVENESS)
+)
+
+
+def label_index(label: str | Label) -> int:
+    """Class index of a label string such as ``"truck-right-less"``."""
+    return Label.parse(label).index
