@@ -20,7 +20,12 @@ from pathlib import Path
 import numpy as np
 from scipy import optimize
 
-from transfusor_env.data.synthetic import DEFAULT_SETTINGS, PROFILES, LaneChangeProfile, fixed_window_speed_ratio
+from transfusor_env.data.synthetic import (
+    DEFAULT_SETTINGS,
+    PROFILES,
+    LaneChangeProfile,
+    fixed_window_speed_ratio,
+)
 
 # Realistic centres (m/s, log sigma, s) and widths of the priors.
 SPEED_PRIOR = {"car": (31.0, 4.0), "truck": (23.0, 2.5)}
@@ -49,7 +54,9 @@ def fit_profile(base: LaneChangeProfile, vehicle_type: str, target: dict, n: int
 
     def loss(q: np.ndarray) -> float:
         profile = profile_of(q)
-        stats = ratio_statistics(fixed_window_speed_ratio(profile, n, DEFAULT_SETTINGS, np.random.default_rng(7)))
+        stats = ratio_statistics(
+            fixed_window_speed_ratio(profile, n, DEFAULT_SETTINGS, np.random.default_rng(7))
+        )
         speed_centre, speed_width = SPEED_PRIOR[vehicle_type]
         return (
             ((stats[0] - goal[0]) / (0.03 * goal[0])) ** 2
@@ -63,18 +70,23 @@ def fit_profile(base: LaneChangeProfile, vehicle_type: str, target: dict, n: int
 
     start = np.array([base.speed_median, base.speed_log_sigma, base.slow_share, base.slow_speed_median,
                       base.duration_median, base.duration_log_sigma])  # fmt: skip
-    result = optimize.minimize(loss, start, method="Nelder-Mead", options={"maxiter": 800, "xatol": 1e-3, "fatol": 1e-3})
+    result = optimize.minimize(
+        loss, start, method="Nelder-Mead", options={"maxiter": 800, "xatol": 1e-3, "fatol": 1e-3}
+    )
     profile = profile_of(result.x)
     stats = ratio_statistics(fixed_window_speed_ratio(profile, n, DEFAULT_SETTINGS, np.random.default_rng(8)))
     print(f"# {vehicle_type}: loss {result.fun:.3f}; got mean {stats[0]:.4f} std {stats[1]:.4f} "
-          f"less {stats[2]:.3f} over {stats[3]:.3f}; want {goal[0]:.4f} {goal[1]:.4f} {goal[2]:.3f} {goal[3]:.3f}")  # fmt: skip
+          f"less {stats[2]:.3f} over {stats[3]:.3f}; "
+          f"want {goal[0]:.4f} {goal[1]:.4f} {goal[2]:.3f} {goal[3]:.3f}")  # fmt: skip
     return profile
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=8000, help="simulated lane changes per evaluation")
-    parser.add_argument("--table", default=str(Path(__file__).resolve().parents[2] / "shared/reference/highd_table1.json"))
+    parser.add_argument(
+        "--table", default=str(Path(__file__).resolve().parents[2] / "shared/reference/highd_table1.json")
+    )
     parser.add_argument("--only", default=None, help="fit one row, e.g. truck-left")
     args = parser.parse_args()
     rows = json.loads(Path(args.table).read_text())["fixed_window"]["rows"]
@@ -83,7 +95,9 @@ def main() -> None:
         key = (row["vehicle_type"], row["direction"])
         if args.only and args.only != "-".join(key):
             continue
-        fitted[key] = fit_profile(replace(PROFILES[key], count=row["count"]), row["vehicle_type"], row, args.n)
+        fitted[key] = fit_profile(
+            replace(PROFILES[key], count=row["count"]), row["vehicle_type"], row, args.n
+        )
         p = fitted[key]
         print(f'    ("{key[0]}", "{key[1]}"): LaneChangeProfile({p.count}, {p.speed_median:.2f}, '
               f"{p.speed_log_sigma:.3f}, {p.slow_share:.3f}, {p.slow_speed_median:.2f}, "

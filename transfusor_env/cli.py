@@ -19,31 +19,89 @@ def _print_json(document: object) -> None:
 def _add_synth(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser("synth", help="write a calibrated synthetic highD-format corpus")
     parser.add_argument("--out", required=True, help="folder for the NN_*.csv recordings")
-    parser.add_argument("--recordings", type=int, default=None, help="number of recordings")
+    parser.add_argument(
+        "--recordings", type=int, default=60, help="number of recordings (lane changes scale with it)"
+    )
     parser.add_argument("--seed", type=int, default=0, help="random seed")
     parser.set_defaults(handler=_run_synth)
 
 
 def _run_synth(args: argparse.Namespace) -> int:
-    raise NotImplementedError
+    from dataclasses import replace
+
+    from transfusor_env.data.synthetic import DEFAULT_SETTINGS, write_corpus
+
+    settings = replace(DEFAULT_SETTINGS, recordings=args.recordings)
+    prefixes = write_corpus(args.out, settings, seed=args.seed)
+    print(f"wrote {len(prefixes)} highD-format recordings to {args.out}", file=sys.stderr)
+    return 0
 
 
 def _add_extract(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser("extract", help="extract labelled lane changes from highD files")
+    parser.add_argument("--highd", required=True, help="folder of highD recordings, or one recording")
+    parser.add_argument("--window", choices=("fixed", "dynamic"), default="fixed", help="window kind")
+    parser.add_argument(
+        "--half-width", type=int, default=75, help="fixed window: frames before and after the CBT"
+    )
+    parser.add_argument("--out", required=True, help="npz file for the LaneChangeDataset")
+    parser.add_argument(
+        "--test-fraction",
+        type=float,
+        default=None,
+        help="also write OUT_train.npz and OUT_test.npz, split by recording",
+    )
+    parser.add_argument("--split-seed", type=int, default=0, help="seed of the split by recording")
+    parser.add_argument("--json", action="store_true", help="print the extraction summary as JSON")
     parser.set_defaults(handler=_run_extract)
 
 
 def _run_extract(args: argparse.Namespace) -> int:
-    raise NotImplementedError
+    from pathlib import Path
+
+    from transfusor_env.data.extract import extract_lane_changes
+
+    dataset = extract_lane_changes(args.highd, window=args.window, half_width=args.half_width)
+    out = dataset.save(args.out)
+    summary = {"out": str(out), "lane_changes": len(dataset), **dataset.extraction}
+    if args.test_fraction is not None:
+        train, test = dataset.split_by_recording(args.test_fraction, seed=args.split_seed)
+        stem = Path(args.out).with_suffix("")
+        summary["train"] = {"out": str(train.save(f"{stem}_train.npz")), "lane_changes": len(train)}
+        summary["test"] = {"out": str(test.save(f"{stem}_test.npz")), "lane_changes": len(test)}
+    if args.json:
+        _print_json(summary)
+    else:
+        skipped = ", ".join(f"{k} {v}" for k, v in dataset.extraction["skipped"].items())
+        print(
+            f"{len(dataset)} lane changes from {dataset.extraction['crossings']} laneId changes "
+            f"in {dataset.extraction['recordings']} recordings ({args.window} window) -> {out}\n"
+            f"skipped: {skipped}"
+        )
+        for split in ("train", "test"):
+            if split in summary:
+                print(f"{split}: {summary[split]['lane_changes']} -> {summary[split]['out']}")
+    return 0
 
 
 def _add_stats(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser("stats", help="print the paper's Table 1 for a dataset")
+    parser.add_argument("dataset", help="npz file written by `transfusor extract`")
+    parser.add_argument("--json", action="store_true", help='print {"rows": [...]} as JSON')
     parser.set_defaults(handler=_run_stats)
 
 
 def _run_stats(args: argparse.Namespace) -> int:
-    raise NotImplementedError
+    from transfusor_env.data.dataset import LaneChangeDataset
+    from transfusor_env.data.labelling import format_table1
+
+    dataset = LaneChangeDataset.load(args.dataset)
+    rows = dataset.table1()
+    if args.json:
+        _print_json({"window": dataset.window, "rows": rows})
+    else:
+        print(format_table1(rows, title=f"{args.dataset}: {dataset.window} window"))
+    return 0
 
 
 # --- model commands ------------------------------------------------------------------------
@@ -52,27 +110,36 @@ def _run_stats(args: argparse.Namespace) -> int:
 def _add_train(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser("train", help="train the Transfusor or the CVAE baseline")
     parser.add_argument("--data", required=True, help="lane-change dataset npz (training split)")
-    parser.add_argument("--model", choices=("transfusor", "cvae"), default="transfusor",
-                        help="which model to train")
-    parser.add_argument("--speed-conditioned", action="store_true",
-                        help="condition on the initial speed too")
+    parser.add_argument(
+        "--model", choices=("transfusor", "cvae"), default="transfusor", help="which model to train"
+    )
+    parser.add_argument("--speed-conditioned", action="store_true", help="condition on the initial speed too")
     parser.add_argument("--out", required=True, help="checkpoint folder, e.g. checkpoints/NAME")
     parser.add_argument("--epochs", type=int, default=200, help="(maximum) epochs")
-    parser.add_argument("--minutes", type=float, default=None,
-                        help="time budget; the LR schedule follows it and training stops after it")
+    parser.add_argument(
+        "--minutes",
+        type=float,
+        default=None,
+        help="time budget; the LR schedule follows it and training stops after it",
+    )
     parser.add_argument("--seed", type=int, default=0, help="random seed")
     parser.add_argument("--batch-size", type=int, default=128, help="trajectories per step")
     parser.add_argument("--lr", type=float, default=1e-3, help="peak Adam learning rate")
     parser.add_argument("--warmup-steps", type=int, default=200, help="LR warm-up steps")
     parser.add_argument("--ema-decay", type=float, default=0.999, help="EMA decay of the weights")
-    parser.add_argument("--class-balance", type=float, default=0.0,
-                        help="sample weight count(class)**-x: 0 uniform, 1 class-balanced")
-    parser.add_argument("--gate", choices=("condition", "x"), default="condition",
-                        help="gate of the condition-induced layers")
-    parser.add_argument("--schedule", choices=("linear", "cosine"), default="linear",
-                        help="beta schedule of the diffusion")
-    parser.add_argument("--checkpoint-every", type=int, default=25,
-                        help="epochs between checkpoints")
+    parser.add_argument(
+        "--class-balance",
+        type=float,
+        default=0.0,
+        help="sample weight count(class)**-x: 0 uniform, 1 class-balanced",
+    )
+    parser.add_argument(
+        "--gate", choices=("condition", "x"), default="condition", help="gate of the condition-induced layers"
+    )
+    parser.add_argument(
+        "--schedule", choices=("linear", "cosine"), default="linear", help="beta schedule of the diffusion"
+    )
+    parser.add_argument("--checkpoint-every", type=int, default=25, help="epochs between checkpoints")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -89,16 +156,25 @@ def _run_train(args: argparse.Namespace) -> int:
             raise ValueError(f"--threads must be >= 1, got {args.threads}")
         torch.set_num_threads(args.threads)
     options = TrainOptions(
-        model=args.model, speed_conditioned=args.speed_conditioned, epochs=args.epochs,
-        minutes=args.minutes, batch_size=args.batch_size, learning_rate=args.lr,
-        warmup_steps=args.warmup_steps, ema_decay=args.ema_decay, seed=args.seed,
-        class_balance=args.class_balance, checkpoint_every=args.checkpoint_every,
-        gate=args.gate, schedule=args.schedule,
+        model=args.model,
+        speed_conditioned=args.speed_conditioned,
+        epochs=args.epochs,
+        minutes=args.minutes,
+        batch_size=args.batch_size,
+        learning_rate=args.lr,
+        warmup_steps=args.warmup_steps,
+        ema_decay=args.ema_decay,
+        seed=args.seed,
+        class_balance=args.class_balance,
+        checkpoint_every=args.checkpoint_every,
+        gate=args.gate,
+        schedule=args.schedule,
     )
     command = "transfusor " + " ".join(sys.argv[1:]) if sys.argv[1:] else None
     try:
-        out = train(args.data, args.out, options, resume=args.resume, command=command,
-                    progress=not args.no_progress)
+        out = train(
+            args.data, args.out, options, resume=args.resume, command=command, progress=not args.no_progress
+        )
     except TrainingDiverged as error:
         print(f"transfusor train: {error}", file=sys.stderr)
         return 1
@@ -110,14 +186,20 @@ def _add_sample(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser("sample", help="generate lane changes from a checkpoint")
     parser.add_argument("--label", required=True, help="class such as car-left-over")
     parser.add_argument("--n", type=int, default=20, help="number of trajectories")
-    parser.add_argument("--speed", type=float, default=None,
-                        help="initial speed in m/s (speed-conditioned checkpoints)")
-    parser.add_argument("--checkpoint", default=None,
-                        help="checkpoint folder or shipped name (default: transfusor)")
+    parser.add_argument(
+        "--speed", type=float, default=None, help="initial speed in m/s (speed-conditioned checkpoints)"
+    )
+    parser.add_argument(
+        "--checkpoint", default=None, help="checkpoint folder or shipped name (default: transfusor)"
+    )
     parser.add_argument("--steps", type=int, default=None, help="fast-sampler steps")
     parser.add_argument("--guidance", type=float, default=None, help="guidance scale")
-    parser.add_argument("--sampler", choices=("dpmsolver++", "ddim", "ddpm"), default=None,
-                        help="diffusion sampler (ddpm = the paper's)")
+    parser.add_argument(
+        "--sampler",
+        choices=("dpmsolver++", "ddim", "ddpm"),
+        default=None,
+        help="diffusion sampler (ddpm = the paper's)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="random seed")
     parser.add_argument("--out", required=True, help="npz file for positions (n, 15, 2)")
     parser.add_argument("--plot", default=None, help="optional image of the trajectories")
@@ -134,12 +216,20 @@ def _run_sample(args: argparse.Namespace) -> int:
 
     label = str(Label.parse(args.label))
     sampler = TrajectorySampler.from_checkpoint(args.checkpoint)
-    positions = sampler.sample(label, n=args.n, initial_speed=args.speed, seed=args.seed,
-                               steps=args.steps, guidance=args.guidance, sampler=args.sampler)
+    positions = sampler.sample(
+        label,
+        n=args.n,
+        initial_speed=args.speed,
+        seed=args.seed,
+        steps=args.steps,
+        guidance=args.guidance,
+        sampler=args.sampler,
+    )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(out, positions=positions, label=np.array(label),
-                        checkpoint=np.array(str(sampler.checkpoint.path)))
+    np.savez_compressed(
+        out, positions=positions, label=np.array(label), checkpoint=np.array(str(sampler.checkpoint.path))
+    )
     print(f"{len(positions)} trajectories of {label} written to {out}")
     if args.plot:
         import matplotlib

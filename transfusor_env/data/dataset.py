@@ -122,9 +122,7 @@ class LaneChangeDataset:
 
     def subset(self, mask_or_index: np.ndarray) -> LaneChangeDataset:
         """The lane changes selected by a boolean mask or index array, same thresholds."""
-        return replace(
-            self, **{name: getattr(self, name)[mask_or_index] for name in _ARRAY_FIELDS}
-        )
+        return replace(self, **{name: getattr(self, name)[mask_or_index] for name in _ARRAY_FIELDS})
 
     def relabelled(self, thresholds: AggressivenessThresholds) -> LaneChangeDataset:
         """The same lane changes labelled with other thresholds (e.g. a training split's)."""
@@ -198,9 +196,7 @@ class LaneChangeDataset:
         if meta.get("labels") != list(LABELS):
             raise ValueError(f"{path} uses class order {meta.get('labels')}, expected {list(LABELS)}")
         thresholds = AggressivenessThresholds.from_json(meta["thresholds"]) if meta["thresholds"] else None
-        return cls(
-            **arrays, window=meta["window"], thresholds=thresholds, extraction=meta["extraction"]
-        )
+        return cls(**arrays, window=meta["window"], thresholds=thresholds, extraction=meta["extraction"])
 
     @classmethod
     def concatenate(cls, parts: list[LaneChangeDataset]) -> LaneChangeDataset:
@@ -210,8 +206,6 @@ class LaneChangeDataset:
         windows = {part.window for part in parts}
         if len(windows) > 1:
             raise ValueError(f"cannot join datasets of different window kinds {sorted(windows)}")
-        arrays = {
-            name: np.concatenate([getattr(part, name) for part in parts]) for name in _ARRAY_FIELDS
-        }
+        arrays = {name: np.concatenate([getattr(part, name) for part in parts]) for name in _ARRAY_FIELDS}
         arrays["positions"] = arrays["positions"].reshape(-1, 15, 2)
         return cls(**arrays, window=windows.pop())

@@ -48,7 +48,8 @@ class ExtractionSettings:
     """How lane changes are cut out of tracks.
 
     :param window: 'fixed' (half_width frames either side of the CBT) or 'dynamic'
-    :param half_width: frames before and after the CBT for the fixed window (75 = 3 s; the paper also tried 150)
+    :param half_width: frames before and after the CBT for the fixed window (75 = 3 s; the paper
+        also tried 150)
     :param dynamic_speed_threshold: m/s below which the 1 s mean lateral speed ends a dynamic window
     :param dynamic_interval: frames of the moving interval of the dynamic window
     """
@@ -203,12 +204,8 @@ def extract_recording(recording: HighDRecording, settings: ExtractionSettings) -
         below = np.floor(point_times).astype(np.int64)
         above = np.minimum(below + 1, end_rows[:, None])
         weight = point_times - below
-        lon = sign_lon[:, None] * (
-            (1 - weight) * x[below] + weight * x[above] - x[start_rows, None]
-        )
-        left = sign_left[:, None] * (
-            (1 - weight) * y[below] + weight * y[above] - y[start_rows, None]
-        )
+        lon = sign_lon[:, None] * ((1 - weight) * x[below] + weight * x[above] - x[start_rows, None])
+        left = sign_left[:, None] * ((1 - weight) * y[below] + weight * y[above] - y[start_rows, None])
         lengths = end_rows - start_rows + 1
         longest = int(lengths.max()) if len(lengths) else 1
         window_rows = np.minimum(start_rows[:, None] + np.arange(longest), end_rows[:, None])
@@ -219,7 +216,8 @@ def extract_recording(recording: HighDRecording, settings: ExtractionSettings) -
         duration = (end_rows - start_rows) / recording.frame_rate
 
     is_left = left[:, -1] > 0
-    # On the upper carriageway laneId grows toward the driver's left (image +y), on the lower toward the right.
+    # On the upper carriageway laneId grows toward the driver's left (image +y), on the lower
+    # toward the right.
     lane_says_left = lane_step * np.where(sign_left > 0, 1, -1) > 0
     agrees = is_left == lane_says_left
     skipped["direction_mismatch"] += int(np.sum(~agrees))

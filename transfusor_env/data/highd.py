@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.csv as pa_csv
 
 FRAME_RATE = 25.0
 
@@ -86,7 +88,8 @@ def _require_no_nan(frame: pd.DataFrame, columns: tuple[str, ...], path: Path) -
         if values.isna().any():
             first_row = int(np.flatnonzero(values.isna().to_numpy())[0])
             raise ValueError(
-                f"{path}: column {column} has a missing or non-numeric value (first at data row {first_row + 1})"
+                f"{path}: column {column} has a missing or non-numeric value "
+                f"(first at data row {first_row + 1})"
             )
 
 
@@ -200,6 +203,37 @@ def find_recordings(folder: str | Path) -> list[Path]:
 def read_recordings(path: str | Path) -> Iterator[HighDRecording]:
     """Yield the recordings of a folder one at a time (memory stays at one recording), or one recording."""
     path = Path(path)
+    if not path.exists() and not path.with_name(f"{path.name}_recordingMeta.csv").exists():
+        raise FileNotFoundError(f"highD folder or recording {path} does not exist")
     prefixes = find_recordings(path) if path.is_dir() else [_recording_prefix(path)]
     for prefix in prefixes:
         yield read_recording(prefix)
+
+
+def _write_csv(frame: pd.DataFrame, path: Path) -> None:
+    floats = frame.select_dtypes("float").columns
+    frame = frame.copy()
+    frame[floats] = frame[floats].round(2)
+    # highD's files quote nothing, header included.
+    options = pa_csv.WriteOptions(include_header=False, quoting_style="none")
+    with path.open("wb") as handle:
+        handle.write((",".join(frame.columns) + "\n").encode())
+        pa_csv.write_csv(pa.Table.from_pandas(frame, preserve_index=False), handle, options)
+
+
+def write_recording(
+    prefix: str | Path, tracks: pd.DataFrame, tracks_meta: pd.DataFrame, recording_meta: pd.DataFrame
+) -> Path:
+    """Write the three files of recording ``DIR/NN`` (floats with 2 decimals, as highD); returns DIR/NN."""
+    prefix = Path(prefix)
+    for frame, columns, path in zip(
+        (tracks, tracks_meta, recording_meta),
+        (TRACKS_COLUMNS, TRACKS_META_COLUMNS, RECORDING_META_COLUMNS),
+        recording_paths(prefix),
+        strict=True,
+    ):
+        missing = [column for column in columns if column not in frame.columns]
+        if missing:
+            raise ValueError(f"cannot write {path.name}: missing column(s) {', '.join(missing)}")
+        _write_csv(frame[list(columns)], path)
+    return prefix

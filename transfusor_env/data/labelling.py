@@ -43,9 +43,7 @@ class AggressivenessThresholds:
                     std[vehicle_type, direction] = float(np.std(ratios[mask]))
         return cls(mean, std)
 
-    def classify(
-        self, ratios: np.ndarray, vehicle_types: np.ndarray, directions: np.ndarray
-    ) -> np.ndarray:
+    def classify(self, ratios: np.ndarray, vehicle_types: np.ndarray, directions: np.ndarray) -> np.ndarray:
         """Aggressiveness level per lane change: 'less' < mu - sigma <= 'normal' <= mu + sigma < 'over'."""
         levels = np.full(len(ratios), "normal", dtype="<U6")
         for (vehicle_type, direction), mu in self.mean.items():
@@ -114,4 +112,3 @@ def format_table1(rows: list[dict], title: str = "") -> str:
             f"| {r['count']} | ({r['less']}, {r['normal']}, {r['over']}) |"
         )
     return "\n".join(lines)
-

@@ -35,8 +35,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import pyarrow as pa
-import pyarrow.csv as pa_csv
 from scipy.signal import lfilter
 from scipy.special import expit, logit
 
@@ -46,6 +44,7 @@ from transfusor_env.data.highd import (
     TRACKS_COLUMNS,
     TRACKS_META_COLUMNS,
     UPPER,
+    write_recording,
 )
 from transfusor_env.labels import DIRECTIONS, VEHICLE_TYPES
 
@@ -76,13 +75,15 @@ class LaneChangeProfile:
 
 
 SLOW_SPEED_LOG_SIGMA = 0.35
+MIN_SPEED = 8.0  # m/s: slower than this, highD's drivers rarely change lanes
+TRUCK_SPEED = (23.5, 1.5)  # m/s, mean and std of a truck's own speed when it is a leader or follower
 
 # Fitted by scripts/fit_synthetic_profiles.py to the paper's Table 1 (fixed window).
 PROFILES: dict[tuple[str, str], LaneChangeProfile] = {
-    ("car", "left"): LaneChangeProfile(3051, 30.8, 0.025, 0.085, 16.3, 4.87, 0.41),
-    ("car", "right"): LaneChangeProfile(3745, 30.8, 0.025, 0.085, 16.3, 4.87, 0.41),
-    ("truck", "left"): LaneChangeProfile(410, 23.0, 0.05, 0.05, 12.0, 4.5, 0.3),
-    ("truck", "right"): LaneChangeProfile(369, 23.0, 0.08, 0.0, 14.0, 5.0, 0.2),
+    ("car", "left"): LaneChangeProfile(3051, 31.30, 0.083, 0.070, 16.33, 4.55, 0.428),
+    ("car", "right"): LaneChangeProfile(3745, 30.36, 0.027, 0.112, 19.29, 5.16, 0.357),
+    ("truck", "left"): LaneChangeProfile(410, 23.35, 0.058, 0.062, 7.49, 6.06, 0.284),
+    ("truck", "right"): LaneChangeProfile(369, 22.42, 0.096, 0.000, 9.54, 5.62, 0.231),
 }
 
 
@@ -104,7 +105,7 @@ class CorpusSettings:
     :param partial_share: extra lane changes whose 6 s window leaves the view (extraction skips them)
     :param leader_share: probability that a scene has a leader
     :param follower_share: probability that a scene has a follower in the target lane
-    :param truck_share_context: probability that a leader or follower is a truck
+    :param truck_share_context: probability that a leader or follower in the rightmost lane is a truck
     :param headway: s, minimum time gap between consecutive vehicles of a lane at entry and exit
     :param scene_gap_mean: s, mean extra time between scenes of a carriageway
     :param position_noise: m, std of the AR(1) position noise
@@ -114,7 +115,8 @@ class CorpusSettings:
     :param idm_jam_distance: m, IDM jam distance
     :param idm_max_acceleration: m/s^2, IDM maximum acceleration (car, truck)
     :param idm_comfortable_deceleration: m/s^2, IDM comfortable deceleration
-    :param scene_half_span: s, scene-local time grid covers -span..+span around the CBT
+    :param scene_half_span: s, scene-local time grid covers -span..+span around the CBT (longer than
+        the slowest vehicle's time in view)
     """
 
     recordings: int = 60
@@ -131,7 +133,7 @@ class CorpusSettings:
     partial_share: float = 0.03
     leader_share: float = 0.8
     follower_share: float = 0.7
-    truck_share_context: float = 0.15
+    truck_share_context: float = 0.4
     headway: float = 2.0
     scene_gap_mean: float = 2.0
     position_noise: float = 0.03
@@ -141,7 +143,7 @@ class CorpusSettings:
     idm_jam_distance: float = 2.0
     idm_max_acceleration: tuple[float, float] = (1.2, 0.6)
     idm_comfortable_deceleration: float = 2.0
-    scene_half_span: float = 45.0
+    scene_half_span: float = 65.0
     profiles: dict[tuple[str, str], LaneChangeProfile] = field(default_factory=lambda: dict(PROFILES))
 
     def __post_init__(self) -> None:
@@ -198,7 +200,7 @@ def sample_changers(
         profile.slow_speed_median * np.exp(SLOW_SPEED_LOG_SIGMA * rng.standard_normal(n)),
         profile.speed_median * np.exp(profile.speed_log_sigma * rng.standard_normal(n)),
     )
-    speed = np.clip(speed, 5.0, 55.0)
+    speed = np.clip(speed, MIN_SPEED, 55.0)
     return ChangerDraws(
         speed=speed,
         acceleration=settings.acceleration_sigma * rng.standard_normal(n),
@@ -220,12 +222,12 @@ def _sample_sway(n: int, settings: CorpusSettings, rng: np.random.Generator) -> 
 def _sway(amplitude: np.ndarray, frequency: np.ndarray, phase: np.ndarray, t: np.ndarray):
     """(offset, rate) of the lane-keeping sway on time grid t, one row per vehicle."""
     angle = 2 * np.pi * frequency[:, None] * t + phase[:, None]
-    return amplitude[:, None] * np.sin(angle), amplitude[:, None] * 2 * np.pi * frequency[:, None] * np.cos(angle)
+    return amplitude[:, None] * np.sin(angle), amplitude[:, None] * 2 * np.pi * frequency[:, None] * np.cos(
+        angle
+    )
 
 
-def changer_lateral(
-    draws: ChangerDraws, shift: np.ndarray, t: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+def changer_lateral(draws: ChangerDraws, shift: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(position, velocity) to the driver's left of the origin lane's centre, CBT at t = 0.
 
     :param draws: the lane changers
@@ -256,8 +258,10 @@ def fixed_window_speed_ratio(
     lane_width = rng.uniform(*settings.lane_width, n)
     t = np.arange(-75, 76) / settings.frame_rate
     _, lateral_velocity = changer_lateral(draws, lane_width, t)
-    lateral_velocity = lateral_velocity + settings.velocity_noise * rng.standard_normal(lateral_velocity.shape)
-    longitudinal_velocity = draws.speed[:, None] + draws.acceleration[:, None] * t
+    lateral_velocity = lateral_velocity + settings.velocity_noise * rng.standard_normal(
+        lateral_velocity.shape
+    )
+    _, longitudinal_velocity = _kinematic(np.zeros(n), draws.speed, draws.acceleration, t)
     return np.mean(np.abs(lateral_velocity), axis=1) / np.mean(longitudinal_velocity, axis=1)
 
 
@@ -269,6 +273,8 @@ class _Vehicles:
     """Scene-local motion of every vehicle of a recording on a common grid around its CBT."""
 
     vehicle_type: list = field(default_factory=list)
+    length: list = field(default_factory=list)
+    width: list = field(default_factory=list)
     carriageway: list = field(default_factory=list)
     scene: list = field(default_factory=list)
     lane_before: list = field(default_factory=list)
@@ -279,14 +285,19 @@ class _Vehicles:
     lateral_speed: list = field(default_factory=list)
 
 
-def _kinematic(s_at_zero, speed, acceleration, t):
-    longitudinal = s_at_zero[:, None] + speed[:, None] * t + 0.5 * acceleration[:, None] * t**2
-    velocity = speed[:, None] + acceleration[:, None] * t
-    # A vehicle that would slow below a crawl holds its speed instead of reversing.
-    floor = 0.3 * speed[:, None]
-    too_slow = velocity < floor
-    velocity = np.where(too_slow, floor, velocity)
-    return np.where(too_slow, s_at_zero[:, None] + floor * t, longitudinal), velocity
+def _kinematic(s_at_zero: np.ndarray, speed: np.ndarray, acceleration: np.ndarray, t: np.ndarray):
+    """(position, speed) on grid t of vehicles at s_at_zero at t = 0, accelerating gently.
+
+    The speed change is capped at 15 % of the speed at t = 0: drivers hold a speed rather than
+    accelerate for a minute.
+    """
+    change = np.clip(acceleration[:, None] * t, -0.15 * speed[:, None], 0.15 * speed[:, None])
+    velocity = speed[:, None] + change
+    dt = t[1] - t[0]
+    steps = 0.5 * (velocity[:, 1:] + velocity[:, :-1]) * dt
+    travelled = np.concatenate([np.zeros((len(speed), 1)), np.cumsum(steps, axis=1)], axis=1)
+    zero = int(np.argmin(np.abs(t)))
+    return s_at_zero[:, None] + travelled - travelled[:, zero : zero + 1], velocity
 
 
 def _idm_follow(
@@ -331,7 +342,7 @@ def _lane_centres(markings: np.ndarray, carriageway: int) -> np.ndarray:
 
 
 def _lane_ids(y: np.ndarray, upper: np.ndarray, lower: np.ndarray, carriageway: np.ndarray) -> np.ndarray:
-    """highD laneId from y: 1 above the upper carriageway, its lanes 2.., the median, then the lower lanes.."""
+    """highD laneId from y: 1 above the upper carriageway, its lanes from 2, the median, the lower lanes."""
     n_upper = len(upper) - 1
     upper_id = 1 + np.searchsorted(upper, y)
     lower_id = n_upper + 2 + np.searchsorted(lower, y)
@@ -373,7 +384,9 @@ def generate_recording(
     top = rng.uniform(*settings.top_margin)
     upper = np.round(top + np.concatenate([[0], np.cumsum(rng.uniform(*settings.lane_width, n_lanes))]), 2)
     lower_top = upper[-1] + rng.uniform(*settings.median_width)
-    lower = np.round(lower_top + np.concatenate([[0], np.cumsum(rng.uniform(*settings.lane_width, n_lanes))]), 2)
+    lower = np.round(
+        lower_top + np.concatenate([[0], np.cumsum(rng.uniform(*settings.lane_width, n_lanes))]), 2
+    )
     markings = {UPPER: upper, LOWER: lower}
     if partial is None:
         partial = np.zeros(len(scenes), dtype=bool)
@@ -399,11 +412,13 @@ def generate_recording(
             since_entry = rng.uniform(3.4, view_time - 3.4)
         s_changer, v_changer = _kinematic(speed * since_entry, speed, draws.acceleration, grid)
         lateral, lateral_speed = changer_lateral(draws, np.array([shift]), grid)
-        changer_length = sample_dimensions(np.array([vehicle_type]), rng)[0]
+        changer_size = sample_dimensions(np.array([vehicle_type]), rng)
         changer = len(vehicles.vehicle_type)
-        _append(vehicles, vehicle_type, carriageway, scene_index, origin, target, s_changer, v_changer, lateral, lateral_speed)
+        _append(
+            vehicles, vehicle_type, changer_size, carriageway, scene_index, origin, target,
+            s_changer, v_changer, lateral, lateral_speed,
+        )  # fmt: skip
 
-        context_types = np.where(rng.random(2) < settings.truck_share_context, "truck", "car")
         leader = -1
         if rng.random() < settings.leader_share:
             if direction == "left":  # the slower vehicle being overtaken, in the origin lane
@@ -412,27 +427,38 @@ def generate_recording(
             else:  # the vehicle the changer merges behind, in the target lane
                 leader_speed = speed * rng.uniform(1.0, 1.1)
                 lane = target
-            leader_length = sample_dimensions(context_types[:1], rng)[0]
-            gap = speed * rng.uniform(1.0, 2.5) + (changer_length[0] + leader_length[0]) / 2
+            leader_type, leader_speed = _context_vehicle(
+                lane, n_lanes, leader_speed, direction == "left", settings, rng
+            )
+            leader_length = sample_dimensions(np.array([leader_type]), rng)
+            gap = speed * rng.uniform(1.0, 2.5) + (changer_size[0][0] + leader_length[0][0]) / 2
             s_leader, v_leader = _kinematic(
                 s_changer[:, len(grid) // 2] + gap, leader_speed, np.zeros(1), grid
             )
             leader = len(vehicles.vehicle_type)
             _append_lane_keeper(
-                vehicles, context_types[0], carriageway, scene_index, lane, s_leader, v_leader, grid, settings, rng
-            )
+                vehicles, leader_type, leader_length, carriageway, scene_index, lane, s_leader, v_leader,
+                grid, settings, rng,
+            )  # fmt: skip
         if rng.random() < settings.follower_share:
-            follower_speed = speed * (rng.uniform(1.0, 1.12) if direction == "left" else rng.uniform(0.95, 1.08))
+            follower_speed = speed * (
+                rng.uniform(1.0, 1.12) if direction == "left" else rng.uniform(0.95, 1.08)
+            )
+            follower_type, follower_speed = _context_vehicle(
+                target, n_lanes, follower_speed, True, settings, rng
+            )
             follower = len(vehicles.vehicle_type)
             _append_lane_keeper(
-                vehicles, context_types[1], carriageway, scene_index, target,
-                np.zeros((1, len(grid))), np.zeros((1, len(grid))), grid, settings, rng,
+                vehicles, follower_type, sample_dimensions(np.array([follower_type]), rng), carriageway,
+                scene_index, target, np.zeros((1, len(grid))), np.zeros((1, len(grid))), grid, settings, rng,
             )  # fmt: skip
             gap = float(follower_speed[0] * rng.uniform(0.9, 2.0))
-            followers.append((follower, leader if direction == "right" else -1, changer, gap, follower_speed[0]))
+            followers.append(
+                (follower, leader if direction == "right" else -1, changer, gap, follower_speed[0])
+            )
 
     vehicle_type = np.array(vehicles.vehicle_type)
-    length, width = sample_dimensions(vehicle_type, rng)
+    length, width = np.array(vehicles.length), np.array(vehicles.width)
     longitudinal = np.array(vehicles.longitudinal)
     speed = np.array(vehicles.speed)
     if followers:
@@ -443,8 +469,12 @@ def generate_recording(
     )  # fmt: skip
 
 
-def _append(vehicles, vehicle_type, carriageway, scene, lane_before, lane_after, s, v, lateral, lateral_speed):
+def _append(
+    vehicles, vehicle_type, size, carriageway, scene, lane_before, lane_after, s, v, lateral, lateral_speed
+):
     vehicles.vehicle_type.append(vehicle_type)
+    vehicles.length.append(size[0][0])
+    vehicles.width.append(size[1][0])
     vehicles.carriageway.append(carriageway)
     vehicles.scene.append(scene)
     vehicles.lane_before.append(lane_before)
@@ -455,16 +485,36 @@ def _append(vehicles, vehicle_type, carriageway, scene, lane_before, lane_after,
     vehicles.lateral_speed.append(lateral_speed[0])
 
 
-def _append_lane_keeper(vehicles, vehicle_type, carriageway, scene, lane, s, v, grid, settings, rng):
+def _append_lane_keeper(vehicles, vehicle_type, size, carriageway, scene, lane, s, v, grid, settings, rng):
     sway = _sample_sway(1, settings, rng)
     offset = settings.lane_offset_sigma * rng.standard_normal()
     lateral, lateral_speed = _sway(sway["sway_amplitude"], sway["sway_frequency"], sway["sway_phase"], grid)
-    _append(vehicles, vehicle_type, carriageway, scene, lane, lane, s, v, lateral + offset, lateral_speed)
+    _append(
+        vehicles, vehicle_type, size, carriageway, scene, lane, lane, s, v, lateral + offset, lateral_speed
+    )
+
+
+def _context_vehicle(
+    lane: int, n_lanes: int, speed: np.ndarray, may_be_slower: bool, settings: CorpusSettings,
+    rng: np.random.Generator,
+) -> tuple[str, np.ndarray]:  # fmt: skip
+    """(type, speed) of a leader or follower: trucks keep to the rightmost lane and to truck speeds.
+
+    A truck replaces the car only where its own speed is allowed to differ from the one asked
+    (may_be_slower) or is not below it, so that the scene's gaps stay safe.
+    """
+    if lane == n_lanes - 1 and rng.random() < settings.truck_share_context:
+        truck_speed = np.minimum(speed, rng.normal(*TRUCK_SPEED, 1))
+        if may_be_slower or truck_speed[0] >= speed[0]:
+            return "truck", truck_speed
+    return "car", speed
 
 
 def _simulate_followers(followers, longitudinal, speed, length, vehicle_type, grid, settings, dt):
     """Followers drive freely (or behind the scene's leader) before the CBT, behind the changer after."""
-    index, pre_leader, changer, gap_at_cbt, desired = (np.array(column) for column in zip(*followers, strict=True))
+    index, pre_leader, changer, gap_at_cbt, desired = (
+        np.array(column) for column in zip(*followers, strict=True)
+    )
     index, pre_leader, changer = index.astype(int), pre_leader.astype(int), changer.astype(int)
     cbt = len(grid) // 2
     changer_half = (length[index] + length[changer]) / 2
@@ -500,6 +550,8 @@ def _schedule(
     Returns (scene CBT time per vehicle, in-view mask on the scene grid per vehicle).
     """
     in_view = (longitudinal >= 0) & (longitudinal <= settings.section_length)
+    if in_view[:, [0, -1]].any():
+        raise RuntimeError("a vehicle is in view at the edge of the scene grid: raise scene_half_span")
     has_view = in_view.any(axis=1)
     first = np.where(has_view, in_view.argmax(axis=1), 0)
     last = np.where(has_view, len(grid) - 1 - in_view[:, ::-1].argmax(axis=1), 0)
@@ -536,7 +588,9 @@ def _schedule(
     return scene_time[scene], in_view
 
 
-def _correlated_noise(shape: tuple[int, int], sigma: float, rho: float, rng: np.random.Generator) -> np.ndarray:
+def _correlated_noise(
+    shape: tuple[int, int], sigma: float, rho: float, rng: np.random.Generator
+) -> np.ndarray:
     """AR(1) noise of stationary std sigma along the last axis."""
     white = rng.standard_normal(shape) * sigma * np.sqrt(1 - rho**2)
     start = rng.standard_normal(shape[0]) * sigma
@@ -650,19 +704,19 @@ def compute_neighbours(
     # Driver's left is laneId + 1 on the upper carriageway (image y grows to its left), - 1 on the lower.
     left_step = np.where(carriageway == UPPER, 1, -1)
     result: dict[str, np.ndarray] = {}
-    for prefix, offset in (("", 0), ("left", left_step), ("right", -left_step)):
+    for side, offset in (("", 0), ("left", left_step), ("right", -left_step)):
         query = rows.assign(lane=rows["lane"] + offset)
         ahead = _nearest(query, rows, "front", "rear", "forward")
         behind = _nearest(query, rows, "rear", "front", "backward")
-        key = (lambda name: name[0].lower() + name[1:]) if not prefix else (lambda name: prefix + name)
-        result[key("PrecedingId")] = ahead["id"]
-        result[key("FollowingId")] = behind["id"]
-        if prefix:
+        result[f"{side}PrecedingId" if side else "precedingId"] = ahead["id"]
+        result[f"{side}FollowingId" if side else "followingId"] = behind["id"]
+        if side:
             alongside = _nearest(query, rows, "centre", "centre", "nearest")
-            overlaps = np.abs(alongside["centre"] - rows["centre"].to_numpy()) < (
-                rows["front"].to_numpy() - rows["rear"].to_numpy()
-            ) / 2 + alongside["half_length"]
-            result[f"{prefix}AlongsideId"] = np.where(overlaps, alongside["id"], 0)
+            overlaps = (
+                np.abs(alongside["centre"] - rows["centre"].to_numpy())
+                < (rows["front"].to_numpy() - rows["rear"].to_numpy()) / 2 + alongside["half_length"]
+            )
+            result[f"{side}AlongsideId"] = np.where(overlaps, alongside["id"], 0)
         else:
             gap = np.where(ahead["id"] > 0, ahead["rear"] - rows["front"].to_numpy(), 0.0)
             closing = rows["speed"].to_numpy() - ahead["speed"]
@@ -758,18 +812,9 @@ def _recording_meta(recording_id, tracks, tracks_meta, upper, lower, rng) -> pd.
 # --- the corpus ----------------------------------------------------------------------------
 
 
-def _write_csv(frame: pd.DataFrame, path: Path) -> None:
-    floats = frame.select_dtypes("float").columns
-    frame = frame.copy()
-    frame[floats] = frame[floats].round(2)
-    # highD's files quote nothing, header included.
-    options = pa_csv.WriteOptions(include_header=False, quoting_style="none")
-    with path.open("wb") as handle:
-        handle.write((",".join(frame.columns) + "\n").encode())
-        pa_csv.write_csv(pa.Table.from_pandas(frame, preserve_index=False), handle, options)
-
-
-def corpus_lane_changes(settings: CorpusSettings, rng: np.random.Generator) -> list[list[tuple[str, str, bool]]]:
+def corpus_lane_changes(
+    settings: CorpusSettings, rng: np.random.Generator
+) -> list[list[tuple[str, str, bool]]]:
     """Per recording, the (vehicle_type, direction, partial) lane changes it holds."""
     scale = settings.recordings / 60.0
     changes = []
@@ -788,14 +833,12 @@ def write_corpus(out: str | Path, settings: CorpusSettings = DEFAULT_SETTINGS, s
     root = np.random.SeedSequence(seed)
     plan = corpus_lane_changes(settings, np.random.default_rng(root.spawn(1)[0]))
     prefixes = []
-    for recording_id, (changes, sequence) in enumerate(zip(plan, root.spawn(settings.recordings), strict=True), 1):
+    for recording_id, (changes, sequence) in enumerate(
+        zip(plan, root.spawn(settings.recordings), strict=True), 1
+    ):
         rng = np.random.default_rng(sequence)
         scenes = [(vehicle_type, direction) for vehicle_type, direction, _ in changes]
         partial = np.array([is_partial for *_, is_partial in changes], dtype=bool)
         tracks, tracks_meta, recording_meta = generate_recording(recording_id, scenes, settings, rng, partial)
-        prefix = out / f"{recording_id:02d}"
-        _write_csv(tracks, prefix.with_name(f"{prefix.name}_tracks.csv"))
-        _write_csv(tracks_meta, prefix.with_name(f"{prefix.name}_tracksMeta.csv"))
-        _write_csv(recording_meta, prefix.with_name(f"{prefix.name}_recordingMeta.csv"))
-        prefixes.append(prefix)
+        prefixes.append(write_recording(out / f"{recording_id:02d}", tracks, tracks_meta, recording_meta))
     return prefixes

@@ -1,0 +1,76 @@
+import numpy as np
+import pytest
+
+from transfusor_env.data.dataset import LaneChangeDataset
+from transfusor_env.data.labelling import AggressivenessThresholds
+
+
+def make_dataset(n=120, recordings=6, seed=0):
+    rng = np.random.default_rng(seed)
+    positions = np.cumsum(rng.normal([12, 0.2], 0.1, (n, 15, 2)), axis=1)
+    return LaneChangeDataset(
+        positions=positions,
+        vehicle_type=rng.choice(["car", "truck"], n),
+        direction=rng.choice(["left", "right"], n),
+        speed_ratio=rng.lognormal(np.log(0.02), 0.3, n),
+        recording_id=np.arange(n) % recordings + 1,
+        vehicle_id=np.arange(n),
+        cbt_frame=np.arange(n) * 10,
+        duration=np.full(n, 6.0),
+    )
+
+
+def test_save_load_round_trip(tmp_path):
+    data = make_dataset()
+    loaded = LaneChangeDataset.load(data.save(tmp_path / "d.npz"))
+    np.testing.assert_array_equal(loaded.positions, data.positions)
+    np.testing.assert_array_equal(loaded.labels, data.labels)
+    assert loaded.thresholds == data.thresholds
+    assert loaded.window == "fixed"
+
+
+def test_increments_sum_to_positions():
+    data = make_dataset()
+    np.testing.assert_allclose(np.cumsum(data.increments, axis=1), data.positions, atol=1e-4)
+    np.testing.assert_allclose(data.initial_speed, data.positions[:, 0, 0] / 0.4, rtol=1e-6)
+
+
+def test_labels_follow_their_own_rules():
+    data = make_dataset(n=400)
+    for (vehicle_type, direction), mu in data.thresholds.mean.items():
+        sigma = data.thresholds.std[vehicle_type, direction]
+        group = (data.vehicle_type == vehicle_type) & (data.direction == direction)
+        ratio = data.speed_ratio[group]
+        level = data.aggressiveness[group]
+        assert np.all((level == "over") == (ratio > mu + sigma))
+        assert np.all((level == "less") == (ratio < mu - sigma))
+        assert mu == pytest.approx(ratio.mean())
+    assert all(
+        s.startswith(f"{t}-{d}-")
+        for s, t, d in zip(data.label_strings, data.vehicle_type, data.direction, strict=True)
+    )
+
+
+def test_split_by_recording_keeps_recordings_apart_and_uses_train_thresholds():
+    data = make_dataset(n=300, recordings=10)
+    train, test = data.split_by_recording(test_fraction=0.3, seed=1)
+    assert not set(train.recording_id) & set(test.recording_id)
+    assert len(train) + len(test) == len(data)
+    assert test.thresholds == train.thresholds
+    refit = AggressivenessThresholds.fit(train.speed_ratio, train.vehicle_type, train.direction)
+    assert train.thresholds == refit
+    assert test.thresholds != AggressivenessThresholds.fit(
+        test.speed_ratio, test.vehicle_type, test.direction
+    )
+
+
+def test_bad_inputs_are_clear(tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        LaneChangeDataset.load(tmp_path / "missing.npz")
+    np.savez(tmp_path / "other.npz", a=np.zeros(3))
+    with pytest.raises(ValueError, match="missing arrays"):
+        LaneChangeDataset.load(tmp_path / "other.npz")
+    with pytest.raises(ValueError, match="unknown vehicle_type.*bus"):
+        LaneChangeDataset(np.zeros((1, 15, 2)), ["bus"], ["left"], [0.02], [1], [1], [1], [6.0])
+    with pytest.raises(ValueError, match="at least 2 recordings"):
+        make_dataset(recordings=1).split_by_recording()

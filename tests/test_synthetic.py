@@ -1,0 +1,105 @@
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from transfusor_env.data.extract import extract_lane_changes
+from transfusor_env.data.highd import (
+    RECORDING_META_COLUMNS,
+    TRACKS_COLUMNS,
+    TRACKS_META_COLUMNS,
+    read_recordings,
+)
+from transfusor_env.data.synthetic import DEFAULT_SETTINGS, PROFILES, fixed_window_speed_ratio, write_corpus
+
+REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "highd_table1.json"
+SMALL = replace(DEFAULT_SETTINGS, recordings=2)
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("synthetic")
+    write_corpus(folder, SMALL, seed=3)
+    return folder
+
+
+def test_every_file_and_column(corpus):
+    for recording in ("01", "02"):
+        assert list(pd.read_csv(corpus / f"{recording}_tracks.csv", nrows=1).columns) == list(TRACKS_COLUMNS)
+        assert list(pd.read_csv(corpus / f"{recording}_tracksMeta.csv").columns) == list(TRACKS_META_COLUMNS)
+        assert list(pd.read_csv(corpus / f"{recording}_recordingMeta.csv").columns) == list(
+            RECORDING_META_COLUMNS
+        )
+    assert (corpus / "01_tracks.csv").read_text()[:6] == "frame,"  # no quoting, as in highD
+
+
+def test_two_and_three_lane_recordings_with_both_carriageways(tmp_path):
+    for share, lanes in ((0.0, 2), (1.0, 3)):
+        folder = tmp_path / str(lanes)
+        write_corpus(folder, replace(SMALL, recordings=1, three_lane_share=share), seed=1)
+        recording = next(read_recordings(folder))
+        assert recording.lanes_per_carriageway == (lanes, lanes)
+        assert set(recording.tracks_meta["drivingDirection"]) == {1, 2}
+        upper_x_velocity = recording.tracks["xVelocity"][
+            recording.tracks["id"].map(recording.tracks_meta["drivingDirection"]) == 1
+        ]
+        assert (upper_x_velocity < 0).all()
+
+
+def test_realistic_vehicles_and_no_overlap(corpus):
+    for recording in read_recordings(corpus):
+        meta = recording.tracks_meta
+        cars, trucks = meta[meta["vehicle_type"] == "car"], meta[meta["vehicle_type"] == "truck"]
+        assert cars["width"].between(3.8, 5.6).all() and trucks["width"].between(8.0, 18.75).all()
+        assert cars["meanXVelocity"].median() == pytest.approx(31, abs=4)
+        assert trucks["meanXVelocity"].median() == pytest.approx(23, abs=3)
+        tracks = recording.tracks.sort_values(["frame", "laneId", "x_center"])
+        same_lane = (tracks["frame"].diff() == 0) & (tracks["laneId"].diff() == 0)
+        gap = tracks["x_center"].diff() - (tracks["width"] + tracks["width"].shift()) / 2
+        assert gap[same_lane].min() > 0
+        # Followers use the Intelligent Driver Model: no one drives into the vehicle ahead.
+        ttc = tracks["ttc"][tracks["ttc"] > 0]
+        assert ttc.min() > 0.5
+
+
+def test_measurement_noise_is_a_few_centimetres(corpus):
+    recording = next(read_recordings(corpus))
+    keepers = recording.tracks_meta.index[recording.tracks_meta["numLaneChanges"] == 0]
+    tracks = recording.tracks[recording.tracks["id"].isin(keepers)]
+    jitter = tracks.groupby("id")["y_center"].transform(
+        lambda y: y - y.rolling(25, center=True, min_periods=1).mean()
+    )
+    assert 0.01 < jitter.std() < 0.06
+
+
+def test_every_planned_lane_change_is_extracted(corpus):
+    data = extract_lane_changes(corpus)
+    planned = sum(round(p.count * SMALL.recordings / 60) for p in PROFILES.values())
+    assert len(data) == planned
+    skipped = data.extraction["skipped"]
+    assert skipped["window_leaves_track"] > 0  # the few lane changes at the edge of the view
+    assert skipped["direction_mismatch"] == 0 and skipped["across_two_lanes"] == 0
+
+
+def test_same_seed_same_corpus(tmp_path):
+    settings = replace(SMALL, recordings=1)
+    write_corpus(tmp_path / "a", settings, seed=5)
+    write_corpus(tmp_path / "b", settings, seed=5)
+    assert (tmp_path / "a/01_tracks.csv").read_bytes() == (tmp_path / "b/01_tracks.csv").read_bytes()
+
+
+@pytest.mark.skipif(not REFERENCE.is_file(), reason="needs ../shared/reference/highd_table1.json")
+def test_lane_change_model_matches_table1_speed_ratios():
+    """The calibration of the lane-change model itself (the full pipeline: benchmarks/bench_data.py)."""
+    for row in json.loads(REFERENCE.read_text())["fixed_window"]["rows"]:
+        profile = PROFILES[row["vehicle_type"], row["direction"]]
+        ratios = fixed_window_speed_ratio(profile, 20000, DEFAULT_SETTINGS, np.random.default_rng(0))
+        mean, std = ratios.mean(), ratios.std()
+        assert mean == pytest.approx(row["mean"], rel=0.10)
+        assert std == pytest.approx(row["std"], rel=0.25)
+        assert np.mean(ratios < mean - std) == pytest.approx(row["less"] / row["count"], abs=0.03)
+        assert np.mean(ratios > mean + std) == pytest.approx(row["over"] / row["count"], abs=0.03)
+        assert profile.count == row["count"]
