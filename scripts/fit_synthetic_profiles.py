@@ -7,6 +7,12 @@ less/normal/over, with weak priors that keep speeds and durations realistic. It 
 fitted profiles in the form of ``synthetic.PROFILES``; paste them there, then confirm on the
 full pipeline with ``python benchmarks/bench_data.py`` (which runs synth, extract and stats).
 
+The search starts from the current ``PROFILES``, so a rerun refines them. The shares are step
+functions of the parameters and Nelder-Mead can stall: truck-right, whose Table 1 row is
+left-skewed (15.7 % less, 13.8 % over), needed a start with short, widely spread durations
+(median 4 s, log sigma 0.5), where the window saturates for quick changes and only slow ones
+reach the lower tail.
+
 Usage: python scripts/fit_synthetic_profiles.py [--n 8000] [--table ../shared/reference/highd_table1.json]
 """
 

@@ -80,10 +80,10 @@ TRUCK_SPEED = (23.5, 1.5)  # m/s, mean and std of a truck's own speed when it is
 
 # Fitted by scripts/fit_synthetic_profiles.py to the paper's Table 1 (fixed window).
 PROFILES: dict[tuple[str, str], LaneChangeProfile] = {
-    ("car", "left"): LaneChangeProfile(3051, 31.30, 0.083, 0.070, 16.33, 4.55, 0.428),
-    ("car", "right"): LaneChangeProfile(3745, 30.36, 0.027, 0.112, 19.29, 5.16, 0.357),
-    ("truck", "left"): LaneChangeProfile(410, 23.35, 0.058, 0.062, 7.49, 6.06, 0.284),
-    ("truck", "right"): LaneChangeProfile(369, 22.42, 0.096, 0.000, 9.54, 5.62, 0.231),
+    ("car", "left"): LaneChangeProfile(3051, 31.36, 0.094, 0.075, 16.33, 4.68, 0.404),
+    ("car", "right"): LaneChangeProfile(3745, 32.01, 0.096, 0.099, 19.81, 4.29, 0.407),
+    ("truck", "left"): LaneChangeProfile(410, 25.79, 0.103, 0.066, 8.00, 4.59, 0.366),
+    ("truck", "right"): LaneChangeProfile(369, 24.20, 0.050, 0.000, 9.51, 4.00, 0.500),
 }
 
 
@@ -143,7 +143,7 @@ class CorpusSettings:
     idm_jam_distance: float = 2.0
     idm_max_acceleration: tuple[float, float] = (1.2, 0.6)
     idm_comfortable_deceleration: float = 2.0
-    scene_half_span: float = 65.0
+    scene_half_span: float = 95.0
     profiles: dict[tuple[str, str], LaneChangeProfile] = field(default_factory=lambda: dict(PROFILES))
 
     def __post_init__(self) -> None:
@@ -427,6 +427,7 @@ def generate_recording(
             else:  # the vehicle the changer merges behind, in the target lane
                 leader_speed = speed * rng.uniform(1.0, 1.1)
                 lane = target
+            leader_speed = np.maximum(leader_speed, 0.9 * MIN_SPEED)
             leader_type, leader_speed = _context_vehicle(
                 lane, n_lanes, leader_speed, direction == "left", settings, rng
             )
