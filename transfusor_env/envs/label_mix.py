@@ -1,0 +1,93 @@
+"""Which lane-change labels Transfusor-driven vehicles use: weights over the 12 classes.
+
+A mix is given either per class (``{"car-left-over": 2.0, "truck-right-normal": 1.0}``) or per
+factor (``{"aggressiveness": {"over": 1.0}}``): a factor mix multiplies the naturalistic weights
+by the given level weights (levels left out weigh 0), so unspecified factors keep their
+naturalistic proportions. ``None`` is the naturalistic mix itself.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from transfusor_env.labels import (
+    AGGRESSIVENESS,
+    AGGRESSIVENESS_ALIASES,
+    DIRECTIONS,
+    LABELS,
+    VEHICLE_TYPES,
+    Label,
+)
+
+# The paper's Table 1 (real highD, fixed window): lane changes per (vehicle type, direction) and
+# their (less, normal, over) split. The naturalistic mix weighs each class by its count.
+TABLE1_COUNTS: dict[tuple[str, str], tuple[int, int, int]] = {
+    ("truck", "left"): (2, 384, 24),
+    ("car", "left"): (130, 2733, 188),
+    ("truck", "right"): (58, 260, 51),
+    ("car", "right"): (206, 3271, 268),
+}
+NATURALISTIC_WEIGHTS = np.array(
+    [TABLE1_COUNTS[label.vehicle_type, label.direction][AGGRESSIVENESS.index(label.aggressiveness)]
+     for label in map(Label.parse, LABELS)],
+    dtype=np.float64,
+)  # fmt: skip
+FACTORS: dict[str, tuple[str, ...]] = {
+    "vehicle_type": VEHICLE_TYPES,
+    "direction": DIRECTIONS,
+    "aggressiveness": AGGRESSIVENESS,
+}
+
+
+def _weight(value: object, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
+        raise ValueError(f"label_mix weight for {where} must be a finite number >= 0, got {value!r}")
+    return float(value)
+
+
+def parse_label_mix(spec: Mapping | None) -> np.ndarray:
+    """Weights over :data:`LABELS` from a per-class or per-factor mix (see the module docstring)."""
+    if spec is None:
+        return NATURALISTIC_WEIGHTS.copy()
+    if not isinstance(spec, Mapping) or not spec:
+        raise ValueError(f"label_mix must be None or a non-empty dict, got {spec!r}")
+    keys = set(spec)
+    if keys <= set(FACTORS):
+        weights = NATURALISTIC_WEIGHTS.copy()
+        for factor, levels in spec.items():
+            if not isinstance(levels, Mapping):
+                raise ValueError(f"label_mix[{factor!r}] must be a dict of level -> weight, got {levels!r}")
+            level_weight = {}
+            for level, value in levels.items():
+                name = AGGRESSIVENESS_ALIASES.get(level, level) if factor == "aggressiveness" else level
+                if name not in FACTORS[factor]:
+                    raise ValueError(
+                        f"unknown {factor} {level!r} in label_mix; valid: {', '.join(FACTORS[factor])}"
+                    )
+                level_weight[name] = _weight(value, f"{factor}={level}")
+            factor_of_class = [getattr(Label.parse(label), factor) for label in LABELS]
+            weights *= np.array([level_weight.get(level, 0.0) for level in factor_of_class])
+    else:
+        weights = np.zeros(len(LABELS))
+        for label, value in spec.items():
+            try:
+                index = Label.parse(label).index
+            except ValueError:
+                raise ValueError(
+                    f"label_mix key {label!r} is neither a class ({', '.join(LABELS)}) "
+                    f"nor a factor ({', '.join(FACTORS)})"
+                ) from None
+            weights[index] = _weight(value, label)
+    if weights.sum() <= 0:
+        raise ValueError(f"label_mix {spec!r} gives every class weight 0")
+    return weights
+
+
+def aggressiveness_probabilities(weights: np.ndarray, vehicle_type: str, direction: str) -> np.ndarray | None:
+    """P(less, normal, over) for a vehicle type and direction under a mix; None where all weigh 0."""
+    indices = [LABELS.index(f"{vehicle_type}-{direction}-{level}") for level in AGGRESSIVENESS]
+    conditional = weights[indices]
+    total = conditional.sum()
+    return conditional / total if total > 0 else None

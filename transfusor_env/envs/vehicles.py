@@ -1,0 +1,275 @@
+"""Background vehicles: IDM/MOBIL traffic with real sizes, and the vehicle that follows a sampled lane change.
+
+``TrafficVehicle`` is highway-env's IDMVehicle with a vehicle type: trucks get a truck's length,
+width and IDM parameters, and every vehicle keeps a bumper-to-bumper jam distance (highway-env's
+IDM uses 10 m centre to centre, too short behind a 12-16 m truck).
+
+``TransfusorVehicle`` changes lanes by following a Transfusor-sampled trajectory, mapped into the
+road frame (highway-env's +y is the driver's right: a left label moves to lane index - 1),
+completed to the target lane's centre where the 6 s window ends before the change does,
+interpolated with a cubic spline to the
+simulation frequency; heading and speed come from the spline's derivative, so that collision
+checks, followers' IDM and observations see what it really does. It stops following on impact,
+and at the end hands back to IDM/MOBIL with a cooldown.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from highway_env.road.road import LaneIndex, Road
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.kinematics import Vehicle
+from scipy.interpolate import CubicSpline
+
+from transfusor_env.labels import Label
+
+TRAJECTORY_TIME_STEP = 0.4  # s between the points of a sampled trajectory
+TRUCK_LENGTH = (11.5, 16.5)  # m, rigid and articulated
+TRUCK_WIDTH = 2.5  # m
+JAM_GAP = 4.0  # m bumper to bumper
+AGGRESSIVENESS_COLORS = {"less": (60, 180, 75), "normal": (70, 130, 230), "over": (230, 60, 40)}
+TRANSFUSOR_IDLE_COLOR = (170, 140, 210)
+
+
+class TrafficVehicle(IDMVehicle):
+    """An IDM/MOBIL vehicle of a type ('car' or 'truck') with a size-aware jam distance."""
+
+    vehicle_type = "car"
+
+    def make_truck(self, length: float) -> None:
+        """Turn this vehicle into a truck of the given length: size, and gentler, slower IDM."""
+        self.vehicle_type = "truck"
+        self.LENGTH, self.WIDTH = float(length), TRUCK_WIDTH
+        self.diagonal = float(np.hypot(self.LENGTH, self.WIDTH))
+        self.COMFORT_ACC_MAX = 1.0
+        self.COMFORT_ACC_MIN = -3.0
+        self.TIME_WANTED = 2.0
+        self.target_speed = min(self.target_speed, 25.0)
+
+    def desired_gap(
+        self, ego_vehicle: Vehicle, front_vehicle: Vehicle = None, projected: bool = True
+    ) -> float:
+        # highway-env measures gaps centre to centre: add both half lengths to a bumper jam distance.
+        gap = super().desired_gap(ego_vehicle, front_vehicle, projected)
+        return gap - self.DISTANCE_WANTED + JAM_GAP + (ego_vehicle.LENGTH + front_vehicle.LENGTH) / 2
+
+
+@dataclass
+class CutInEvent:
+    """A lane change into the ego's lane ahead of it, measured while it lasts."""
+
+    vehicle_id: int
+    label: str
+    start_time: float
+    min_ttc: float = float("inf")
+    min_gap: float = float("inf")
+    crashed: bool = False
+    finished: bool = False
+
+    def to_dict(self) -> dict:
+        return {
+            "vehicle_id": self.vehicle_id,
+            "label": self.label,
+            "start_time": round(self.start_time, 3),
+            "min_ttc": self.min_ttc,
+            "min_gap": self.min_gap,
+            "crashed": self.crashed,
+            "finished": self.finished,
+        }
+
+
+@dataclass
+class Manoeuvre:
+    """A lane change being followed: states at every simulation step, and its measurements."""
+
+    label: Label
+    target_lane_index: LaneIndex
+    positions: np.ndarray  # (k, 2) world positions at t = 0, dt, 2 dt, ...
+    headings: np.ndarray
+    speeds: np.ndarray
+    step: int = 0
+    cut_in: CutInEvent | None = None
+
+
+def complete_lane_change(
+    trajectory: np.ndarray, needed_left: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(times, forward, left) knots from the origin: the sampled 6 s, then the rest of the change.
+
+    A sampled window covers 3 s either side of the crossing: a slow ("less") change has done
+    only part of its lateral shift by then. Rather than stretch it (which would make it as quick
+    as a normal one), the vehicle carries on from the window's end with a cubic Hermite tail
+    that keeps the lateral speed it has and settles on the target lane's centre, at the final
+    longitudinal speed. A sample that overshoots the centre is scaled down onto it.
+
+    :param trajectory: (15, 2) sampled positions, +x forward, +y to the driver's left
+    :param needed_left: lateral distance to the target lane's centre, + to the left
+    """
+    times = np.arange(len(trajectory) + 1) * TRAJECTORY_TIME_STEP
+    forward = np.concatenate([[0.0], trajectory[:, 0]])
+    left = np.concatenate([[0.0], trajectory[:, 1]])
+    if abs(left[-1]) > abs(needed_left):
+        left *= needed_left / left[-1]
+    remaining = needed_left - left[-1]
+    if abs(remaining) < 0.05:
+        left += remaining * times / times[-1]
+        return times, forward, left
+    lateral_speed = (left[-1] - left[-2]) / TRAJECTORY_TIME_STEP
+    toward = max(lateral_speed * np.sign(remaining), 0.2)
+    # 1.5 x the time at the current lateral speed keeps the Hermite tail monotone (< 3 x).
+    tail_time = float(np.clip(1.5 * abs(remaining) / toward, 1.0, 8.0))
+    tail = np.arange(1, int(np.ceil(tail_time / TRAJECTORY_TIME_STEP)) + 1) * TRAJECTORY_TIME_STEP
+    u = tail / tail[-1]
+    duration = tail[-1]
+    # Hermite basis from (left[-1], slope toward*sign) to (needed_left, 0).
+    slope = toward * np.sign(remaining) * duration
+    tail_left = (
+        (2 * u**3 - 3 * u**2 + 1) * left[-1]
+        + (u**3 - 2 * u**2 + u) * slope
+        + (-2 * u**3 + 3 * u**2) * needed_left
+    )
+    forward_speed = (forward[-1] - forward[-2]) / TRAJECTORY_TIME_STEP
+    return (
+        np.concatenate([times, times[-1] + tail]),
+        np.concatenate([forward, forward[-1] + forward_speed * tail]),
+        np.concatenate([left, tail_left]),
+    )
+
+
+def plan_manoeuvre(
+    vehicle: Vehicle, trajectory: np.ndarray, target_lane_index: LaneIndex, dt: float, label: Label
+) -> Manoeuvre:
+    """Map a (15, 2) vehicle-frame trajectory into the road frame from the vehicle's current pose.
+
+    :param vehicle: the vehicle about to change lanes
+    :param trajectory: (15, 2) sampled positions in metres, +x forward, +y to the driver's left
+    :param target_lane_index: the lane to end on (its centre), via :func:`complete_lane_change`
+    :param dt: simulation time step in s
+    :param label: the trajectory's class
+    """
+    lane = vehicle.road.network.get_lane(vehicle.lane_index)
+    target = vehicle.road.network.get_lane(target_lane_index)
+    start_s, start_lat = lane.local_coordinates(vehicle.position)
+    # Lateral offsets in the origin lane's frame (+ = right); the target centre as seen from it.
+    target_lat = lane.local_coordinates(target.position(start_s, 0.0))[1]
+    times, forward, left = complete_lane_change(trajectory, start_lat - target_lat)
+    relative_heading = vehicle.heading - lane.heading_at(start_s)
+    start_rate = [vehicle.speed * np.cos(relative_heading), -vehicle.speed * np.sin(relative_heading)]
+    end_rate = [(forward[-1] - forward[-2]) / TRAJECTORY_TIME_STEP, 0.0]
+    spline = CubicSpline(times, np.stack([forward, left], axis=1), bc_type=((1, start_rate), (1, end_rate)))
+    grid = np.arange(0.0, times[-1] + 1e-9, dt)
+    along, leftward = spline(grid).T
+    along_rate, leftward_rate = spline(grid, 1).T
+    positions = np.array(
+        [lane.position(start_s + s, start_lat - y) for s, y in zip(along, leftward, strict=True)]
+    )
+    heading_of_lane = np.array([lane.heading_at(start_s + s) for s in along])
+    headings = heading_of_lane + np.arctan2(-leftward_rate, along_rate)
+    speeds = np.hypot(along_rate, leftward_rate)
+    return Manoeuvre(label, target_lane_index, positions, headings, speeds)
+
+
+class TransfusorVehicle(TrafficVehicle):
+    """A traffic vehicle whose lane changes follow Transfusor-sampled trajectories.
+
+    The environment's planner (``self.planner``) decides when and where it changes lanes (MOBIL,
+    spontaneous changes, cut-ins) and supplies the trajectory.
+    """
+
+    def __init__(self, road: Road, position, heading: float = 0, speed: float = 0, **kwargs) -> None:
+        super().__init__(road, position, heading, speed, **kwargs)
+        self.planner = None
+        self.transfusor_id = -1
+        self.manoeuvre: Manoeuvre | None = None
+        self.cooldown = 0.0
+        self.lane_changes = 0
+        self.color = TRANSFUSOR_IDLE_COLOR
+        # A cut-in is measured while it lasts and for measure_after seconds after (the planner's setting).
+        self.measured_cut_in: CutInEvent | None = None
+        self.measure_remaining = 0.0
+
+    @classmethod
+    def create_from(cls, vehicle: TrafficVehicle) -> TransfusorVehicle:
+        created = super().create_from(vehicle)
+        if vehicle.vehicle_type == "truck":
+            created.make_truck(vehicle.LENGTH)
+        created.DELTA = vehicle.DELTA
+        return created
+
+    @property
+    def following_trajectory(self) -> bool:
+        return self.manoeuvre is not None
+
+    def start_manoeuvre(self, manoeuvre: Manoeuvre) -> None:
+        self.manoeuvre = manoeuvre
+        if manoeuvre.cut_in is not None:
+            self.measured_cut_in = manoeuvre.cut_in
+            self.measure_remaining = float("inf")
+        self.target_lane_index = manoeuvre.target_lane_index
+        self.color = AGGRESSIVENESS_COLORS[manoeuvre.label.aggressiveness]
+        self.lane_changes += 1
+
+    def act(self, action: dict | str = None) -> None:
+        if self.manoeuvre is not None or self.crashed:
+            return
+        super().act(action)
+        if self.manoeuvre is None and self.cooldown <= 0 and self.planner is not None:
+            self.planner.consider(self)
+
+    def change_lane_policy(self) -> None:
+        if self.cooldown > 0:
+            return
+        before = self.target_lane_index
+        super().change_lane_policy()
+        if self.planner is not None and self.target_lane_index != before:
+            # MOBIL chose a lane change: Transfusor performs it, or it does not happen.
+            wanted, self.target_lane_index = self.target_lane_index, before
+            self.planner.request_lane_change(self, wanted, reason="mobil")
+
+    def step(self, dt: float) -> None:
+        self.cooldown = max(0.0, self.cooldown - dt)
+        self._move(dt)
+        if self.measured_cut_in is not None:
+            self.planner.measure_cut_in(self, self.measured_cut_in)
+            self.measure_remaining -= dt
+            if self.measure_remaining <= 0:
+                self.measured_cut_in = None
+
+    def _move(self, dt: float) -> None:
+        manoeuvre = self.manoeuvre
+        if manoeuvre is None:
+            super().step(dt)
+            return
+        if self.crashed or self.impact is not None:
+            # On impact the trajectory no longer describes the vehicle: it brakes to a stop along
+            # its lane (keeping the lane-change heading would slide it off the road).
+            self._end_manoeuvre(crashed=True)
+            self.heading = self.lane.heading_at(self.lane.local_coordinates(self.position)[0])
+            self.action = {"steering": 0.0, "acceleration": 0.0}
+            super().step(dt)
+            return
+        manoeuvre.step += 1
+        self.timer += dt
+        speed = float(manoeuvre.speeds[manoeuvre.step])
+        # The action others may read (e.g. for prediction) is what the trajectory does.
+        self.action = {"steering": 0.0, "acceleration": (speed - self.speed) / dt}
+        self.position = manoeuvre.positions[manoeuvre.step].copy()
+        self.heading = float(manoeuvre.headings[manoeuvre.step])
+        self.speed = speed
+        self.on_state_update()
+        if manoeuvre.step >= len(manoeuvre.positions) - 1:
+            self._end_manoeuvre(crashed=False)
+
+    def _end_manoeuvre(self, crashed: bool) -> None:
+        manoeuvre = self.manoeuvre
+        self.manoeuvre = None
+        if manoeuvre.cut_in is not None:
+            manoeuvre.cut_in.crashed = manoeuvre.cut_in.crashed or crashed
+            manoeuvre.cut_in.finished = True
+            self.measure_remaining = self.planner.cut_in["measure_after"] if self.planner else 0.0
+        if not crashed:
+            self.target_lane_index = manoeuvre.target_lane_index
+            self.cooldown = self.planner.cooldown if self.planner else 0.0
+        self.color = TRANSFUSOR_IDLE_COLOR if not crashed else self.color
