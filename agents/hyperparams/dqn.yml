@@ -1,0 +1,31 @@
+# rl-zoo3 format (`python -m rl_zoo3.train --algo dqn --env ENV --gym-packages transfusor_env
+# --conf-file agents/hyperparams/dqn.yml`). Values follow highway-env's own SB3 DQN example
+# (scripts/sb3_highway_dqn.py): MLP 256x256, lr 5e-4, buffer 15k, gamma 0.8, target update 50.
+highway-fast-v0: &highway_dqn
+  n_timesteps: !!float 2e4
+  policy: 'MlpPolicy'
+  policy_kwargs: "dict(net_arch=[256, 256])"
+  learning_rate: !!float 5e-4
+  buffer_size: 15000
+  learning_starts: 200
+  batch_size: 32
+  gamma: 0.8
+  train_freq: 1
+  gradient_steps: 1
+  target_update_interval: 50
+
+highway-v0:
+  <<: *highway_dqn
+
+TransfusorHighwayFast-v0: &transfusor_dqn
+  <<: *highway_dqn
+  # Train against a mix of cut-ins: every aggressiveness level, more of them than naturalistic traffic.
+  env_kwargs:
+    config:
+      transfusor:
+        share: 0.4
+        label_mix: {aggressiveness: {less: 1.0, normal: 1.0, over: 2.0}}
+        cut_in: {probability_per_second: 0.5}
+
+TransfusorHighway-v0:
+  <<: *transfusor_dqn

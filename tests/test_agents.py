@@ -1,0 +1,69 @@
+import json
+
+import gymnasium as gym
+import pytest
+
+from agents.policy_io import load_policy
+from agents.stress_test import stress_test
+from agents.train import main as train_main
+from agents.train import train
+
+FAST = "TransfusorHighwayFast-v0"
+
+
+@pytest.fixture(scope="module")
+def tiny_policy(tmp_path_factory):
+    out = tmp_path_factory.mktemp("dqn")
+    train(FAST, "dqn", 200, 2, 0, out, eval_freq=100, eval_episodes=1, progress_bar=False)
+    return out
+
+
+def test_dqn_with_two_subprocess_workers_trains_and_saves(tiny_policy):
+    config = json.loads((tiny_policy / "policy.json").read_text())
+    assert (
+        config["algo"] == "dqn"
+        and config["training"]["timesteps"] == 200
+        and config["training"]["n_envs"] == 2
+    )
+    assert config["training"]["env_config"]["transfusor"]["cut_in"]["probability_per_second"] == 0.5
+    assert (tiny_policy / "policy.safetensors").is_file()
+    assert list((tiny_policy / "monitor").glob("*.monitor.csv"))
+    model = load_policy(tiny_policy, gym.make(FAST))
+    assert model.policy.q_net is not None
+
+
+def test_ppo_with_two_subprocess_workers(tmp_path):
+    train(
+        FAST, "ppo", 200, 2, 0, tmp_path, env_config={"duration": 10}, eval_freq=1000, progress_bar=False,
+        hyperparameters={"n_steps": 64, "batch_size": 32, "n_epochs": 2},
+    )  # fmt: skip
+    assert json.loads((tmp_path / "policy.json").read_text())["algo"] == "ppo"
+
+
+def test_stress_test_of_three_episodes_writes_every_output(tiny_policy, tmp_path):
+    document = stress_test(
+        tiny_policy, episodes=3, out=tmp_path, workers=2, scenarios=["plain", "car-left-over"], video=True
+    )
+    for name in ("stress_test.json", "stress_test.md", "stress_test.csv", "crash_rate_by_label.png"):
+        assert (tmp_path / name).is_file()
+    assert list((tmp_path / "video").glob("*.mp4"))
+    row = document["scenarios"]["car-left-over"]
+    assert (
+        row["episodes"] == 3
+        and 0 <= row["crash_rate_ci95"][0] <= row["crash_rate"] <= row["crash_rate_ci95"][1]
+    )
+    again = stress_test(
+        tiny_policy, episodes=3, out=tmp_path / "again", workers=2, scenarios=["plain", "car-left-over"]
+    )
+    assert again["scenarios"] == document["scenarios"]  # seeded: the whole run reproduces
+
+
+def test_clear_errors(tiny_policy, tmp_path):
+    assert train_main(["--env", "NoSuchHighway-v0", "--out", str(tmp_path)]) == 2
+    with pytest.raises(ValueError, match="unknown env id 'NoSuchHighway-v0'"):
+        train("NoSuchHighway-v0", "dqn", 10, 1, 0, tmp_path)
+    with pytest.raises(FileNotFoundError, match="policy.json"):
+        stress_test(tmp_path / "missing", episodes=1, out=tmp_path / "out")
+    other_observation = gym.make(FAST, config={"observation": {"type": "Kinematics", "vehicles_count": 7}})
+    with pytest.raises(ValueError, match="observation_space"):
+        load_policy(tiny_policy, other_observation)
