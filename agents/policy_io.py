@@ -59,8 +59,30 @@ def save_policy(
     return folder
 
 
+def shipped_policies() -> dict[str, Path]:
+    """The policies shipped in checkpoints/agents/, by name (found through importlib.resources)."""
+    from importlib.resources import files
+
+    root = Path(str(files("transfusor_env._shipped"))) / "agents"
+    return {p.parent.name: p.parent for p in sorted(root.glob(f"*/{CONFIG}"))} if root.is_dir() else {}
+
+
+def resolve_policy(folder_or_name: str | Path) -> Path:
+    """A policy folder, or the folder of a shipped policy name such as 'ego_dqn_transfusor'."""
+    folder = Path(folder_or_name)
+    if folder.is_dir():
+        return folder
+    shipped = shipped_policies()
+    if str(folder_or_name) in shipped:
+        return shipped[str(folder_or_name)]
+    raise FileNotFoundError(
+        f"policy {folder_or_name} is neither a folder nor a shipped policy "
+        f"({', '.join(shipped) or 'none shipped'})"
+    )
+
+
 def read_policy_config(folder: str | Path) -> dict:
-    folder = Path(folder)
+    folder = resolve_policy(folder)
     for name in (CONFIG, WEIGHTS):
         if not (folder / name).is_file():
             raise FileNotFoundError(
@@ -84,6 +106,7 @@ def load_policy(folder: str | Path, env: gym.Env) -> BaseAlgorithm:
     :param folder: a folder written by :func:`save_policy`
     :param env: the environment it will act in; its spaces must match the saved ones
     """
+    folder = resolve_policy(folder)
     config = read_policy_config(folder)
     for kind, space in (("observation_space", env.observation_space), ("action_space", env.action_space)):
         if describe_space(space) != config[kind]:

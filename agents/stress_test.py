@@ -1,6 +1,6 @@
 """Stress-test an ego policy against each kind of human-like cut-in on TransfusorHighwayFast-v0.
 
-    python -m agents.stress_test --policy checkpoints/agents/ego_dqn_transfusor [--episodes 10] [--json]
+    python -m agents.stress_test --policy ego_dqn_highway --policy ego_dqn_transfusor [--episodes 10] [--json]
 
 Scenarios: plain traffic (no Transfusor-driven vehicles), and one per lane-change class (vehicle
 type x direction x aggressiveness) in which Transfusor-driven vehicles next to the ego cut in
@@ -173,10 +173,8 @@ def naturalistic_estimate(rows: dict[str, dict]) -> dict:
 
 def by_aggressiveness(episodes: list[dict]) -> dict[str, dict]:
     """Pooled rows per aggressiveness level over all labels of that level."""
-    return {
-        level: summarise(f"cut-in: {level}", [e for e in episodes if e["scenario"].endswith(f"-{level}")])
-        for level in AGGRESSIVENESS
-    }
+    pooled = {level: [e for e in episodes if e["scenario"].endswith(f"-{level}")] for level in AGGRESSIVENESS}
+    return {level: summarise(f"cut-in: {level}", rows) for level, rows in pooled.items() if rows}
 
 
 def markdown_table(rows: list[dict]) -> str:
@@ -240,8 +238,9 @@ def stress_test(
     :param scenarios: subset of scenarios (default: plain and the 12 classes)
     :param video: also record the worst episode (lowest reward among crashed ones)
     """
-    from agents.policy_io import read_policy_config
+    from agents.policy_io import read_policy_config, resolve_policy
 
+    policy = resolve_policy(policy)
     read_policy_config(policy)  # a missing or foreign policy fails here, before any worker starts
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -261,8 +260,8 @@ def stress_test(
         "seed": seed,
         "scenarios": rows,
     }
+    document["by_aggressiveness"] = by_aggressiveness(results)
     if all(label in rows for label in LABELS):
-        document["by_aggressiveness"] = by_aggressiveness(results)
         document["naturalistic"] = naturalistic_estimate(rows)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -292,36 +291,82 @@ def stress_test(
     return document
 
 
+def comparison_table(documents: dict[str, dict]) -> str:
+    """Markdown: each policy against plain traffic and less, normal and over cut-ins."""
+    names = list(documents)
+    lines = [
+        "| traffic | "
+        + " | ".join(f"{n}: crash rate [95% CI] | {n}: mean speed (m/s)" for n in names)
+        + " |",
+        "|---|" + "---|---|" * len(names),
+    ]
+    groups = [("plain", lambda d: d["scenarios"].get(PLAIN))] + [
+        (f"cut-in: {level}", lambda d, level=level: d.get("by_aggressiveness", {}).get(level))
+        for level in AGGRESSIVENESS
+    ]
+    for title, pick in groups:
+        cells = []
+        for name in names:
+            row = pick(documents[name])
+            if row is None:
+                cells += ["n/a", "n/a"]
+            else:
+                low, high = row["crash_rate_ci95"]
+                cells += [f"{row['crash_rate']:.2f} [{low:.2f}, {high:.2f}]", f"{row['mean_speed']:.1f}"]
+        lines.append(f"| {title} | " + " | ".join(cells) + " |")
+    naturalistic = [documents[n].get("naturalistic") for n in names]
+    if all(naturalistic):
+        cells = []
+        for nat in naturalistic:
+            cells += [f"{nat['crash_rate']:.2f} [{nat['ci95'][0]:.2f}, {nat['ci95'][1]:.2f}]", "-"]
+        lines.append("| naturalistic label mix (estimate) | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m agents.stress_test", description=__doc__.splitlines()[0])
-    parser.add_argument("--policy", required=True, help="policy folder (policy.json + policy.safetensors)")
+    parser.add_argument(
+        "--policy",
+        required=True,
+        action="append",
+        help="policy folder or shipped name; repeat to compare policies",
+    )
     parser.add_argument("--episodes", type=int, default=10, help="episodes per scenario")
-    parser.add_argument("--out", default=None, help="output folder (default: stress_test/POLICY_NAME)")
+    parser.add_argument("--out", default="stress_test", help="output folder (one sub-folder per policy)")
     parser.add_argument("--seed", type=int, default=0, help="base seed")
     parser.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     parser.add_argument("--scenarios", nargs="*", default=None, help=f"subset: {PLAIN} and class strings")
     parser.add_argument("--video", action="store_true", help="record the worst episode")
-    parser.add_argument("--json", action="store_true", help="print the JSON document")
+    parser.add_argument("--json", action="store_true", help="print the JSON document(s)")
     args = parser.parse_args(argv)
-    out = args.out or str(Path("stress_test") / Path(args.policy).name)
+    documents = {}
     try:
-        document = stress_test(
-            args.policy, args.episodes, out, args.seed, args.workers, args.scenarios, args.video
-        )
+        for policy in args.policy:
+            name = Path(policy).name
+            out = Path(args.out) / name
+            documents[name] = stress_test(
+                policy, args.episodes, out, args.seed, args.workers, args.scenarios, args.video
+            )
     except (ValueError, FileNotFoundError) as error:
         print(f"agents.stress_test: error: {error}", file=sys.stderr)
         return 2
+    comparison = comparison_table(documents)
+    (Path(args.out) / "comparison.md").write_text(comparison + "\n")
     if args.json:
-        print(json.dumps(document, indent=2))
-    else:
-        print((Path(out) / "stress_test.md").read_text())
+        print(json.dumps(documents if len(documents) > 1 else next(iter(documents.values())), indent=2))
+        return 0
+    for name, document in documents.items():
+        print(f"## {name}\n")
+        print((Path(args.out) / name / "stress_test.md").read_text())
         if "naturalistic" in document:
             nat = document["naturalistic"]
             print(
                 f"naturalistic cut-in crash rate {nat['crash_rate']:.3f} "
                 f"[{nat['ci95'][0]:.3f}, {nat['ci95'][1]:.3f}]; "
-                f"acceleration factor {nat['acceleration_factor']}"
+                f"acceleration factor {nat['acceleration_factor']}\n"
             )
+    print("## comparison\n")
+    print(comparison)
     return 0
 
 

@@ -62,7 +62,7 @@ def test_clear_errors(tiny_policy, tmp_path):
     assert train_main(["--env", "NoSuchHighway-v0", "--out", str(tmp_path)]) == 2
     with pytest.raises(ValueError, match="unknown env id 'NoSuchHighway-v0'"):
         train("NoSuchHighway-v0", "dqn", 10, 1, 0, tmp_path)
-    with pytest.raises(FileNotFoundError, match="policy.json"):
+    with pytest.raises(FileNotFoundError, match="neither a folder nor a shipped policy"):
         stress_test(tmp_path / "missing", episodes=1, out=tmp_path / "out")
     other_observation = gym.make(FAST, config={"observation": {"type": "Kinematics", "vehicles_count": 7}})
     with pytest.raises(ValueError, match="observation_space"):
