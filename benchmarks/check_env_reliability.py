@@ -28,6 +28,17 @@ CONFIG = {
 }
 
 
+def describe(vehicle) -> dict:
+    return {
+        "class": type(vehicle).__name__,
+        "position": [round(float(x), 2) for x in vehicle.position],
+        "heading": round(float(vehicle.heading), 3),
+        "speed": round(float(vehicle.speed), 2),
+        "crashed": bool(vehicle.crashed),
+        "following_trajectory": getattr(vehicle, "manoeuvre", None) is not None,
+    }
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=10_000)
@@ -49,7 +60,12 @@ def main() -> int:
                 off_road = [v for v in env.unwrapped.road.vehicles if not v.on_road]
                 if off_road:
                     failures.append(
-                        {"seed": seed, "step": step, "what": f"{len(off_road)} vehicle(s) off the road"}
+                        {
+                            "seed": seed,
+                            "step": step,
+                            "what": "off the road",
+                            "vehicles": [describe(v) for v in off_road],
+                        }
                     )
                 if terminated or truncated:
                     episodes += 1

@@ -251,13 +251,161 @@ def _run_sample(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- evaluation commands -------------------------------------------------------------------
+
+
+def _add_evaluate(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "evaluate", help="coverage c1/c2 (the paper's Table 2), realism and control of checkpoints"
+    )
+    parser.add_argument(
+        "--checkpoint",
+        action="append",
+        default=None,
+        help="checkpoint folder or shipped name, repeatable (default: transfusor, transfusor_paper, cvae)",
+    )
+    parser.add_argument(
+        "--data", default=None, help="reference lane changes npz (default: the default corpus's test split)"
+    )
+    parser.add_argument(
+        "--train",
+        default=None,
+        help="training split npz for the data ceiling and memorisation (default: next to --data as "
+        "train.npz or NAME_train.npz, else the default corpus's training split)",
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of the generation and of the ceiling's draw"
+    )
+    parser.add_argument(
+        "--min-per-class", type=int, default=20, help="fewest generated trajectories per class"
+    )
+    parser.add_argument(
+        "--guidance-weights",
+        type=float,
+        nargs="*",
+        default=None,
+        help="guidance weights of the sweep (default 0 0.5 1 1.5 2 3); none given skips the sweep",
+    )
+    parser.add_argument("--json", action="store_true", help="print the whole report as one JSON document")
+    parser.add_argument("--csv", default=None, help="also write the coverage rows to this CSV file")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.set_defaults(handler=_run_evaluate)
+
+
+def _set_threads(threads: int | None) -> None:
+    if threads is None:
+        return
+    if threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {threads}")
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def _training_split_beside(data: str) -> str:
+    from pathlib import Path
+
+    path = Path(data)
+    stem = path.stem
+    candidate = path.with_name("train.npz") if stem == "test" else path.with_name(f"{stem[:-5]}_train.npz")
+    if (stem == "test" or stem.endswith("_test")) and candidate.is_file():
+        return str(candidate)
+    raise ValueError(
+        f"--data {data} needs --train (the training split, for the data ceiling and memorisation); "
+        "no train.npz or NAME_train.npz lies beside it"
+    )
+
+
+def _run_evaluate(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from transfusor_env.checkpoint import SHIPPED
+    from transfusor_env.data.corpus import build_default_corpus
+    from transfusor_env.data.dataset import LaneChangeDataset
+    from transfusor_env.evaluation.protocol import (
+        DEFAULT_GUIDANCE_WEIGHTS,
+        Protocol,
+        evaluate,
+        format_csv,
+        format_markdown,
+    )
+
+    _set_threads(args.threads)
+    if args.data is None:
+        paths = build_default_corpus()
+        data, train = str(paths["test"]), args.train or str(paths["train"])
+    else:
+        data = args.data
+        train = args.train or _training_split_beside(args.data)
+        if args.train is None:
+            print(f"transfusor evaluate: training split {train}", file=sys.stderr)
+    weights = DEFAULT_GUIDANCE_WEIGHTS if args.guidance_weights is None else tuple(args.guidance_weights)
+    protocol = Protocol(seed=args.seed, min_per_class=args.min_per_class, guidance_weights=weights)
+    document = evaluate(
+        args.checkpoint or list(SHIPPED),
+        LaneChangeDataset.load(data),
+        LaneChangeDataset.load(train),
+        protocol,
+        sweep=bool(weights),
+    )
+    document["protocol"].update(reference=data, train=train)
+    if args.csv:
+        out = Path(args.csv)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(format_csv(document))
+        print(f"transfusor evaluate: coverage rows written to {out}", file=sys.stderr)
+    if args.json:
+        _print_json(document)
+    else:
+        print(format_markdown(document))
+    return 0
+
+
+def _add_figures(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser("figures", help="draw the paper's figures 3, 4, 6, 7 and 8 as PNG")
+    parser.add_argument("--out", required=True, help="folder for the PNG files")
+    parser.add_argument(
+        "--data", default=None, help="lane changes of figures 3 and 4 (default: the whole default corpus)"
+    )
+    parser.add_argument("--transfusor", default="transfusor", help="diffusion checkpoint of figures 6 and 8")
+    parser.add_argument("--cvae", default="cvae", help="CVAE checkpoint of figure 7")
+    parser.add_argument("--label", default="car-left-normal", help="class of figure 8")
+    parser.add_argument("--seed", type=int, default=0, help="sampling seed")
+    parser.add_argument("--dpi", type=int, default=100, help="resolution of the PNG files")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.set_defaults(handler=_run_figures)
+
+
+def _run_figures(args: argparse.Namespace) -> int:
+    from transfusor_env.data.corpus import build_default_corpus
+    from transfusor_env.data.dataset import LaneChangeDataset
+    from transfusor_env.evaluation.figures import write_figures
+
+    if args.dpi < 10:
+        raise ValueError(f"--dpi must be >= 10, got {args.dpi}")
+    _set_threads(args.threads)
+    data = args.data or build_default_corpus()["all"]
+    written = write_figures(
+        args.out,
+        LaneChangeDataset.load(data),
+        transfusor=args.transfusor,
+        cvae=args.cvae,
+        label=args.label,
+        seed=args.seed,
+        dpi=args.dpi,
+    )
+    for name, path in written.items():
+        print(f"{name}: {path}")
+    return 0
+
+
 # --- entry point ---------------------------------------------------------------------------
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="transfusor", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_synth, _add_extract, _add_stats, _add_train, _add_sample):
+    for add in (_add_synth, _add_extract, _add_stats, _add_train, _add_sample, _add_evaluate, _add_figures):
         add(commands)
     return parser
 

@@ -48,6 +48,17 @@ class TrafficVehicle(IDMVehicle):
         self.TIME_WANTED = 2.0
         self.target_speed = min(self.target_speed, 25.0)
 
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        self.keep_on_road()
+
+    def keep_on_road(self) -> None:
+        """A collision's impact may push a crashed vehicle over the road's edge: keep it on the road."""
+        if self.crashed and self.lane is not None and not self.on_road:
+            s, lateral = self.lane.local_coordinates(self.position)
+            half_width = self.lane.width_at(s) / 2
+            self.position = self.lane.position(s, float(np.clip(lateral, -half_width, half_width)))
+
     def desired_gap(
         self, ego_vehicle: Vehicle, front_vehicle: Vehicle = None, projected: bool = True
     ) -> float:

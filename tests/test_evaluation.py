@@ -1,0 +1,345 @@
+"""Coverage, realism, controllability, the evaluation protocol and the figures, on tiny data."""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from transfusor_env.checkpoint import Normalisation, build_model, save_checkpoint
+from transfusor_env.cli import main
+from transfusor_env.data.dataset import LaneChangeDataset
+from transfusor_env.diffusion import DiffusionConfig
+from transfusor_env.evaluation.coverage import (
+    ceiling_indices,
+    coverage_by_class,
+    nearest_ade,
+    pairwise_ade,
+    speed_matched_indices,
+    threshold_curve,
+)
+from transfusor_env.evaluation.figures import FIGURE_FILES, write_figures
+from transfusor_env.evaluation.protocol import (
+    Protocol,
+    evaluate,
+    evaluate_sampler,
+    format_csv,
+    format_markdown,
+    generate,
+)
+from transfusor_env.evaluation.realism import (
+    controllability,
+    data_controllability,
+    feasibility,
+    memorisation,
+    trajectory_speed_ratio,
+    wasserstein_by_class,
+)
+from transfusor_env.labels import LABELS
+
+TIME = np.arange(1, 16) * 0.4
+TINY = {"width": 32, "heads": 2, "layers": 1, "feedforward": 64, "class_dim": 16, "step_dim": 16}
+TINY_CVAE = {
+    "width": 32,
+    "heads": 2,
+    "layers": 1,
+    "feedforward": 64,
+    "class_dim": 16,
+    "latent_dim": 4,
+    "hidden_dim": 32,
+}
+
+
+def lane_changes(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(n, 15, 2) smooth lane changes with varied speed and sharpness, vehicle types, directions."""
+    rng = np.random.default_rng(seed)
+    vehicle_type = rng.choice(["car", "truck"], n)
+    direction = rng.choice(["left", "right"], n)
+    speed = rng.uniform(20, 35, n)
+    sharpness = rng.uniform(0.8, 3.0, n)
+    sign = np.where(direction == "left", 1.0, -1.0)
+    y = sign[:, None] * 3.5 / (1 + np.exp(-(TIME[None] - 3.0) * sharpness[:, None]))
+    positions = np.stack([speed[:, None] * TIME[None], y - y[:, :1] + 0.01 * sign[:, None]], axis=-1)
+    return positions, vehicle_type, direction
+
+
+def tiny_dataset(n: int = 240, seed: int = 0) -> LaneChangeDataset:
+    """A dataset whose stored speed ratio is the one measured from its own positions."""
+    positions, vehicle_type, direction = lane_changes(n, seed)
+    return LaneChangeDataset(
+        positions=positions,
+        vehicle_type=vehicle_type,
+        direction=direction,
+        speed_ratio=trajectory_speed_ratio(positions),
+        recording_id=np.arange(n) % 5,
+        vehicle_id=np.arange(n),
+        cbt_frame=np.full(n, 100),
+        duration=np.full(n, 6.0),
+    )
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    # Tiny models on a busy 2-core machine: thread hand-offs cost 50x the arithmetic.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def splits() -> tuple[LaneChangeDataset, LaneChangeDataset]:
+    train, test = tiny_dataset().split_by_recording(0.2, seed=0)
+    return train, test
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoints(tmp_path_factory, splits):
+    """Untrained tiny checkpoints (speed-conditioned Transfusor, CVAE): fast, valid, meaningless."""
+    train, _ = splits
+    root = tmp_path_factory.mktemp("checkpoints")
+    normalisation = Normalisation.fit(train.increments, train.labels)
+    paths = {}
+    for name, kind, hyper, diffusion in (
+        ("transfusor", "transfusor", {**TINY, "speed_dim": 8}, DiffusionConfig()),
+        ("cvae", "cvae", TINY_CVAE, None),
+    ):
+        model = build_model(kind, hyper)
+        sampling = {"sampler": "dpmsolver++", "steps": 2, "guidance": 1.0} if diffusion else {}
+        paths[name] = save_checkpoint(root / name, model, kind, normalisation, diffusion, sampling=sampling)
+    return paths
+
+
+class ReplaySampler:
+    """Stands in for TrajectorySampler: returns given trajectories per class, records its calls."""
+
+    kind = "transfusor"
+    checkpoint = SimpleNamespace(path="replay", config={})
+    default_guidance = 1.0
+
+    def __init__(self, source: LaneChangeDataset, speed_conditioned: bool = True) -> None:
+        self.source = source
+        self.speed_conditioned = speed_conditioned
+        self.calls: list[dict] = []
+
+    def sample(self, labels, initial_speed=None, seed=None, **options):
+        self.calls.append({"labels": list(labels), "initial_speed": initial_speed, "seed": seed, **options})
+        out = []
+        for label in labels:
+            members = self.source.positions[self.source.label_strings == label]
+            out.append(members[len(out) % len(members)])
+        return np.stack(out)
+
+
+def test_pairwise_and_nearest_ade_match_the_definition():
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=(7, 15, 2)), rng.normal(size=(5, 15, 2))
+    brute = np.sqrt(((a[:, None] - b[None]) ** 2).sum(-1)).mean(-1)
+    np.testing.assert_allclose(pairwise_ade(a, b), brute)
+    for chunk in (1, 3, 100):
+        to_b, to_a = nearest_ade(a, b, chunk=chunk)
+        np.testing.assert_allclose(to_b, brute.min(axis=1))
+        np.testing.assert_allclose(to_a, brute.min(axis=0))
+    with pytest.raises(ValueError, match="shape"):
+        pairwise_ade(a[..., 0], b)
+    with pytest.raises(ValueError, match="both sides"):
+        nearest_ade(a[:0], b)
+
+
+def test_a_set_against_itself_covers_one():
+    positions, _, _ = lane_changes(30)
+    labels = np.array(LABELS)[np.arange(30) % 4]
+    for coverage in coverage_by_class(positions, labels, positions, labels):
+        if coverage.label in labels:
+            assert coverage.c1(0.5) == coverage.c2(0.5) == 1.0
+            assert coverage.c1(0.01) == 1.0
+
+
+@pytest.mark.parametrize("threshold", [0.5, 1.0])
+def test_coverage_drops_from_one_to_zero_as_the_shift_passes_the_threshold(threshold):
+    # Trajectories 20 m apart laterally: only a trajectory's own shifted copy can be near it.
+    positions = np.zeros((6, 15, 2))
+    positions[..., 0] = TIME * 25
+    positions[..., 1] = 20.0 * np.arange(6)[:, None]
+    labels = ["car-left-normal"] * 6
+    direction = np.array([0.6, 0.8])  # a unit vector: every point moves by exactly d
+    for d, expected in ((0.0, 1.0), (threshold * 0.5, 1.0), (threshold - 1e-6, 1.0), (threshold + 1e-6, 0.0)):
+        shifted = positions + d * direction
+        (coverage,) = [c for c in coverage_by_class(shifted, labels, positions, labels) if c.n_reference]
+        assert coverage.c1(threshold) == coverage.c2(threshold) == expected, d
+
+
+def test_empty_classes_are_na_never_zero():
+    positions, _, _ = lane_changes(10)
+    labels = ["car-left-normal"] * 10
+    coverages = coverage_by_class(positions, labels, positions[:5], labels[:5])
+    rows = {c.label: c.row() for c in coverages}
+    assert rows["car-left-normal"]["c1"] == {"0.5": 1.0, "1.0": 1.0}
+    assert rows["truck-right-over"] == {
+        "label": "truck-right-over",
+        "n_reference": 0,
+        "n_generated": 0,
+        "c1": {"0.5": None, "1.0": None},
+        "c2": {"0.5": None, "1.0": None},
+    }
+    curve = threshold_curve(coverages, (0.25, 2.0))
+    assert curve["mean"]["c1"] == [1.0, 1.0] and curve["truck-right-over"]["c1"] == [None, None]
+    assert wasserstein_by_class(positions, labels, positions, labels)[-1]["peak_jerk"] is None
+
+
+def test_unknown_classes_are_clear_errors(tmp_path):
+    positions, _, _ = lane_changes(4)
+    with pytest.raises(ValueError, match=r"unknown class 'bus-left-normal'.*car-left-less"):
+        coverage_by_class(positions, ["bus-left-normal"] * 4, positions, ["car-left-normal"] * 4)
+    with pytest.raises(ValueError, match="outside 0..11"):
+        coverage_by_class(positions, [12] * 4, positions, [0] * 4)
+    # A dataset file with a vehicle type outside the classes fails at the door.
+    dataset = tiny_dataset(20)
+    path = dataset.save(tmp_path / "bus.npz")
+    with np.load(path) as archive:
+        arrays = dict(archive)
+    arrays["vehicle_type"] = np.where(arrays["vehicle_type"] == "car", "bus", arrays["vehicle_type"])
+    np.savez(path, **arrays)
+    with pytest.raises(ValueError, match=r"unknown vehicle_type \['bus'\]"):
+        LaneChangeDataset.load(path)
+
+
+def test_the_dataset_labelled_by_its_own_rules_is_fully_consistent(splits):
+    train, test = splits
+    for data in (train, test):
+        control = data_controllability(data)
+        assert control["direction_accuracy"] == 1.0
+        assert control["aggressiveness_accuracy"] == 1.0
+        matrix = np.array(control["aggressiveness_confusion"]["matrix"])
+        assert matrix.trace() == len(data) and set(np.flatnonzero(matrix.sum(axis=1))) == {0, 1, 2}
+
+
+def test_controllability_sees_wrong_directions(splits):
+    _, test = splits
+    flipped = test.positions * np.array([1.0, -1.0])
+    control = controllability(flipped, test.labels, test.thresholds)
+    assert control["direction_accuracy"] == 0.0
+    assert control["direction_confusion"]["matrix"][0][0] == 0
+
+
+def test_feasibility_and_memorisation():
+    positions, _, _ = lane_changes(20)
+    assert feasibility(positions)["feasible_share"] == 1.0
+    reversing = positions.copy()
+    reversing[0, 5:, 0] = reversing[0, 4, 0] - 1.0
+    result = feasibility(reversing)
+    assert result["no_reversing_share"] == 0.95 and result["feasible_share"] == 0.95
+    train, test = positions[:10], positions[10:]
+    copied = memorisation(train + 0.001, test, train)
+    assert copied["memorised"] and copied["generated"][0] < copied["test"][0]
+    assert not memorisation(test, test, train)["memorised"]
+
+
+def test_ceiling_draw_without_replacement_or_all():
+    labels = np.array([0] * 10 + [1] * 3)
+    counts = [5, 20] + [0] * 10
+    chosen = ceiling_indices(labels, counts, seed=0)
+    assert np.sum(labels[chosen] == 0) == 5 and np.sum(labels[chosen] == 1) == 3
+    assert len(set(chosen.tolist())) == len(chosen)
+    np.testing.assert_array_equal(chosen, ceiling_indices(labels, counts, seed=0))
+
+
+def test_speed_matched_ceiling_takes_the_nearest_unused_speed():
+    labels = np.array([0, 0, 0, 1])
+    speeds = np.array([20.0, 25.0, 30.0, 22.0])
+    chosen = speed_matched_indices(labels, speeds, [0, 0, 0, 0, 1], [29.0, 29.0, 21.0, 24.0, 40.0])
+    np.testing.assert_array_equal(chosen, [2, 1, 0, 1, 3])
+    with pytest.raises(ValueError, match="no car-left-over"):
+        speed_matched_indices(labels, speeds, [2], [25.0])
+
+
+def test_protocol_counts_speeds_and_seed(splits):
+    train, test = splits
+    protocol = Protocol(min_per_class=20)
+    sampler = ReplaySampler(train)
+    _, classes = generate(sampler, test, protocol)
+    reference_counts = np.bincount(test.labels, minlength=12)
+    np.testing.assert_array_equal(
+        np.bincount(classes, minlength=12),
+        np.where(reference_counts > 0, np.maximum(reference_counts, 20), 0),
+    )
+    call = sampler.calls[-1]
+    assert call["seed"] == 0 and len(call["initial_speed"]) == len(classes)
+    first = int(np.flatnonzero(reference_counts)[0])
+    np.testing.assert_allclose(
+        call["initial_speed"][: reference_counts[first]], test.initial_speed[test.labels == first]
+    )
+    assert generate(ReplaySampler(train, speed_conditioned=False), test, protocol)[0].shape[1:] == (15, 2)
+
+
+def test_evaluate_sampler_reports_na_for_classes_without_reference(splits):
+    train, test = splits
+    missing = int(np.bincount(test.labels, minlength=12).argmax())
+    reference = test.subset(test.labels != missing)
+    sampler = ReplaySampler(train)
+    result = evaluate_sampler(sampler, reference, train, Protocol(guidance_weights=(1.0, 2.0)))
+    row = result["rows"][missing]
+    assert row["n_reference"] == 0 and row["c1"]["1.0"] is None
+    assert result["guidance_sweep"]["weights"] == [1.0, 2.0]
+    assert len(sampler.calls) == 2  # the default weight's samples are reused in the sweep
+    assert 0 <= result["direction_accuracy"] <= 1 and "memorisation" in result
+    with pytest.raises(ValueError, match="no lane changes"):
+        evaluate_sampler(ReplaySampler(train), test.subset(test.labels < 0), train)
+
+
+def test_evaluate_report_cli_and_bad_checkpoint(tmp_path, splits, tiny_checkpoints, capsys):
+    train, test = splits
+    reference = test.subset(test.labels != int(np.bincount(test.labels, minlength=12).argmax()))
+    data, train_path = reference.save(tmp_path / "small_test.npz"), train.save(tmp_path / "small_train.npz")
+    checkpoints = [str(tiny_checkpoints["transfusor"]), str(tiny_checkpoints["cvae"])]
+    document = evaluate(checkpoints, reference, train, Protocol(guidance_weights=(1.0,)))
+    assert set(document["models"]) == {"transfusor", "cvae"}
+    assert "guidance_sweep" not in document["models"]["cvae"]
+    markdown, table = format_markdown(document), format_csv(document)
+    assert "n/a" in markdown and "data ceiling" in markdown and "different data" in markdown
+    assert ",n/a," in table and "paper transfusor (real highD, different data)" in table
+    assert any(t["target"].startswith("mean c1") for t in document["targets"])
+
+    csv_path = tmp_path / "out" / "table.csv"
+    arguments = ["evaluate", "--data", str(data), "--json", "--csv", str(csv_path), "--guidance-weights"]
+    assert main([*arguments, "--checkpoint", checkpoints[1]]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["protocol"]["train"] == str(train_path) and csv_path.is_file()
+    assert {"rows", "direction_accuracy", "aggressiveness_accuracy", "feasible_share"} <= set(
+        printed["models"]["cvae"]
+    )
+    assert len(printed["ceiling"]["rows"]) == 12
+
+    # A checkpoint whose class order differs from LABELS: a clear error, before any work.
+    config_path = tiny_checkpoints["cvae"] / "config.json"
+    config = json.loads(config_path.read_text())
+    bad = tmp_path / "reordered"
+    bad.mkdir()
+    (bad / "model.safetensors").write_bytes((tiny_checkpoints["cvae"] / "model.safetensors").read_bytes())
+    (bad / "config.json").write_text(json.dumps({**config, "labels": config["labels"][::-1]}))
+    with pytest.raises(ValueError, match="class order"):
+        evaluate([str(bad)], reference, train)
+    assert main(["evaluate", "--data", str(data), "--checkpoint", str(bad)]) == 2
+    assert "class order" in capsys.readouterr().err
+    assert main(["evaluate", "--data", str(tmp_path / "elsewhere.npz"), "--checkpoint", str(bad)]) == 2
+    assert "needs --train" in capsys.readouterr().err
+
+
+def test_figures_write_pngs(tmp_path, splits, tiny_checkpoints):
+    train, _ = splits
+    written = write_figures(
+        tmp_path / "figures",
+        train,
+        transfusor=str(tiny_checkpoints["transfusor"]),
+        cvae=str(tiny_checkpoints["cvae"]),
+        dpi=30,
+    )
+    assert set(written) == set(FIGURE_FILES)
+    for name, path in written.items():
+        assert path.name == FIGURE_FILES[name]
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="CVAE checkpoint"):
+        write_figures(tmp_path / "again", train, transfusor=str(tiny_checkpoints["cvae"]), cvae=None)

@@ -1,0 +1,222 @@
+"""Noise schedule, training loss, classifier-free guidance and samplers of the Transfusor.
+
+The schedulers are those of ``diffusers``, not hand-written ones:
+
+- ``"ddpm"``: :class:`diffusers.DDPMScheduler`, the paper's ancestral sampler over all K steps
+  with variance beta_k (``variance_type="fixed_large"``, the paper's Sigma = beta_k I);
+- ``"ddim"``: :class:`diffusers.DDIMScheduler`, deterministic (eta = 0), any number of steps;
+- ``"dpmsolver++"`` (the fast default): :class:`diffusers.DPMSolverMultistepScheduler`, the
+  second-order multistep DPM-Solver++, which needs 10-20 model calls where DDPM needs 100.
+
+Why diffusers: the three samplers are tested against the papers that define them, take the
+same schedule configuration (so training and every sampler share one beta schedule), and their
+per-step cost is a handful of tensor operations on a (batch, 15, 2) array, which is negligible
+next to the denoiser. The schedule is built by diffusers too (``beta_schedule="linear"`` from
+1e-4 to 0.05, or ``"squaredcos_cap_v2"`` for the cosine option) and its ``alphas_cumprod``
+drive the training loss, so there is exactly one definition of the schedule. Sample clipping
+is off: normalised increments are not confined to [-1, 1].
+
+Step indexing: diffusers' timestep t = 0..K-1 is the paper's step k = t + 1; the model sees t.
+The paper's x_K is the initial noise and x_0 the result.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from diffusers import DDIMScheduler, DDPMScheduler, DPMSolverMultistepScheduler
+from torch import nn
+
+SCHEDULES = {"linear": "linear", "cosine": "squaredcos_cap_v2"}
+SAMPLERS = ("ddpm", "ddim", "dpmsolver++")
+
+
+@dataclass(frozen=True)
+class DiffusionConfig:
+    """The forward process and the training-time guidance dropout.
+
+    :param num_steps: K, the number of diffusion steps
+    :param schedule: ``"linear"`` (the paper) or ``"cosine"``
+    :param beta_start: first beta of the linear schedule
+    :param beta_end: last beta of the linear schedule
+    :param class_dropout: probability of replacing the class by "no class" in training (CFG)
+    """
+
+    num_steps: int = 100
+    schedule: str = "linear"
+    beta_start: float = 1e-4
+    beta_end: float = 0.05
+    class_dropout: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.num_steps < 2:
+            raise ValueError(f"num_steps must be >= 2, got {self.num_steps}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"unknown schedule {self.schedule!r}; valid choices: {', '.join(SCHEDULES)}")
+        if not 0 < self.beta_start < self.beta_end < 1:
+            raise ValueError(f"need 0 < beta_start < beta_end < 1, got {self.beta_start}, {self.beta_end}")
+        if not 0 <= self.class_dropout < 1:
+            raise ValueError(f"class_dropout must be in [0, 1), got {self.class_dropout}")
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+class Diffusion:
+    """Training loss and samplers for an epsilon-predicting denoiser.
+
+    The denoiser is called as ``model(x, step, class_index, speed)``; its ``null_class``
+    attribute is the "no class" index of classifier-free guidance.
+
+    :param config: the forward process
+    """
+
+    def __init__(self, config: DiffusionConfig | None = None) -> None:
+        self.config = config or DiffusionConfig()
+        self._scheduler_config = {
+            "num_train_timesteps": self.config.num_steps,
+            "beta_schedule": SCHEDULES[self.config.schedule],
+            "beta_start": self.config.beta_start,
+            "beta_end": self.config.beta_end,
+            "prediction_type": "epsilon",
+        }
+        self.alphas_cumprod = self.make_scheduler("ddpm").alphas_cumprod.float()
+
+    def make_scheduler(self, sampler: str) -> DDPMScheduler | DDIMScheduler | DPMSolverMultistepScheduler:
+        """A fresh diffusers scheduler of this schedule (schedulers keep per-run state).
+
+        :param sampler: ``"ddpm"``, ``"ddim"`` or ``"dpmsolver++"``
+        """
+        if sampler == "ddpm":
+            return DDPMScheduler(**self._scheduler_config, variance_type="fixed_large", clip_sample=False)
+        if sampler == "ddim":
+            return DDIMScheduler(**self._scheduler_config, clip_sample=False, set_alpha_to_one=True)
+        if sampler == "dpmsolver++":
+            return DPMSolverMultistepScheduler(
+                **self._scheduler_config, algorithm_type="dpmsolver++", solver_order=2
+            )
+        raise ValueError(f"unknown sampler {sampler!r}; valid choices: {', '.join(SAMPLERS)}")
+
+    def loss(
+        self,
+        model: nn.Module,
+        x0: torch.Tensor,
+        class_index: torch.Tensor,
+        speed: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Mean squared error between the injected and the predicted noise (paper eq. 6).
+
+        :param model: the denoiser
+        :param x0: (batch, tokens, channels) clean normalised increments
+        :param class_index: (batch,) class indices
+        :param speed: (batch,) normalised initial speed for a speed-conditioned model
+        :param generator: source of the step, noise and class-dropout randomness
+        """
+        batch = x0.shape[0]
+        step = torch.randint(0, self.config.num_steps, (batch,), generator=generator)
+        noise = torch.randn(x0.shape, generator=generator)
+        alpha_bar = self.alphas_cumprod[step].view(batch, 1, 1)
+        noisy = alpha_bar.sqrt() * x0 + (1 - alpha_bar).sqrt() * noise
+        drop = torch.rand(batch, generator=generator) < self.config.class_dropout
+        class_index = torch.where(drop, torch.full_like(class_index, model.null_class), class_index)
+        return nn.functional.mse_loss(model(noisy, step, class_index, speed), noise)
+
+    @staticmethod
+    def guided_noise(
+        model: nn.Module,
+        x: torch.Tensor,
+        step: torch.Tensor,
+        class_index: torch.Tensor,
+        speed: torch.Tensor | None,
+        guidance: float,
+    ) -> torch.Tensor:
+        """Classifier-free-guided noise ``eps_u + guidance * (eps_c - eps_u)``.
+
+        ``guidance = 1`` is the plain conditional model (one pass), ``0`` the unconditional one;
+        otherwise the conditional and the unconditional passes run as one batch.
+        """
+        null = torch.full_like(class_index, model.null_class)
+        if guidance == 1.0:
+            return model(x, step, class_index, speed)
+        if guidance == 0.0:
+            return model(x, step, null, speed)
+        both = model(
+            torch.cat([x, x]),
+            torch.cat([step, step]),
+            torch.cat([class_index, null]),
+            None if speed is None else torch.cat([speed, speed]),
+        )
+        conditional, unconditional = both.chunk(2)
+        return unconditional + guidance * (conditional - unconditional)
+
+    @torch.inference_mode()
+    def sample(
+        self,
+        model: nn.Module,
+        class_index: torch.Tensor,
+        speed: torch.Tensor | None = None,
+        *,
+        sampler: str = "dpmsolver++",
+        steps: int | None = None,
+        guidance: float = 1.0,
+        generator: torch.Generator | None = None,
+        record_steps: tuple[int, ...] = (),
+        precision: str = "float32",
+        initial_noise: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, dict[int, torch.Tensor]]:
+        """Generate normalised increments; returns ``(x_0, {k: x_k for k in record_steps})``.
+
+        :param model: the denoiser (in eval mode)
+        :param class_index: (batch,) class indices; ``model.null_class`` for "no class"
+        :param speed: (batch,) normalised initial speed for a speed-conditioned model
+        :param sampler: ``"ddpm"`` (the paper's, all K steps), ``"ddim"`` or ``"dpmsolver++"``
+        :param steps: model calls for ddim/dpmsolver++ (default 10); ddpm always takes K
+        :param guidance: classifier-free guidance scale (1 = conditional only)
+        :param generator: source of the initial and (ddpm) per-step noise
+        :param record_steps: paper steps k (K = initial noise, 0 = result) whose x_k to return;
+            only the ddpm sampler visits every step, so only it accepts them
+        :param precision: ``"float32"`` or ``"bfloat16"`` (CPU autocast of the denoiser)
+        :param initial_noise: (batch, tokens, channels) x_K; None draws it from ``generator``
+        """
+        if sampler not in SAMPLERS:
+            raise ValueError(f"unknown sampler {sampler!r}; valid choices: {', '.join(SAMPLERS)}")
+        if precision not in ("float32", "bfloat16"):
+            raise ValueError(f"unknown precision {precision!r}; valid choices: float32, bfloat16")
+        num_steps = self.config.num_steps
+        if sampler == "ddpm":
+            if steps not in (None, num_steps):
+                raise ValueError(f"the ddpm sampler takes all {num_steps} steps, got steps={steps}")
+            steps = num_steps
+        elif steps is None:
+            steps = 10
+        if not 1 <= int(steps) <= num_steps:
+            raise ValueError(f"steps must be in 1..{num_steps}, got {steps}")
+        bad = [k for k in record_steps if not 0 <= k <= num_steps]
+        if bad:
+            raise ValueError(f"record_steps {bad} outside 0..{num_steps}")
+        if record_steps and sampler != "ddpm":
+            raise ValueError("record_steps needs the ddpm sampler, which visits every step")
+        batch = class_index.shape[0]
+        tokens, channels = model.config.tokens, model.config.channels
+        scheduler = self.make_scheduler(sampler)
+        scheduler.set_timesteps(int(steps))
+        if initial_noise is None:
+            x = torch.randn((batch, tokens, channels), generator=generator)
+        elif initial_noise.shape != (batch, tokens, channels):
+            raise ValueError(
+                f"initial_noise has shape {tuple(initial_noise.shape)}, expected {(batch, tokens, channels)}"
+            )
+        else:
+            x = initial_noise.float()
+        recorded = {num_steps: x.clone()} if num_steps in record_steps else {}
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bfloat16"):
+            for t in scheduler.timesteps:
+                step = torch.full((batch,), int(t), dtype=torch.long)
+                noise = self.guided_noise(model, x, step, class_index, speed, guidance).float()
+                x = scheduler.step(noise, t, x, generator=generator).prev_sample
+                if int(t) in record_steps:
+                    # after the step at diffusers timestep t the sample is the paper's x_t
+                    recorded[int(t)] = x.clone()
+        return x, recorded

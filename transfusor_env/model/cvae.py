@@ -1,0 +1,205 @@
+"""The baseline: a conditional variational autoencoder with Transformer encoder and decoder.
+
+As the paper describes it, the class (and, optionally, the initial speed) is fused with the
+trajectory features by the same condition-induced linear layers as in the Transfusor; the
+encoder and the decoder each have Transformer blocks; the loss is the reconstruction MSE plus
+a weighted KL divergence to the standard normal prior; sampling feeds the decoder prior noise
+and the class.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from transfusor_env.model.layers import (
+    GATES,
+    ConditionInducedLinear,
+    positional_encoding,
+    transformer_encoder,
+)
+
+PAPER_PARAMETER_COUNT = 1_918_084
+
+
+@dataclass(frozen=True)
+class CVAEConfig:
+    """Hyper-parameters of the CVAE.
+
+    :param tokens: points per trajectory
+    :param channels: values per point
+    :param width: Transformer width
+    :param heads: attention heads
+    :param layers: Transformer blocks in the encoder and again in the decoder
+    :param feedforward: hidden size of each block's feed-forward layer
+    :param latent_dim: size of the latent variable
+    :param hidden_dim: hidden size of the MLPs between the token sequence and the latent
+    :param class_dim: size of the class embedding
+    :param speed_dim: size of the initial-speed embedding; 0 for a labels-only model
+    :param num_classes: number of lane-change classes
+    :param gate: gate of the condition-induced layers: ``"condition"`` or ``"x"``
+    :param kl_weight: weight of the KL term in the loss
+    """
+
+    tokens: int = 15
+    channels: int = 2
+    width: int = 128
+    heads: int = 4
+    layers: int = 2
+    feedforward: int = 768
+    latent_dim: int = 32
+    hidden_dim: int = 192
+    class_dim: int = 64
+    speed_dim: int = 0
+    num_classes: int = 12
+    gate: str = "condition"
+    kl_weight: float = 1e-3
+
+    def __post_init__(self) -> None:
+        for name in (
+            "tokens",
+            "channels",
+            "width",
+            "heads",
+            "layers",
+            "feedforward",
+            "latent_dim",
+            "hidden_dim",
+            "class_dim",
+            "num_classes",
+        ):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"CVAEConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.speed_dim < 0 or self.kl_weight < 0:
+            raise ValueError("CVAEConfig.speed_dim and kl_weight must be >= 0")
+        if self.width % self.heads:
+            raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
+        if self.gate not in GATES:
+            raise ValueError(f"unknown gate {self.gate!r}; valid choices: {', '.join(GATES)}")
+
+    @property
+    def speed_conditioned(self) -> bool:
+        return self.speed_dim > 0
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+class CVAE(nn.Module):
+    """Conditional VAE over normalised increments.
+
+    :param config: hyper-parameters
+    """
+
+    def __init__(self, config: CVAEConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.class_embedding = nn.Embedding(config.num_classes, config.class_dim)
+        condition_dim = config.class_dim
+        if config.speed_conditioned:
+            self.speed_embedding = nn.Sequential(
+                nn.Linear(1, config.speed_dim),
+                nn.SiLU(),
+                nn.Linear(config.speed_dim, config.speed_dim),
+            )
+            condition_dim += config.speed_dim
+        flat = config.tokens * config.width
+        self.register_buffer(
+            "position_encoding", positional_encoding(config.tokens, config.width), persistent=False
+        )
+        # encoder: trajectory -> tokens -> latent mean and log-variance
+        self.encoder_input = nn.Linear(config.channels, config.width)
+        self.encoder_fusion = ConditionInducedLinear(
+            config.width, config.width, condition_dim, config.gate
+        )
+        self.encoder = transformer_encoder(
+            config.width, config.heads, config.layers, config.feedforward
+        )
+        self.to_latent = nn.Sequential(
+            nn.Linear(flat, config.hidden_dim),
+            nn.SiLU(),
+            nn.Linear(config.hidden_dim, 2 * config.latent_dim),
+        )
+        # decoder: latent -> tokens -> trajectory
+        self.from_latent = nn.Sequential(
+            nn.Linear(config.latent_dim, config.hidden_dim),
+            nn.SiLU(),
+            nn.Linear(config.hidden_dim, flat),
+        )
+        self.decoder_fusion = ConditionInducedLinear(
+            config.width, config.width, condition_dim, config.gate
+        )
+        self.decoder = transformer_encoder(
+            config.width, config.heads, config.layers, config.feedforward
+        )
+        self.reduce1 = ConditionInducedLinear(
+            config.width, config.width // 2, condition_dim, config.gate
+        )
+        self.reduce2 = ConditionInducedLinear(
+            config.width // 2, config.channels, condition_dim, config.gate
+        )
+
+    def condition(self, class_index: torch.Tensor, speed: torch.Tensor | None) -> torch.Tensor:
+        """(batch, 1, condition) embedding of the class and (for a speed model) the speed."""
+        parts = [self.class_embedding(class_index)]
+        if self.config.speed_conditioned:
+            if speed is None:
+                raise ValueError("this CVAE is speed-conditioned: pass the normalised speed")
+            parts.append(self.speed_embedding(speed.float().reshape(-1, 1)))
+        elif speed is not None:
+            raise ValueError("this CVAE is not speed-conditioned: speed must be None")
+        return torch.cat(parts, dim=-1)[:, None, :]
+
+    def encode(self, x: torch.Tensor, condition: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Latent mean and log-variance of (batch, tokens, channels) increments."""
+        h = self.encoder_fusion(self.encoder_input(x), condition) + self.position_encoding
+        h = self.encoder(h)
+        mean, log_variance = self.to_latent(h.flatten(1)).chunk(2, dim=-1)
+        return mean, log_variance
+
+    def decode(self, z: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
+        """(batch, tokens, channels) increments from (batch, latent) codes."""
+        h = self.from_latent(z).view(-1, self.config.tokens, self.config.width)
+        h = self.decoder_fusion(h, condition) + self.position_encoding
+        h = self.decoder(h)
+        h = nn.functional.silu(self.reduce1(h, condition))
+        return self.reduce2(h, condition)
+
+    def loss(
+        self,
+        x: torch.Tensor,
+        class_index: torch.Tensor,
+        speed: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Reconstruction MSE + kl_weight * KL(q(z|x,c) || N(0, I)) per trajectory.
+
+        :param x: (batch, tokens, channels) normalised increments
+        :param class_index: (batch,) class indices
+        :param speed: (batch,) normalised initial speed for a speed-conditioned model
+        :param generator: source of the reparameterisation noise
+        """
+        condition = self.condition(class_index, speed)
+        mean, log_variance = self.encode(x, condition)
+        z = mean + (0.5 * log_variance).exp() * torch.randn(mean.shape, generator=generator)
+        reconstruction = nn.functional.mse_loss(self.decode(z, condition), x)
+        kl = 0.5 * (mean.pow(2) + log_variance.exp() - 1 - log_variance).sum(-1).mean()
+        return reconstruction + self.config.kl_weight * kl
+
+    @torch.inference_mode()
+    def sample(
+        self,
+        class_index: torch.Tensor,
+        speed: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Normalised increments decoded from prior samples.
+
+        :param class_index: (batch,) class indices
+        :param speed: (batch,) normalised initial speed for a speed-conditioned model
+        :param generator: source of the prior noise
+        """
+        z = torch.randn((class_index.shape[0], self.config.latent_dim), generator=generator)
+        return self.decode(z, self.condition(class_index, speed))

@@ -1,0 +1,156 @@
+"""The Transfusor denoiser: predicts the noise in noisy trajectory increments.
+
+It knows nothing about noise schedules or datasets: its inputs are the noisy (normalised)
+increments, the diffusion step, the class index (``num_classes`` means "no class", the
+classifier-free-guidance path) and, optionally, the normalised initial speed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from transfusor_env.model.layers import (
+    GATES,
+    ConditionInducedLinear,
+    SinusoidalMLPEmbedding,
+    positional_encoding,
+    transformer_encoder,
+)
+
+PAPER_PARAMETER_COUNT = 1_100_164
+
+
+@dataclass(frozen=True)
+class TransfusorConfig:
+    """Hyper-parameters of the denoiser.
+
+    :param tokens: points per trajectory
+    :param channels: values per point (x and y increments)
+    :param width: Transformer width
+    :param heads: attention heads
+    :param layers: Transformer blocks
+    :param feedforward: hidden size of each block's feed-forward layer
+    :param class_dim: size of the class embedding
+    :param step_dim: size of the diffusion-step embedding
+    :param speed_dim: size of the initial-speed embedding; 0 for a labels-only model
+    :param num_classes: number of lane-change classes (one more table entry means "no class")
+    :param gate: gate of the condition-induced layers: ``"condition"`` or ``"x"``
+    """
+
+    tokens: int = 15
+    channels: int = 2
+    width: int = 128
+    heads: int = 4
+    layers: int = 4
+    feedforward: int = 768
+    class_dim: int = 64
+    step_dim: int = 64
+    speed_dim: int = 0
+    num_classes: int = 12
+    gate: str = "condition"
+
+    def __post_init__(self) -> None:
+        for name in (
+            "tokens",
+            "channels",
+            "width",
+            "heads",
+            "layers",
+            "feedforward",
+            "class_dim",
+            "step_dim",
+            "num_classes",
+        ):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"TransfusorConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.speed_dim < 0:
+            raise ValueError(f"TransfusorConfig.speed_dim must be >= 0, got {self.speed_dim}")
+        if self.width % self.heads:
+            raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
+        if self.gate not in GATES:
+            raise ValueError(f"unknown gate {self.gate!r}; valid choices: {', '.join(GATES)}")
+
+    @property
+    def speed_conditioned(self) -> bool:
+        return self.speed_dim > 0
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+class Transfusor(nn.Module):
+    """The denoiser epsilon_theta(x_k, k, c [, speed]).
+
+    :param config: hyper-parameters
+    """
+
+    def __init__(self, config: TransfusorConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.null_class = config.num_classes
+        self.class_embedding = nn.Embedding(config.num_classes + 1, config.class_dim)
+        self.step_embedding = SinusoidalMLPEmbedding(config.step_dim)
+        condition_dim = config.class_dim + config.step_dim
+        if config.speed_conditioned:
+            # A smooth MLP of the normalised speed: nearby speeds get nearby embeddings.
+            self.speed_embedding = nn.Sequential(
+                nn.Linear(1, config.speed_dim),
+                nn.SiLU(),
+                nn.Linear(config.speed_dim, config.speed_dim),
+            )
+            condition_dim += config.speed_dim
+        self.input_layer = nn.Linear(config.channels, config.width)
+        self.fusion = ConditionInducedLinear(config.width, config.width, condition_dim, config.gate)
+        self.register_buffer(
+            "position_encoding", positional_encoding(config.tokens, config.width), persistent=False
+        )
+        self.transformer = transformer_encoder(
+            config.width, config.heads, config.layers, config.feedforward
+        )
+        self.reduce1 = ConditionInducedLinear(
+            config.width, config.width // 2, condition_dim, config.gate
+        )
+        self.reduce2 = ConditionInducedLinear(
+            config.width // 2, config.channels, condition_dim, config.gate
+        )
+
+    def condition(
+        self, step: torch.Tensor, class_index: torch.Tensor, speed: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """(batch, 1, condition) embedding of step, class and (for a speed model) speed."""
+        parts = [self.class_embedding(class_index), self.step_embedding(step)]
+        if self.config.speed_conditioned:
+            if speed is None:
+                raise ValueError("this denoiser is speed-conditioned: pass the normalised speed")
+            parts.append(self.speed_embedding(speed.float().reshape(-1, 1)))
+        elif speed is not None:
+            raise ValueError("this denoiser is not speed-conditioned: speed must be None")
+        return torch.cat(parts, dim=-1)[:, None, :]
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        step: torch.Tensor,
+        class_index: torch.Tensor,
+        speed: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Predicted noise, same shape as ``x``.
+
+        :param x: (batch, tokens, channels) noisy normalised increments
+        :param step: (batch,) diffusion step indices 0..K-1
+        :param class_index: (batch,) class indices; ``num_classes`` means "no class"
+        :param speed: (batch,) normalised initial speed, only for a speed-conditioned model
+        """
+        condition = self.condition(step, class_index, speed)
+        h = self.fusion(self.input_layer(x), condition) + self.position_encoding
+        h = self.transformer(h)
+        h = nn.functional.silu(self.reduce1(h, condition))
+        return self.reduce2(h, condition)
+
+
+def parameter_count(model: nn.Module) -> int:
+    """Number of trainable parameters of a model."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)

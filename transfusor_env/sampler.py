@@ -1,0 +1,367 @@
+"""TrajectorySampler: a checkpoint in, lane-change trajectories in metres out.
+
+It knows the checkpoint format, not the dataset files. Trajectories are (n, 15, 2) absolute
+positions in the vehicle frame (origin excluded, +x along the road, +y to the driver's left):
+the cumulative sum of the de-normalised increments the model generates.
+
+Speed: a speed-conditioned checkpoint (the shipped default) follows ``initial_speed`` when it
+is given; when it is ``None`` each trajectory's speed is drawn (seeded) from its class's
+training distribution of initial speeds, stored in the checkpoint as quantiles, so that the
+labels-only call works with every checkpoint. A labels-only checkpoint cannot follow a speed:
+passing one is an error, not silently ignored. Speeds must lie in 0..70 m/s.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from transfusor_env.checkpoint import Checkpoint, load_checkpoint
+from transfusor_env.diffusion import SAMPLERS, Diffusion
+from transfusor_env.labels import LABELS, Label
+
+MAX_SPEED = 70.0  # m/s; 252 km/h, beyond any highway lane change
+
+
+def _parse_label(label: str | Label) -> int:
+    try:
+        return Label.parse(label).index
+    except ValueError as error:
+        raise ValueError(f"{error}; valid labels: {', '.join(LABELS)}") from None
+
+
+def _class_indices(labels: str | Label | Sequence[str | Label], n: int | None) -> np.ndarray:
+    if isinstance(labels, (str, Label)):
+        if n is None:
+            n = 1
+        if int(n) < 1:
+            raise ValueError(f"n must be >= 1, got {n}")
+        return np.full(int(n), _parse_label(labels), dtype=np.int64)
+    labels = list(labels)
+    if not labels:
+        raise ValueError("labels is empty: give a class string or a sequence of them")
+    if n is not None and int(n) != len(labels):
+        raise ValueError(f"n={n} but {len(labels)} labels were given: give one or the other")
+    return np.array([_parse_label(label) for label in labels], dtype=np.int64)
+
+
+def _speeds(initial_speed: float | Sequence[float] | np.ndarray | None, n: int) -> np.ndarray | None:
+    if initial_speed is None:
+        return None
+    speed = np.asarray(initial_speed, dtype=np.float64).reshape(-1)
+    if speed.size == 1:
+        speed = np.full(n, speed[0])
+    if speed.size != n:
+        raise ValueError(f"initial_speed has {speed.size} values for {n} trajectories")
+    bad = speed[~np.isfinite(speed) | (speed < 0) | (speed > MAX_SPEED)]
+    if bad.size:
+        raise ValueError(
+            f"initial_speed must be in 0..{MAX_SPEED:g} m/s (the first increment / 0.4 s), "
+            f"got {bad[:5].tolist()}"
+        )
+    return speed
+
+
+class TrajectorySampler:
+    """Generates lane changes from a checkpoint.
+
+    :param checkpoint: a loaded checkpoint
+    :param num_threads: torch CPU threads; None leaves torch's setting alone
+    """
+
+    def __init__(self, checkpoint: Checkpoint, num_threads: int | None = None) -> None:
+        self.checkpoint = checkpoint
+        self.model = checkpoint.model.eval()
+        self.kind = checkpoint.kind
+        self.normalisation = checkpoint.normalisation
+        self.diffusion = Diffusion(checkpoint.diffusion) if checkpoint.diffusion else None
+        defaults = checkpoint.config.get("sampling", {})
+        self.default_sampler = defaults.get("sampler", "dpmsolver++")
+        self.default_steps = defaults.get("steps", 10)
+        self.default_guidance = float(defaults.get("guidance", 1.0))
+        self.speed_conditioned = bool(self.model.config.speed_conditioned)
+        self._mean = torch.tensor(self.normalisation.increment_mean, dtype=torch.float32)
+        self._std = torch.tensor(self.normalisation.increment_std, dtype=torch.float32)
+        if num_threads is not None:
+            if int(num_threads) < 1:
+                raise ValueError(f"num_threads must be >= 1, got {num_threads}")
+            torch.set_num_threads(int(num_threads))
+
+    @classmethod
+    def from_checkpoint(
+        cls, path: str | os.PathLike | None = None, num_threads: int | None = None
+    ) -> TrajectorySampler:
+        """Load a checkpoint folder or a shipped name; None loads the shipped ``transfusor``.
+
+        :param path: checkpoint folder, shipped name (transfusor, transfusor_paper, cvae) or None
+        :param num_threads: torch CPU threads; None leaves torch's setting alone
+        """
+        return cls(load_checkpoint(path), num_threads=num_threads)
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        return LABELS
+
+    def _draw_speeds(self, classes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Initial speeds from each class's training distribution (inverse CDF of quantiles)."""
+        quantiles = np.asarray(self.normalisation.speed_quantiles, dtype=np.float64)
+        levels = np.linspace(0, 1, quantiles.shape[1])
+        u = rng.random(len(classes))
+        return np.array([np.interp(ui, levels, quantiles[c]) for ui, c in zip(u, classes, strict=True)])
+
+    def sample(
+        self,
+        labels: str | Label | Sequence[str | Label],
+        n: int | None = None,
+        initial_speed: float | Sequence[float] | np.ndarray | None = None,
+        seed: int | None = None,
+        steps: int | None = None,
+        guidance: float | None = None,
+        sampler: str | None = None,
+        batch_size: int = 2048,
+        precision: str = "float32",
+    ) -> np.ndarray:
+        """Absolute positions in metres, shape (n, 15, 2), vehicle frame.
+
+        :param labels: one class string such as ``"car-left-over"`` (with ``n``) or a sequence
+            of them, one trajectory each
+        :param n: number of trajectories for a single class string (default 1)
+        :param initial_speed: m/s, one value or one per trajectory; speed-conditioned
+            checkpoints only (None draws it from the class's training distribution)
+        :param seed: same seed, same samples (the ddpm sampler also needs the same batch_size);
+            None is fresh randomness
+        :param steps: model calls of the fast sampler (default from the checkpoint, 10)
+        :param guidance: classifier-free guidance scale (1 = conditional model only)
+        :param sampler: ``"dpmsolver++"`` (default), ``"ddim"`` or ``"ddpm"`` (the paper's)
+        :param batch_size: trajectories per model batch
+        :param precision: ``"float32"`` or ``"bfloat16"`` (faster on CPUs with AMX/AVX512-BF16)
+        """
+        positions, _ = self._generate(
+            labels,
+            n,
+            initial_speed,
+            seed,
+            steps,
+            guidance,
+            sampler,
+            batch_size,
+            precision,
+            record_steps=(),
+        )
+        return positions
+
+    def sample_with_intermediates(
+        self,
+        labels: str | Label | Sequence[str | Label],
+        n: int | None = None,
+        initial_speed: float | Sequence[float] | np.ndarray | None = None,
+        seed: int | None = None,
+        record_steps: Sequence[int] = (100, 75, 50, 25, 10, 0),
+        guidance: float | None = None,
+    ) -> dict[int, np.ndarray]:
+        """The paper's Figure 8: {k: positions of x_k in metres} along the ancestral sampler.
+
+        :param labels: as in :meth:`sample`
+        :param n: as in :meth:`sample`
+        :param initial_speed: as in :meth:`sample`
+        :param seed: as in :meth:`sample`
+        :param record_steps: diffusion steps k to return (K = the initial noise, 0 = the result)
+        :param guidance: as in :meth:`sample`
+        """
+        if self.diffusion is None:
+            raise ValueError("intermediate diffusion steps exist only for a transfusor checkpoint")
+        _, recorded = self._generate(
+            labels,
+            n,
+            initial_speed,
+            seed,
+            None,
+            guidance,
+            "ddpm",
+            4096,
+            "float32",
+            record_steps=tuple(int(k) for k in record_steps),
+        )
+        return recorded
+
+    def _to_positions(self, increments: torch.Tensor) -> np.ndarray:
+        metres = increments.float() * self._std + self._mean
+        return torch.cumsum(metres, dim=1).numpy().astype(np.float32)
+
+    def _generate(
+        self,
+        labels,
+        n,
+        initial_speed,
+        seed,
+        steps,
+        guidance,
+        sampler,
+        batch_size,
+        precision,
+        record_steps,
+    ):
+        classes = _class_indices(labels, n)
+        speed = _speeds(initial_speed, len(classes))
+        if int(batch_size) < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if speed is not None and not self.speed_conditioned:
+            raise ValueError(
+                f"checkpoint {self.checkpoint.path} is not speed-conditioned: it cannot follow "
+                "initial_speed; leave it None or use a speed-conditioned checkpoint (transfusor)"
+            )
+        if seed is None:
+            seed = int(np.random.default_rng().integers(2**62))
+        rng = np.random.default_rng(seed)
+        if self.speed_conditioned and speed is None:
+            speed = self._draw_speeds(classes, rng)
+        generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        if self.kind == "cvae":
+            if steps is not None or guidance is not None or sampler is not None:
+                raise ValueError("steps, guidance and sampler apply to diffusion checkpoints only")
+        else:
+            sampler = sampler or self.default_sampler
+            if sampler not in SAMPLERS:
+                raise ValueError(f"unknown sampler {sampler!r}; valid choices: {', '.join(SAMPLERS)}")
+            if sampler != "ddpm" and steps is None:
+                steps = self.default_steps
+            guidance = self.default_guidance if guidance is None else float(guidance)
+            if not np.isfinite(guidance) or guidance < 0:
+                raise ValueError(f"guidance must be a finite scale >= 0, got {guidance}")
+        class_tensor = torch.from_numpy(classes)
+        speed_tensor = None
+        if speed is not None:
+            speed_tensor = torch.from_numpy(
+                (speed - self.normalisation.speed_mean) / self.normalisation.speed_std
+            ).float()
+        # All the initial noise is drawn at once, so a deterministic sampler (dpmsolver++, ddim,
+        # the CVAE) gives the same trajectories whatever the batch size.
+        config = self.model.config
+        noise_shape = (config.latent_dim,) if self.kind == "cvae" else (config.tokens, config.channels)
+        noise = torch.randn((len(classes), *noise_shape), generator=generator)
+        outputs, recorded = [], {}
+        with torch.inference_mode():
+            for start in range(0, len(classes), int(batch_size)):
+                part = slice(start, start + int(batch_size))
+                part_speed = None if speed_tensor is None else speed_tensor[part]
+                if self.kind == "cvae":
+                    with torch.autocast(
+                        "cpu", dtype=torch.bfloat16, enabled=precision == "bfloat16"
+                    ):
+                        condition = self.model.condition(class_tensor[part], part_speed)
+                        x, steps_part = self.model.decode(noise[part], condition).float(), {}
+                else:
+                    x, steps_part = self.diffusion.sample(
+                        self.model,
+                        class_tensor[part],
+                        part_speed,
+                        sampler=sampler,
+                        steps=steps,
+                        guidance=guidance,
+                        generator=generator,
+                        record_steps=record_steps,
+                        precision=precision,
+                        initial_noise=noise[part],
+                    )
+                outputs.append(x)
+                for k, value in steps_part.items():
+                    recorded.setdefault(k, []).append(value)
+        positions = self._to_positions(torch.cat(outputs))
+        return positions, {k: self._to_positions(torch.cat(v)) for k, v in recorded.items()}
+
+    def bank(
+        self,
+        rng: np.random.Generator,
+        per_bin: int = 32,
+        speed_bin_width: float = 2.0,
+        **sample_options,
+    ) -> TrajectoryBank:
+        """A bank of pre-sampled trajectories for the environment (see :class:`TrajectoryBank`)."""
+        return TrajectoryBank(self, rng, per_bin=per_bin, speed_bin_width=speed_bin_width, **sample_options)
+
+
+class TrajectoryBank:
+    """Pre-sampled trajectories per (label, speed bin), drawn one at a time, refilled as used.
+
+    All randomness (which speeds a refill asks for, the diffusion seed, which stored trajectory
+    a draw returns) comes from the numpy Generator passed in, so an environment seeded with
+    ``reset(seed=s)`` gets the same trajectories. For a speed-conditioned checkpoint a refill
+    samples speeds uniformly within the bin, so a draw's initial speed is within half a bin of
+    the request; a labels-only checkpoint has one bin per label.
+
+    :param sampler: the trajectory sampler
+    :param rng: numpy Generator, the source of all the bank's randomness
+    :param per_bin: trajectories generated per refill of a bin
+    :param speed_bin_width: width of the speed bins in m/s
+    :param sample_options: passed to :meth:`TrajectorySampler.sample` (steps, guidance, ...)
+    """
+
+    def __init__(
+        self,
+        sampler: TrajectorySampler,
+        rng: np.random.Generator,
+        per_bin: int = 32,
+        speed_bin_width: float = 2.0,
+        **sample_options,
+    ) -> None:
+        if not isinstance(rng, np.random.Generator):
+            raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        if int(per_bin) < 1:
+            raise ValueError(f"per_bin must be >= 1, got {per_bin}")
+        if not speed_bin_width > 0:
+            raise ValueError(f"speed_bin_width must be > 0 m/s, got {speed_bin_width}")
+        unknown = sorted(set(sample_options) - {"steps", "guidance", "sampler", "precision"})
+        if unknown:
+            raise ValueError(f"unknown sample options {unknown}; valid: steps, guidance, sampler, precision")
+        self.sampler = sampler
+        self.rng = rng
+        self.per_bin = int(per_bin)
+        self.speed_bin_width = float(speed_bin_width)
+        self.sample_options = sample_options
+        self._stock: dict[tuple[int, int], list[np.ndarray]] = {}
+
+    def _bin(self, speed: float | None) -> int:
+        if not self.sampler.speed_conditioned:
+            if speed is not None:
+                raise ValueError("this bank's checkpoint is not speed-conditioned: pass speed=None")
+            return -1
+        if speed is None:
+            raise ValueError("this bank's checkpoint is speed-conditioned: pass the speed in m/s")
+        _speeds(speed, 1)  # validates the range
+        return int(np.floor(float(speed) / self.speed_bin_width))
+
+    def fill(self, label: str | Label, speed: float | None = None) -> None:
+        """Generate ``per_bin`` trajectories for a label and speed bin (e.g. before a run)."""
+        index = _parse_label(label)
+        speed_bin = self._bin(speed)
+        speeds = None
+        if speed_bin >= 0:
+            low = speed_bin * self.speed_bin_width
+            speeds = np.clip(self.rng.uniform(low, low + self.speed_bin_width, self.per_bin), 0, MAX_SPEED)
+        trajectories = self.sampler.sample(
+            LABELS[index],
+            n=self.per_bin,
+            initial_speed=speeds,
+            seed=int(self.rng.integers(2**62)),
+            **self.sample_options,
+        )
+        self._stock.setdefault((index, speed_bin), []).extend(trajectories)
+
+    def draw(self, label: str | Label, speed: float | None = None) -> np.ndarray:
+        """One (15, 2) trajectory in metres for a label (and speed, m/s), removed from the bank.
+
+        :param label: class string such as ``"car-left-normal"``
+        :param speed: the vehicle's current speed in m/s (speed-conditioned checkpoints only)
+        """
+        index = _parse_label(label)
+        key = (index, self._bin(speed))
+        if not self._stock.get(key):
+            self.fill(LABELS[index], speed)
+        stock = self._stock[key]
+        return stock.pop(int(self.rng.integers(len(stock))))
+
+    def __len__(self) -> int:
+        return sum(len(stock) for stock in self._stock.values())
