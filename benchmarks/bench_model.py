@@ -109,13 +109,19 @@ def main() -> None:
         for steps in (10, 20)
         for guidance in (1.0, 2.0)
     }
-    default_key = "dpmsolver++_steps10_guidance1_float32"
+    latency = report["single_trajectory_latency_ms"]
+    # The shipped Transfusors sample with guidance 2 by default (two passes per step, batched);
+    # guidance 1 is the plain conditional model.
     report["targets"] = {
-        "throughput_500_per_s": sampling[default_key] >= TARGET_THROUGHPUT,
-        "latency_30_ms": report["single_trajectory_latency_ms"]["dpmsolver++_steps10_guidance1"]
-        <= TARGET_LATENCY_MS,
-        "default_sampler": "dpmsolver++, 10 steps, guidance 1, float32",
+        f"throughput_500_per_s_{key}": sampling[f"dpmsolver++_steps10_{key}"] >= TARGET_THROUGHPUT
+        for key in ("guidance1_float32", "guidance2_float32", "guidance2_bfloat16")
     }
+    report["targets"].update(
+        {
+            f"latency_30_ms_{key}": latency[f"dpmsolver++_steps10_{key}"] <= TARGET_LATENCY_MS
+            for key in ("guidance1", "guidance2")
+        }
+    )
     walls = {}
     for name in SHIPPED:
         training = read_config(shipped_path(name)).get("training", {})

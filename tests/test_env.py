@@ -123,13 +123,20 @@ def test_crashed_transfusor_vehicle_stops_following_its_trajectory():
     wall = TrafficVehicle(env.road, planned[int(0.8 * len(planned))], 0.0, speed=0.0)
     wall.target_speed = 0.0
     env.road.vehicles.append(wall)
+    frames = env.config["simulation_frequency"] // env.config["policy_frequency"]
+    steps_done = 0
     for _ in range(16):
         env.step(1)
+        steps_done += frames
         if vehicle.crashed:
             break
     assert vehicle.crashed and vehicle.manoeuvre is None
     env.step(1)
-    assert np.min(np.linalg.norm(planned - vehicle.position, axis=1)) > 1.0
+    env.step(1)
+    # Where the trajectory would have taken it by now, against where physics left it.
+    would_be = planned[min(steps_done + 2 * frames, len(planned) - 1)]
+    assert np.linalg.norm(would_be - vehicle.position) > 5.0
+    assert vehicle.speed < 5.0
 
 
 def test_reset_with_seed_reproduces_the_episode_exactly():

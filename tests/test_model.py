@@ -44,6 +44,15 @@ def synthetic_lane_changes(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarra
     return increments.astype(np.float32), labels
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny models gain nothing from threads, and spinning threads crawl on a busy machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="module")
 def tiny_checkpoints(tmp_path_factory):
     """Briefly trained tiny checkpoints: labels-only and speed-conditioned Transfusor, CVAE."""

@@ -121,7 +121,7 @@ class TrajectorySampler:
         steps: int | None = None,
         guidance: float | None = None,
         sampler: str | None = None,
-        batch_size: int = 2048,
+        batch_size: int = 256,
         precision: str = "float32",
     ) -> np.ndarray:
         """Absolute positions in metres, shape (n, 15, 2), vehicle frame.

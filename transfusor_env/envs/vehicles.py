@@ -52,6 +52,16 @@ class TrafficVehicle(IDMVehicle):
         super().step(dt)
         self.keep_on_road()
 
+    def _is_colliding(self, other, dt):
+        # The same spherical pre-check as highway-env's, in plain floats: most pairs end here, and
+        # Transfusor-driven vehicles check every pair (numpy's norm costs more than the test).
+        dx = other.position[0] - self.position[0]
+        dy = other.position[1] - self.position[1]
+        reach = (self.diagonal + other.diagonal) / 2 + self.speed * dt
+        if dx * dx + dy * dy > reach * reach:
+            return False, False, np.zeros(2)
+        return super()._is_colliding(other, dt)
+
     def keep_on_road(self) -> None:
         """A collision's impact may push a crashed vehicle over the road's edge: keep it on the road."""
         if self.crashed and self.lane is not None and not self.on_road:
