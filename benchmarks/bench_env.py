@@ -43,15 +43,18 @@ env.reset(seed=0)
 print(time.perf_counter() - imported, imported - start)
 """
 
+# Peak RSS from /proc (VmHWM): getrusage's ru_maxrss survives exec, so a child would report the
+# benchmark's own peak.
 MEMORY = """
-import resource, gymnasium as gym, highway_env, transfusor_env
+import gymnasium as gym, highway_env, transfusor_env
 env = gym.make({env_id!r})
 env.reset(seed=0)
 for step in range(100):
     _, _, terminated, truncated, _ = env.step(1)
     if terminated or truncated:
         env.reset()
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+status = open("/proc/self/status").read()
+print(int(status.split("VmHWM:")[1].split()[0]) / 1024)
 """
 
 
