@@ -9,13 +9,13 @@ and the class.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 
 from transfusor_env.model.layers import (
-    GATES,
+    ArchitectureConfig,
     ConditionInducedLinear,
     positional_encoding,
     transformer_encoder,
@@ -25,7 +25,7 @@ PAPER_PARAMETER_COUNT = 1_918_084
 
 
 @dataclass(frozen=True)
-class CVAEConfig:
+class CVAEConfig(ArchitectureConfig):
     """Hyper-parameters of the CVAE.
 
     :param tokens: points per trajectory
@@ -57,34 +57,23 @@ class CVAEConfig:
     gate: str = "condition"
     kl_weight: float = 1e-3
 
+    POSITIVE_FIELDS = (
+        "tokens",
+        "channels",
+        "width",
+        "heads",
+        "layers",
+        "feedforward",
+        "latent_dim",
+        "hidden_dim",
+        "class_dim",
+        "num_classes",
+    )
+
     def __post_init__(self) -> None:
-        for name in (
-            "tokens",
-            "channels",
-            "width",
-            "heads",
-            "layers",
-            "feedforward",
-            "latent_dim",
-            "hidden_dim",
-            "class_dim",
-            "num_classes",
-        ):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"CVAEConfig.{name} must be >= 1, got {getattr(self, name)}")
+        self.check_architecture()
         if self.speed_dim < 0 or self.kl_weight < 0:
             raise ValueError("CVAEConfig.speed_dim and kl_weight must be >= 0")
-        if self.width % self.heads:
-            raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
-        if self.gate not in GATES:
-            raise ValueError(f"unknown gate {self.gate!r}; valid choices: {', '.join(GATES)}")
-
-    @property
-    def speed_conditioned(self) -> bool:
-        return self.speed_dim > 0
-
-    def to_json(self) -> dict:
-        return asdict(self)
 
 
 class CVAE(nn.Module):
@@ -111,12 +100,8 @@ class CVAE(nn.Module):
         )
         # encoder: trajectory -> tokens -> latent mean and log-variance
         self.encoder_input = nn.Linear(config.channels, config.width)
-        self.encoder_fusion = ConditionInducedLinear(
-            config.width, config.width, condition_dim, config.gate
-        )
-        self.encoder = transformer_encoder(
-            config.width, config.heads, config.layers, config.feedforward
-        )
+        self.encoder_fusion = ConditionInducedLinear(config.width, config.width, condition_dim, config.gate)
+        self.encoder = transformer_encoder(config.width, config.heads, config.layers, config.feedforward)
         self.to_latent = nn.Sequential(
             nn.Linear(flat, config.hidden_dim),
             nn.SiLU(),
@@ -128,18 +113,10 @@ class CVAE(nn.Module):
             nn.SiLU(),
             nn.Linear(config.hidden_dim, flat),
         )
-        self.decoder_fusion = ConditionInducedLinear(
-            config.width, config.width, condition_dim, config.gate
-        )
-        self.decoder = transformer_encoder(
-            config.width, config.heads, config.layers, config.feedforward
-        )
-        self.reduce1 = ConditionInducedLinear(
-            config.width, config.width // 2, condition_dim, config.gate
-        )
-        self.reduce2 = ConditionInducedLinear(
-            config.width // 2, config.channels, condition_dim, config.gate
-        )
+        self.decoder_fusion = ConditionInducedLinear(config.width, config.width, condition_dim, config.gate)
+        self.decoder = transformer_encoder(config.width, config.heads, config.layers, config.feedforward)
+        self.reduce1 = ConditionInducedLinear(config.width, config.width // 2, condition_dim, config.gate)
+        self.reduce2 = ConditionInducedLinear(config.width // 2, config.channels, condition_dim, config.gate)
 
     def condition(self, class_index: torch.Tensor, speed: torch.Tensor | None) -> torch.Tensor:
         """(batch, 1, condition) embedding of the class and (for a speed model) the speed."""

@@ -4,11 +4,39 @@ sinusoidal embeddings."""
 from __future__ import annotations
 
 import math
+from dataclasses import asdict
 
 import torch
 from torch import nn
 
 GATES = ("condition", "x")
+
+
+class ArchitectureConfig:
+    """What the model configs share: validation of sizes, heads and gate; speed flag; JSON form.
+
+    Subclasses are frozen dataclasses with ``width``, ``heads``, ``gate`` and ``speed_dim``
+    fields and list their size fields, which must be >= 1, in ``POSITIVE_FIELDS``.
+    """
+
+    POSITIVE_FIELDS: tuple[str, ...] = ()
+
+    def check_architecture(self) -> None:
+        name = type(self).__name__
+        for field in self.POSITIVE_FIELDS:
+            if int(getattr(self, field)) < 1:
+                raise ValueError(f"{name}.{field} must be >= 1, got {getattr(self, field)}")
+        if self.width % self.heads:
+            raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
+        if self.gate not in GATES:
+            raise ValueError(f"unknown gate {self.gate!r}; valid choices: {', '.join(GATES)}")
+
+    @property
+    def speed_conditioned(self) -> bool:
+        return self.speed_dim > 0
+
+    def to_json(self) -> dict:
+        return asdict(self)
 
 
 class ConditionInducedLinear(nn.Module):
@@ -31,22 +59,16 @@ class ConditionInducedLinear(nn.Module):
             raise ValueError(f"unknown gate {gate!r}; valid choices: {', '.join(GATES)}")
         self.gate = gate
         self.layer = nn.Linear(in_features, out_features)
-        self.gate_layer = nn.Linear(
-            condition_features if gate == "condition" else in_features, out_features
-        )
+        self.gate_layer = nn.Linear(condition_features if gate == "condition" else in_features, out_features)
         self.condition_bias = nn.Linear(condition_features, out_features)
 
     def forward(self, x: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
         """Fuse features ``x`` (batch, tokens, in) with a condition (batch, 1, condition)."""
         gate_input = condition if self.gate == "condition" else x
-        return self.layer(x) * torch.sigmoid(self.gate_layer(gate_input)) + self.condition_bias(
-            condition
-        )
+        return self.layer(x) * torch.sigmoid(self.gate_layer(gate_input)) + self.condition_bias(condition)
 
 
-def sinusoidal_embedding(
-    values: torch.Tensor, dim: int, max_period: float = 10000.0
-) -> torch.Tensor:
+def sinusoidal_embedding(values: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
     """Transformer-style sin/cos features of a (batch,) tensor of steps or positions.
 
     :param values: (batch,) float or integer values
@@ -87,9 +109,7 @@ def positional_encoding(tokens: int, dim: int) -> torch.Tensor:
     return sinusoidal_embedding(torch.arange(tokens), dim)
 
 
-def transformer_encoder(
-    width: int, heads: int, layers: int, feedforward: int
-) -> nn.TransformerEncoder:
+def transformer_encoder(width: int, heads: int, layers: int, feedforward: int) -> nn.TransformerEncoder:
     """A stack of post-norm Transformer blocks (MSA, residual, norm, feed-forward, residual, norm).
 
     :param width: token width

@@ -7,13 +7,13 @@ classifier-free-guidance path) and, optionally, the normalised initial speed.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 
 from transfusor_env.model.layers import (
-    GATES,
+    ArchitectureConfig,
     ConditionInducedLinear,
     SinusoidalMLPEmbedding,
     positional_encoding,
@@ -24,7 +24,7 @@ PAPER_PARAMETER_COUNT = 1_100_164
 
 
 @dataclass(frozen=True)
-class TransfusorConfig:
+class TransfusorConfig(ArchitectureConfig):
     """Hyper-parameters of the denoiser.
 
     :param tokens: points per trajectory
@@ -52,33 +52,22 @@ class TransfusorConfig:
     num_classes: int = 12
     gate: str = "condition"
 
+    POSITIVE_FIELDS = (
+        "tokens",
+        "channels",
+        "width",
+        "heads",
+        "layers",
+        "feedforward",
+        "class_dim",
+        "step_dim",
+        "num_classes",
+    )
+
     def __post_init__(self) -> None:
-        for name in (
-            "tokens",
-            "channels",
-            "width",
-            "heads",
-            "layers",
-            "feedforward",
-            "class_dim",
-            "step_dim",
-            "num_classes",
-        ):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"TransfusorConfig.{name} must be >= 1, got {getattr(self, name)}")
+        self.check_architecture()
         if self.speed_dim < 0:
             raise ValueError(f"TransfusorConfig.speed_dim must be >= 0, got {self.speed_dim}")
-        if self.width % self.heads:
-            raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
-        if self.gate not in GATES:
-            raise ValueError(f"unknown gate {self.gate!r}; valid choices: {', '.join(GATES)}")
-
-    @property
-    def speed_conditioned(self) -> bool:
-        return self.speed_dim > 0
-
-    def to_json(self) -> dict:
-        return asdict(self)
 
 
 class Transfusor(nn.Module):
@@ -107,15 +96,9 @@ class Transfusor(nn.Module):
         self.register_buffer(
             "position_encoding", positional_encoding(config.tokens, config.width), persistent=False
         )
-        self.transformer = transformer_encoder(
-            config.width, config.heads, config.layers, config.feedforward
-        )
-        self.reduce1 = ConditionInducedLinear(
-            config.width, config.width // 2, condition_dim, config.gate
-        )
-        self.reduce2 = ConditionInducedLinear(
-            config.width // 2, config.channels, condition_dim, config.gate
-        )
+        self.transformer = transformer_encoder(config.width, config.heads, config.layers, config.feedforward)
+        self.reduce1 = ConditionInducedLinear(config.width, config.width // 2, condition_dim, config.gate)
+        self.reduce2 = ConditionInducedLinear(config.width // 2, config.channels, condition_dim, config.gate)
 
     def condition(
         self, step: torch.Tensor, class_index: torch.Tensor, speed: torch.Tensor | None = None
