@@ -24,6 +24,7 @@ from transfusor_env.envs.vehicles import (
     CutInEvent,
     TrafficVehicle,
     TransfusorVehicle,
+    keep_crashed_on_road,
     plan_manoeuvre,
 )
 from transfusor_env.labels import Label
@@ -393,6 +394,12 @@ class TransfusorHighwayEnv(HighwayEnv):
             if abs(lane.local_coordinates(other.position)[0] - s) < (length + other.LENGTH) / 2 + 5.0:
                 return
         vehicle.make_truck(length)
+
+    def _simulate(self, action=None) -> None:
+        super()._simulate(action)
+        # highway-env's ego slides on with its heading after a crash; keep it on the road too.
+        for vehicle in self.controlled_vehicles:
+            keep_crashed_on_road(vehicle)
 
     def _info(self, obs, action=None) -> dict:
         info = super()._info(obs, action)

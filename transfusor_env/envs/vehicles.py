@@ -33,6 +33,15 @@ AGGRESSIVENESS_COLORS = {"less": (60, 180, 75), "normal": (70, 130, 230), "over"
 TRANSFUSOR_IDLE_COLOR = (170, 140, 210)
 
 
+def keep_crashed_on_road(vehicle: Vehicle) -> None:
+    """A collision's impact (or a crash mid lane change) may push a crashed vehicle over the road's
+    edge: keep it on the road, at the edge of its lane."""
+    if vehicle.crashed and vehicle.lane is not None and not vehicle.on_road:
+        s, lateral = vehicle.lane.local_coordinates(vehicle.position)
+        half_width = vehicle.lane.width_at(s) / 2
+        vehicle.position = vehicle.lane.position(s, float(np.clip(lateral, -half_width, half_width)))
+
+
 class TrafficVehicle(IDMVehicle):
     """An IDM/MOBIL vehicle of a type ('car' or 'truck') with a size-aware jam distance."""
 
@@ -63,11 +72,7 @@ class TrafficVehicle(IDMVehicle):
         return super()._is_colliding(other, dt)
 
     def keep_on_road(self) -> None:
-        """A collision's impact may push a crashed vehicle over the road's edge: keep it on the road."""
-        if self.crashed and self.lane is not None and not self.on_road:
-            s, lateral = self.lane.local_coordinates(self.position)
-            half_width = self.lane.width_at(s) / 2
-            self.position = self.lane.position(s, float(np.clip(lateral, -half_width, half_width)))
+        keep_crashed_on_road(self)
 
     def desired_gap(
         self, ego_vehicle: Vehicle, front_vehicle: Vehicle = None, projected: bool = True
