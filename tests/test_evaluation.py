@@ -8,6 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+from tiny_models import TINY, TINY_CVAE
 
 from transfusor_env.checkpoint import Normalisation, build_model, save_checkpoint
 from transfusor_env.cli import main
@@ -41,16 +42,6 @@ from transfusor_env.evaluation.realism import (
 from transfusor_env.labels import LABELS
 
 TIME = np.arange(1, 16) * 0.4
-TINY = {"width": 32, "heads": 2, "layers": 1, "feedforward": 64, "class_dim": 16, "step_dim": 16}
-TINY_CVAE = {
-    "width": 32,
-    "heads": 2,
-    "layers": 1,
-    "feedforward": 64,
-    "class_dim": 16,
-    "latent_dim": 4,
-    "hidden_dim": 32,
-}
 
 
 def lane_changes(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from tiny_models import TINY, TINY_CVAE
 
 from transfusor_env.checkpoint import FORMAT_VERSION, load_checkpoint, read_config
 from transfusor_env.diffusion import Diffusion, DiffusionConfig
@@ -17,17 +18,6 @@ from transfusor_env.model.layers import ConditionInducedLinear
 from transfusor_env.model.transfusor import PAPER_PARAMETER_COUNT
 from transfusor_env.sampler import TrajectorySampler
 from transfusor_env.train import TrainingDiverged, TrainOptions, fit
-
-TINY = {"width": 32, "heads": 2, "layers": 1, "feedforward": 64, "class_dim": 16, "step_dim": 16}
-TINY_CVAE = {
-    "width": 32,
-    "heads": 2,
-    "layers": 1,
-    "feedforward": 64,
-    "class_dim": 16,
-    "latent_dim": 4,
-    "hidden_dim": 32,
-}
 
 
 def synthetic_lane_changes(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -42,15 +32,6 @@ def synthetic_lane_changes(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarra
     positions = np.stack([speed[:, None] * t[None], y - y[:, :1] * 0], axis=-1)
     increments = np.diff(positions, axis=1, prepend=np.zeros_like(positions[:, :1]))
     return increments.astype(np.float32), labels
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny models gain nothing from threads, and spinning threads crawl on a busy machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")

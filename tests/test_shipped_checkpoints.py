@@ -4,20 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from transfusor_env import TrajectorySampler
 from transfusor_env.checkpoint import SHIPPED, read_config
 from transfusor_env.labels import LABELS, Label
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Spinning torch threads crawl when other processes share the 2 cores."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module", params=SHIPPED)
