@@ -6,13 +6,15 @@
 Hyper-parameters come from ``agents/hyperparams/{algo}.yml`` (rl-zoo3's format; values from
 highway-env's own SB3 examples); an env id that file does not list uses its highway-fast-v0
 entry. K > 1 environments run in a SubprocVecEnv; every environment is wrapped in Monitor; an
-evaluation callback, TensorBoard logs and a progress bar come along. The policy is saved as
+evaluation callback and a progress bar come along, and TensorBoard logs when tensorboard is installed
+(``--tensorboard`` insists on it, ``--no-tensorboard`` turns it off). The policy is saved as
 safetensors + JSON (``agents.policy_io``) with how it was trained.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
@@ -81,6 +83,18 @@ def parse_policy_kwargs(text: str | dict | None) -> dict:
     return value
 
 
+def tensorboard_folder(out: Path, tensorboard: bool | None) -> str | None:
+    """Where SB3 logs TensorBoard events, or None when it should not log.
+
+    :param out: the policy's output folder
+    :param tensorboard: True requires tensorboard, False turns logging off, None logs when it is installed
+    """
+    installed = importlib.util.find_spec("tensorboard") is not None
+    if tensorboard and not installed:
+        raise ValueError("--tensorboard was given but tensorboard is not installed: pip install tensorboard")
+    return str(out / "tensorboard") if (installed if tensorboard is None else tensorboard) else None
+
+
 def train(
     env_id: str,
     algo: str,
@@ -94,6 +108,7 @@ def train(
     progress_bar: bool = True,
     command: str | None = None,
     hyperparameters: dict | None = None,
+    tensorboard: bool | None = None,
 ) -> Path:
     """Train, evaluate periodically and save a policy folder; returns it.
 
@@ -109,6 +124,7 @@ def train(
     :param progress_bar: show SB3's progress bar
     :param command: the command line to record
     :param hyperparameters: overrides of the hyper-parameter file's entry (e.g. n_steps)
+    :param tensorboard: True requires TensorBoard logs, False turns them off, None logs when installed
     """
     if algo not in ALGORITHMS:
         raise ValueError(f"unknown algo {algo!r}; valid: {', '.join(ALGORITHMS)}")
@@ -124,6 +140,7 @@ def train(
     algo_kwargs = {k: v for k, v in hyper.items() if k not in ZOO_KEYS}
 
     out = Path(out)
+    tensorboard_log = tensorboard_folder(out, tensorboard)
     out.mkdir(parents=True, exist_ok=True)
     env_kwargs = {"config": config}
     vec_cls = SubprocVecEnv if n_envs > 1 else DummyVecEnv
@@ -143,7 +160,7 @@ def train(
     )
     model = ALGORITHMS[algo](
         hyper.get("policy", "MlpPolicy"), env, policy_kwargs=policy_kwargs, seed=seed,
-        tensorboard_log=str(out / "tensorboard"), device="cpu", verbose=0, **algo_kwargs,
+        tensorboard_log=tensorboard_log, device="cpu", verbose=0, **algo_kwargs,
     )  # fmt: skip
     start = time.perf_counter()
     model.learn(total_timesteps=timesteps, callback=callback, progress_bar=progress_bar)
@@ -183,6 +200,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-freq", type=int, default=5000, help="environment steps between evaluations")
     parser.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluation")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    logging = parser.add_mutually_exclusive_group()
+    logging.add_argument("--tensorboard", dest="tensorboard", action="store_true", default=None,
+                         help="require TensorBoard logs (default: log when tensorboard is installed)")
+    logging.add_argument(
+        "--no-tensorboard", dest="tensorboard", action="store_false", help="no TensorBoard logs"
+    )
     args = parser.parse_args(argv)
     try:
         env_config = json.loads(args.env_config) if args.env_config else None
@@ -190,6 +213,7 @@ def main(argv: list[str] | None = None) -> int:
             args.env, args.algo, args.timesteps, args.n_envs, args.seed, args.out, env_config,
             args.eval_freq, args.eval_episodes, not args.no_progress,
             command=shlex.join(["python", "-m", "agents.train", *(sys.argv[1:] if argv is None else argv)]),
+            tensorboard=args.tensorboard,
         )  # fmt: skip
     except (ValueError, FileNotFoundError) as error:
         print(f"agents.train: error: {error}", file=sys.stderr)
