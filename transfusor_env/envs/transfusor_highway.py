@@ -171,6 +171,25 @@ def box_time_to_collision(
     return float(start) if start < x_leave else float("inf")
 
 
+def time_to_collision_and_gap(ego, vehicle) -> tuple[float, float | None]:
+    """2D time-to-collision (:func:`box_time_to_collision`) of ``vehicle`` to ``ego`` in the ego's
+    lane frame, and its bumper gap along the lane where it is ahead of the ego (None behind)."""
+    lane = ego.lane
+    ego_s, ego_lat = lane.local_coordinates(ego.position)
+    s, lat = lane.local_coordinates(vehicle.position)
+    heading = lane.heading_at(ego_s)
+    relative_velocity = vehicle.speed * np.array(
+        [np.cos(vehicle.heading - heading), np.sin(vehicle.heading - heading)]
+    ) - ego.speed * np.array([np.cos(ego.heading - heading), np.sin(ego.heading - heading)])
+    ttc = box_time_to_collision(
+        np.array([s - ego_s, lat - ego_lat]),
+        relative_velocity,
+        np.array([(vehicle.LENGTH + ego.LENGTH) / 2, (vehicle.WIDTH + ego.WIDTH) / 2]),
+    )
+    gap = float(s - ego_s - (vehicle.LENGTH + ego.LENGTH) / 2) if s > ego_s else None
+    return ttc, gap
+
+
 class LaneChangePlanner:
     """Decides when Transfusor-driven vehicles change lanes, draws their labels and trajectories,
     and measures cut-ins. One per episode; all randomness comes from the environment's np_random.
@@ -280,24 +299,12 @@ class LaneChangePlanner:
 
     def measure_cut_in(self, vehicle: TransfusorVehicle, event: CutInEvent) -> None:
         """Update a cut-in's minimum gap and time-to-collision to the ego (every simulation step)."""
-        ego = self.ego
-        lane = ego.lane
-        ego_s, ego_lat = lane.local_coordinates(ego.position)
-        s, lat = lane.local_coordinates(vehicle.position)
-        if vehicle.crashed and ego.crashed:
+        if vehicle.crashed and self.ego.crashed:
             event.crashed = True
-        heading = lane.heading_at(ego_s)
-        relative_velocity = vehicle.speed * np.array(
-            [np.cos(vehicle.heading - heading), np.sin(vehicle.heading - heading)]
-        ) - ego.speed * np.array([np.cos(ego.heading - heading), np.sin(ego.heading - heading)])
-        ttc = box_time_to_collision(
-            np.array([s - ego_s, lat - ego_lat]),
-            relative_velocity,
-            np.array([(vehicle.LENGTH + ego.LENGTH) / 2, (vehicle.WIDTH + ego.WIDTH) / 2]),
-        )
+        ttc, gap = time_to_collision_and_gap(self.ego, vehicle)
         event.min_ttc = min(event.min_ttc, ttc)
-        if s > ego_s:
-            event.min_gap = min(event.min_gap, float(s - ego_s - (vehicle.LENGTH + ego.LENGTH) / 2))
+        if gap is not None:
+            event.min_gap = min(event.min_gap, gap)
 
     def summary(self) -> dict:
         ttcs = [e.min_ttc for e in self.cut_ins if np.isfinite(e.min_ttc)]
