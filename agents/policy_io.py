@@ -10,17 +10,26 @@ and checks that the spaces match.
 from __future__ import annotations
 
 import json
+import uuid
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 
+from transfusor_env.checkpoint import WEIGHTS_ID, resolve_name
+from transfusor_env.files import replace_together
+from transfusor_env.limits import MAX_POLICY_LAYERS, MAX_POLICY_UNITS
+
 FORMAT_VERSION = 1
 ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"dqn": DQN, "ppo": PPO}
 WEIGHTS, CONFIG = "policy.safetensors", "policy.json"
+# policy_kwargs a policy.json may carry: JSON values only (no activation classes), checked below.
+POLICY_KWARGS = ("net_arch",)
 
 
 def describe_space(space: gym.Space) -> dict:
@@ -34,7 +43,7 @@ def describe_space(space: gym.Space) -> dict:
 def save_policy(
     model: BaseAlgorithm, folder: str | Path, algo: str, policy_kwargs: dict, training: dict
 ) -> Path:
-    """Write ``policy.safetensors`` and ``policy.json`` into ``folder``.
+    """Write ``policy.safetensors`` and ``policy.json`` into ``folder``, both replaced together.
 
     :param model: the trained SB3 model
     :param folder: destination folder
@@ -43,9 +52,9 @@ def save_policy(
     :param training: how it was trained (command, env id and config, seed, timesteps, wall time)
     """
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    check_policy_kwargs(policy_kwargs, "policy_kwargs")
     state = {name: tensor.detach().cpu().contiguous() for name, tensor in model.policy.state_dict().items()}
-    save_file(state, folder / WEIGHTS)
+    weights_id = uuid.uuid4().hex
     config = {
         "format_version": FORMAT_VERSION,
         "algo": algo,
@@ -54,9 +63,44 @@ def save_policy(
         "observation_space": describe_space(model.observation_space),
         "action_space": describe_space(model.action_space),
         "training": training,
+        WEIGHTS_ID: weights_id,
     }
-    (folder / CONFIG).write_text(json.dumps(config, indent=2, default=str))
+    replace_together(
+        {
+            folder / WEIGHTS: lambda p: save_file(state, p, metadata={WEIGHTS_ID: weights_id}),
+            folder / CONFIG: lambda p: p.write_text(json.dumps(config, indent=2, default=str)),
+        }
+    )
     return folder
+
+
+def _check_layers(layers: object, where: str) -> None:
+    if not (
+        isinstance(layers, list)
+        and len(layers) <= MAX_POLICY_LAYERS
+        and all(type(units) is int and 1 <= units <= MAX_POLICY_UNITS for units in layers)
+    ):
+        raise ValueError(
+            f"{where} must be a list of at most {MAX_POLICY_LAYERS} layer sizes, each an integer in "
+            f"1..{MAX_POLICY_UNITS}, got {layers!r}"
+        )
+
+
+def check_policy_kwargs(policy_kwargs: object, where: str) -> None:
+    """ValueError naming ``where`` unless it is {"net_arch": [sizes] or {"pi": [..], "vf"/"qf": [..]}}."""
+    if not isinstance(policy_kwargs, dict):
+        raise ValueError(f"{where} must be a JSON object, got {policy_kwargs!r}")
+    unknown = sorted(set(policy_kwargs) - set(POLICY_KWARGS))
+    if unknown:
+        raise ValueError(f"{where} has unknown key(s) {unknown}; valid: {', '.join(POLICY_KWARGS)}")
+    net_arch = policy_kwargs.get("net_arch", [])
+    if isinstance(net_arch, dict):
+        if not net_arch or not set(net_arch) <= {"pi", "vf", "qf"}:
+            raise ValueError(f"{where}.net_arch as an object takes the keys pi, vf, qf, got {net_arch!r}")
+        for key, layers in net_arch.items():
+            _check_layers(layers, f"{where}.net_arch.{key}")
+    else:
+        _check_layers(net_arch, f"{where}.net_arch")
 
 
 def shipped_policies() -> dict[str, Path]:
@@ -68,27 +112,56 @@ def shipped_policies() -> dict[str, Path]:
 
 
 def resolve_policy(folder_or_name: str | Path) -> Path:
-    """A policy folder, or the folder of a shipped policy name such as 'ego_dqn_transfusor'."""
+    """A policy folder, or the folder of a shipped policy name such as 'ego_dqn_transfusor'.
+
+    A bare shipped name is the shipped policy even when the working folder holds a folder of that
+    name (a warning then says to write ./NAME): the rule of
+    :func:`transfusor_env.checkpoint.resolve_name`.
+    """
+    shipped = shipped_policies()
+    named = resolve_name(folder_or_name, shipped, "policy")
+    if named is not None:
+        return named
     folder = Path(folder_or_name)
     if folder.is_dir():
         return folder
-    shipped = shipped_policies()
-    if str(folder_or_name) in shipped:
-        return shipped[str(folder_or_name)]
     raise FileNotFoundError(
         f"policy {folder_or_name} is neither a folder nor a shipped policy "
         f"({', '.join(shipped) or 'none shipped'})"
     )
 
 
+def _check_space(description: object, where: str) -> None:
+    valid = isinstance(description, dict) and (
+        (description.get("type") == "Discrete" and type(description.get("n")) is int and description["n"] > 0)
+        or (
+            description.get("type") == "Box"
+            and isinstance(description.get("shape"), list)
+            and all(type(size) is int and size >= 1 for size in description["shape"])
+            and isinstance(description.get("dtype"), str)
+        )
+    )
+    if not valid:
+        raise ValueError(
+            f'{where} must be {{"type": "Discrete", "n": N}} or {{"type": "Box", "shape": [...], '
+            f'"dtype": ...}}, got {description!r}'
+        )
+
+
 def read_policy_config(folder: str | Path) -> dict:
+    """The validated ``policy.json`` of a policy folder or shipped name."""
     folder = resolve_policy(folder)
     for name in (CONFIG, WEIGHTS):
         if not (folder / name).is_file():
             raise FileNotFoundError(
                 f"policy {folder} has no {name} (a policy folder holds {CONFIG} and {WEIGHTS})"
             )
-    config = json.loads((folder / CONFIG).read_text())
+    try:
+        config = json.loads((folder / CONFIG).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise ValueError(f"{folder / CONFIG} is not valid JSON: {error}") from None
+    if not isinstance(config, dict):
+        raise ValueError(f"{folder / CONFIG} must hold a JSON object, got {type(config).__name__}")
     if config.get("format_version") != FORMAT_VERSION:
         raise ValueError(
             f"{folder / CONFIG} has format version {config.get('format_version')}, expected {FORMAT_VERSION}"
@@ -97,6 +170,11 @@ def read_policy_config(folder: str | Path) -> dict:
         raise ValueError(
             f"{folder / CONFIG}: unknown algo {config.get('algo')!r}; valid: {', '.join(ALGORITHMS)}"
         )
+    if config.get("policy") != "MlpPolicy":
+        raise ValueError(f"{folder / CONFIG}: policy must be 'MlpPolicy', got {config.get('policy')!r}")
+    check_policy_kwargs(config.get("policy_kwargs"), f"{folder / CONFIG}: policy_kwargs")
+    for kind in ("observation_space", "action_space"):
+        _check_space(config.get(kind), f"{folder / CONFIG}: {kind}")
     return config
 
 
@@ -117,12 +195,19 @@ def load_policy(folder: str | Path, env: gym.Env) -> BaseAlgorithm:
     model = ALGORITHMS[config["algo"]](
         config["policy"], env, policy_kwargs=config["policy_kwargs"], device="cpu"
     )
-    state = load_file(Path(folder) / WEIGHTS)
+    weights = Path(folder) / WEIGHTS
+    try:
+        state = load_file(weights)
+    except (SafetensorError, OSError, ValueError) as error:
+        raise ValueError(f"{weights} is not a readable safetensors file: {error}") from None
     expected = model.policy.state_dict()
     if set(state) != set(expected) or any(state[k].shape != expected[k].shape for k in state):
         raise ValueError(
             f"policy {folder}: weights do not fit a {config['algo']} policy {config['policy_kwargs']}"
         )
+    bad = sorted(k for k, v in state.items() if not v.is_floating_point() or not torch.isfinite(v).all())
+    if bad:
+        raise ValueError(f"{weights}: tensor(s) {bad[:5]} are not finite floating-point values")
     model.policy.load_state_dict(state)
     return model
 

@@ -14,6 +14,7 @@ safetensors + JSON (``agents.policy_io``) with how it was trained.
 from __future__ import annotations
 
 import argparse
+import ast
 import importlib.util
 import json
 import os
@@ -71,13 +72,43 @@ def load_hyperparams(algo: str, env_id: str, path: Path | None = None) -> dict:
     return dict(entry)
 
 
+def _literal(node: ast.expr, text: str) -> object:
+    """A literal, or a ``dict(key=literal, ...)`` call, from a parsed expression; nothing is run."""
+    if isinstance(node, ast.Call):
+        if not (isinstance(node.func, ast.Name) and node.func.id == "dict") or node.args:
+            raise ValueError(f"policy_kwargs {text!r}: only dict(key=value, ...) calls are allowed")
+        if any(keyword.arg is None for keyword in node.keywords):
+            raise ValueError(f"policy_kwargs {text!r}: dict(**...) is not allowed")
+        return {keyword.arg: _literal(keyword.value, text) for keyword in node.keywords}
+    if isinstance(node, ast.Dict):
+        if any(key is None for key in node.keys):
+            raise ValueError(f"policy_kwargs {text!r}: {{**...}} is not allowed")
+        return {_literal(k, text): _literal(v, text) for k, v in zip(node.keys, node.values, strict=True)}
+    if isinstance(node, (ast.List, ast.Tuple)):
+        return [_literal(element, text) for element in node.elts]
+    try:
+        return ast.literal_eval(node)
+    except ValueError:
+        raise ValueError(
+            f"policy_kwargs {text!r}: {ast.unparse(node)!r} is not a literal (numbers, strings, lists, "
+            "dicts and dict(...) calls only)"
+        ) from None
+
+
 def parse_policy_kwargs(text: str | dict | None) -> dict:
-    """rl-zoo3 writes policy_kwargs as a Python expression such as "dict(net_arch=[256, 256])"."""
+    """rl-zoo3 writes policy_kwargs as a Python expression such as "dict(net_arch=[256, 256])".
+
+    It is parsed, never evaluated: literals and ``dict(key=value)`` calls only.
+    """
     if text is None:
         return {}
     if isinstance(text, dict):
         return text
-    value = eval(text, {"__builtins__": {}}, {"dict": dict})  # our own files; no names but dict
+    try:
+        tree = ast.parse(str(text), mode="eval")
+    except SyntaxError as error:
+        raise ValueError(f"policy_kwargs {text!r} is not a Python expression: {error.msg}") from None
+    value = _literal(tree.body, str(text))
     if not isinstance(value, dict):
         raise ValueError(f"policy_kwargs must describe a dict, got {text!r}")
     return value

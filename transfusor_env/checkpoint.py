@@ -12,18 +12,25 @@ carries as the package ``transfusor_env._shipped``.
 from __future__ import annotations
 
 import json
+import math
 import os
-from dataclasses import dataclass, field
+import uuid
+import warnings
+from collections.abc import Callable
+from dataclasses import MISSING, dataclass, field, fields
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from transfusor_env.diffusion import DiffusionConfig
+from transfusor_env.diffusion import SAMPLERS, DiffusionConfig
+from transfusor_env.files import replace_together
 from transfusor_env.labels import LABELS
+from transfusor_env.limits import MAX_DIFFUSION_STEPS, MAX_GUIDANCE, MAX_MODEL_PARAMETERS, MODEL_SIZE_LIMITS
 from transfusor_env.model.cvae import CVAE, CVAEConfig
 from transfusor_env.model.transfusor import Transfusor, TransfusorConfig
 
@@ -33,6 +40,10 @@ CONFIG_FILE = "config.json"
 MODEL_KINDS = {"transfusor": (Transfusor, TransfusorConfig), "cvae": (CVAE, CVAEConfig)}
 SHIPPED = ("transfusor", "transfusor_paper", "cvae")
 DEFAULT_CHECKPOINT = "transfusor"
+# Written into both files of a checkpoint; a config and weights that do not carry the same id
+# were not saved together.
+WEIGHTS_ID = "weights_id"
+FLOAT_DTYPES = ("F32", "F16", "BF16", "F64")
 
 
 @dataclass
@@ -116,34 +127,170 @@ def shipped_path(name: str = DEFAULT_CHECKPOINT) -> Path:
     return Path(str(resources.files("transfusor_env._shipped") / name))
 
 
+def is_bare_name(text: str | os.PathLike) -> bool:
+    """True for a name without a folder separator ("transfusor"), False for "./transfusor" or "a/b"."""
+    text = os.fspath(text)
+    return not any(separator and separator in text for separator in (os.sep, os.altsep, "/"))
+
+
+def resolve_name(
+    text: str | os.PathLike, shipped: dict[str, Path], what: str
+) -> Path | None:
+    """The shipped-name rule shared by checkpoints and policies; None when ``text`` is a path.
+
+    A bare shipped name (no separator) is the shipped item, even when the working folder holds
+    something of that name (then a warning says to write ``./NAME`` for the local one); a text
+    with a separator, or a bare name that is not shipped, is a path.
+
+    :param text: what the user gave
+    :param shipped: the shipped items by name
+    :param what: "checkpoint" or "policy", for the warning
+    """
+    if not is_bare_name(text) or os.fspath(text) not in shipped:
+        return None
+    name = os.fspath(text)
+    if Path(name).exists():
+        warnings.warn(
+            f"{what} {name!r} is the shipped {what}, not the folder {name} in the working folder; "
+            f"write ./{name} to use that folder",
+            UserWarning,
+            stacklevel=3,
+        )
+    return shipped[name]
+
+
 def resolve(path: str | os.PathLike | None) -> Path:
-    """A checkpoint folder from a path, a shipped name or None (the shipped default)."""
+    """A checkpoint folder from a path, a shipped name or None (the shipped default).
+
+    A bare shipped name always means the shipped checkpoint (see :func:`resolve_name`).
+    """
     if path is None:
         return shipped_path(DEFAULT_CHECKPOINT)
-    if str(path) in SHIPPED and not Path(path).exists():
-        return shipped_path(str(path))
+    shipped = resolve_name(path, {name: shipped_path(name) for name in SHIPPED}, "checkpoint")
+    if shipped is not None:
+        return shipped
     path = Path(path)
     if path.is_file() and path.name in (WEIGHTS_FILE, CONFIG_FILE):
         path = path.parent
     return path
 
 
-def build_model(kind: str, hyperparameters: dict) -> nn.Module:
-    """A freshly initialised model of a kind from its hyper-parameters."""
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _check_fields(values: object, config_class: type, where: str) -> dict:
+    """``values`` as keyword arguments of a config dataclass, each of its field's type, or ValueError."""
+    if not isinstance(values, dict):
+        raise ValueError(f"{where} must be a JSON object, got {type(values).__name__}")
+    # Annotations are strings under `from __future__ import annotations`, classes otherwise.
+    types = {item.name: getattr(item.type, "__name__", item.type) for item in fields(config_class)}
+    unknown = sorted(set(values) - set(types))
+    if unknown:
+        raise ValueError(f"{where} has unknown key(s) {unknown}; valid: {sorted(types)}")
+    required = [item.name for item in fields(config_class) if item.default is item.default_factory is MISSING]
+    missing = [key for key in required if key not in values]
+    if missing:
+        raise ValueError(f"{where} lacks the key(s) {missing}")
+    for key, value in values.items():
+        expected = types[key]
+        if expected == "int" and not _is_int(value):
+            raise ValueError(f"{where}.{key} must be an integer, got {value!r}")
+        if expected == "float" and not _is_number(value):
+            raise ValueError(f"{where}.{key} must be a finite number, got {value!r}")
+        if expected in ("str", "bool") and type(value).__name__ != expected:
+            raise ValueError(f"{where}.{key} must be a {expected}, got {value!r}")
+    return values
+
+
+def build_model(kind: str, hyperparameters: dict, where: str = "hyperparameters") -> nn.Module:
+    """A freshly initialised model of a kind from its (type- and size-checked) hyper-parameters.
+
+    :param kind: ``"transfusor"`` or ``"cvae"``
+    :param hyperparameters: fields of the kind's config dataclass
+    :param where: how error messages name the hyper-parameters (e.g. the config file)
+    """
     if kind not in MODEL_KINDS:
         raise ValueError(f"unknown model kind {kind!r}; valid choices: {', '.join(MODEL_KINDS)}")
     model_class, config_class = MODEL_KINDS[kind]
-    known = set(config_class.__dataclass_fields__)
-    unknown = sorted(set(hyperparameters) - known)
-    if unknown:
-        raise ValueError(f"unknown {kind} hyper-parameters {unknown}; valid: {sorted(known)}")
-    return model_class(config_class(**hyperparameters))
+    _check_fields(hyperparameters, config_class, where)
+    for key, limit in MODEL_SIZE_LIMITS.items():
+        if key in hyperparameters and not -1 < hyperparameters[key] <= limit:
+            raise ValueError(f"{where}.{key} must be in 0..{limit}, got {hyperparameters[key]}")
+    config = config_class(**hyperparameters)
+    fixed = {"tokens": 15, "channels": 2, "num_classes": len(LABELS)}
+    for key, value in fixed.items():
+        if getattr(config, key) != value:
+            raise ValueError(
+                f"{where}.{key} must be {value} (the trajectory format), got {getattr(config, key)}"
+            )
+    return model_class(config)
 
 
-def _atomic_write(path: Path, write) -> None:
-    temporary = path.with_name(path.name + ".tmp")
-    write(temporary)
-    os.replace(temporary, path)
+def check_guidance(guidance: object, where: str = "guidance") -> float:
+    """``guidance`` as a float in 0..MAX_GUIDANCE, or ValueError naming ``where``."""
+    if not _is_number(guidance) or not 0 <= guidance <= MAX_GUIDANCE:
+        raise ValueError(f"{where} must be a number in 0..{MAX_GUIDANCE:g}, got {guidance!r}")
+    return float(guidance)
+
+
+def check_sampling(config: dict, steps: object = None, guidance: object = None, where: str = "") -> None:
+    """Check sampler settings against a checkpoint's config: the limits the sampler itself applies.
+
+    :param config: a validated checkpoint config (:func:`read_config`)
+    :param steps: fast-sampler steps (None: not given); diffusion checkpoints only, 1..K
+    :param guidance: classifier-free guidance weight (None: not given); diffusion checkpoints only
+    :param where: prefix of the setting names in error messages (e.g. ``config["transfusor"]["sampler"]``)
+    """
+    if config["kind"] != "transfusor":
+        given = [name for name, value in (("steps", steps), ("guidance", guidance)) if value is not None]
+        if given:
+            raise ValueError(
+                f"{where}{'/'.join(given)} apply to diffusion checkpoints only; "
+                f"the checkpoint is a {config['kind']}"
+            )
+        return
+    num_steps = config["diffusion"].get("num_steps", DiffusionConfig.num_steps)
+    if steps is not None and (not _is_int(steps) or not 1 <= steps <= num_steps):
+        raise ValueError(
+            f"{where}steps must be an integer in 1..{num_steps} (the checkpoint's diffusion steps), "
+            f"got {steps!r}"
+        )
+    if guidance is not None:
+        check_guidance(guidance, f"{where}guidance")
+
+
+def _check_normalisation(values: object, speed_conditioned: bool, where: str) -> Normalisation:
+    normalisation = Normalisation(**_check_fields(values, Normalisation, where))
+    for key in ("increment_mean", "increment_std"):
+        vector = getattr(normalisation, key)
+        if not (isinstance(vector, list) and len(vector) == 2 and all(map(_is_number, vector))):
+            raise ValueError(f"{where}.{key} must be 2 finite numbers (x, y), got {vector!r}")
+    if min(normalisation.increment_std) <= 0 or normalisation.speed_std <= 0:
+        raise ValueError(f"{where}: increment_std and speed_std must be > 0")
+    if normalisation.time_step <= 0:
+        raise ValueError(f"{where}.time_step must be > 0 s, got {normalisation.time_step}")
+    quantiles = normalisation.speed_quantiles
+    shape_ok = isinstance(quantiles, list) and all(isinstance(row, list) for row in quantiles)
+    if shape_ok and quantiles:
+        rows = np.asarray(quantiles, dtype=object)
+        shape_ok = (
+            rows.ndim == 2
+            and rows.shape[0] == len(LABELS)
+            and rows.shape[1] >= 2
+            and all(map(_is_number, rows.ravel()))
+            and bool(np.all(np.diff(rows.astype(np.float64), axis=1) >= 0))
+        )
+    if not shape_ok or (speed_conditioned and not quantiles):
+        raise ValueError(
+            f"{where}.speed_quantiles must be {len(LABELS)} rows of increasing finite speeds "
+            "(one per class; needed by a speed-conditioned checkpoint)"
+        )
+    return normalisation
 
 
 def save_checkpoint(
@@ -154,8 +301,14 @@ def save_checkpoint(
     diffusion: DiffusionConfig | None = None,
     training: dict | None = None,
     sampling: dict | None = None,
+    also: dict[Path, Callable[[Path], object]] | None = None,
 ) -> Path:
     """Write ``model.safetensors`` and ``config.json`` into a folder; returns the folder.
+
+    Both are written to temporary names first and renamed into place only once both are
+    complete, the config last (:func:`transfusor_env.files.replace_together`); both carry one
+    random ``weights_id``, which loading compares, so a config never pairs silently with weights
+    it was not saved with. A write cut short leaves the previous checkpoint as it was.
 
     :param folder: output folder (created)
     :param model: the model whose weights to store (the EMA copy when training)
@@ -164,14 +317,15 @@ def save_checkpoint(
     :param diffusion: diffusion settings (Transfusor only)
     :param training: how it was trained (command, data, seed, epochs, wall time, machine)
     :param sampling: default sampler settings (sampler, steps, guidance)
+    :param also: more files (path -> writer) replaced in the same group, e.g. the training state
     """
     if kind not in MODEL_KINDS:
         raise ValueError(f"unknown model kind {kind!r}; valid choices: {', '.join(MODEL_KINDS)}")
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
     state = {
         name: tensor.detach().contiguous().clone() for name, tensor in model.state_dict().items()
     }
+    weights_id = uuid.uuid4().hex
     config = {
         "format_version": FORMAT_VERSION,
         "kind": kind,
@@ -181,16 +335,27 @@ def save_checkpoint(
         "labels": list(LABELS),
         "sampling": sampling or {},
         "training": training or {},
+        WEIGHTS_ID: weights_id,
     }
-    _atomic_write(
-        folder / WEIGHTS_FILE, lambda p: save_file(state, str(p), metadata={"kind": kind})
+    replace_together(
+        {
+            folder / WEIGHTS_FILE: lambda p: save_file(
+                state, str(p), metadata={"kind": kind, WEIGHTS_ID: weights_id}
+            ),
+            **(also or {}),
+            folder / CONFIG_FILE: lambda p: p.write_text(json.dumps(config, indent=2) + "\n"),
+        }
     )
-    _atomic_write(folder / CONFIG_FILE, lambda p: p.write_text(json.dumps(config, indent=2) + "\n"))
     return folder
 
 
 def read_config(folder: str | os.PathLike | None) -> dict:
-    """The validated ``config.json`` of a checkpoint folder (or shipped name, or None)."""
+    """The validated ``config.json`` of a checkpoint folder (or shipped name, or None).
+
+    Every value is checked for its type and range (model sizes within
+    :data:`~transfusor_env.limits.MODEL_SIZE_LIMITS`, normalisation finite with std > 0, sampling
+    defaults the sampler accepts); a bad one is a ValueError naming the file and the key.
+    """
     folder = resolve(folder)
     config_path = folder / CONFIG_FILE
     if not config_path.is_file():
@@ -200,8 +365,10 @@ def read_config(folder: str | os.PathLike | None) -> dict:
         )
     try:
         config = json.loads(config_path.read_text())
-    except json.JSONDecodeError as error:
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise ValueError(f"{config_path} is not valid JSON: {error}") from None
+    if not isinstance(config, dict):
+        raise ValueError(f"{config_path} must hold a JSON object, got {type(config).__name__}")
     version = config.get("format_version")
     if version != FORMAT_VERSION:
         raise ValueError(
@@ -215,11 +382,82 @@ def read_config(folder: str | os.PathLike | None) -> dict:
     for key in ("kind", "hyperparameters", "normalisation"):
         if key not in config:
             raise ValueError(f"checkpoint {config_path} lacks the key {key!r}")
+    kind = config["kind"]
+    if kind not in MODEL_KINDS:
+        raise ValueError(f"{config_path}: unknown kind {kind!r}; valid choices: {', '.join(MODEL_KINDS)}")
+    config_class = MODEL_KINDS[kind][1]
+    where = f"{config_path}: hyperparameters"
+    hyperparameters = _check_fields(config["hyperparameters"], config_class, where)
+    speed_conditioned = hyperparameters.get("speed_dim", config_class.speed_dim) > 0
+    _check_normalisation(config["normalisation"], speed_conditioned, f"{config_path}: normalisation")
+    if kind == "transfusor":
+        if not config.get("diffusion"):
+            raise ValueError(f"transfusor checkpoint {config_path} lacks its diffusion settings")
+        diffusion = _check_fields(config["diffusion"], DiffusionConfig, f"{config_path}: diffusion")
+        if not 2 <= diffusion.get("num_steps", DiffusionConfig.num_steps) <= MAX_DIFFUSION_STEPS:
+            raise ValueError(f"{config_path}: diffusion.num_steps must be in 2..{MAX_DIFFUSION_STEPS}")
+        DiffusionConfig(**diffusion)  # its own range checks
+    sampling = config.setdefault("sampling", {})
+    if not isinstance(sampling, dict) or sorted(set(sampling) - {"sampler", "steps", "guidance"}):
+        raise ValueError(
+            f"{config_path}: sampling must be an object of sampler, steps, guidance; got {sampling!r}"
+        )
+    if kind == "transfusor":
+        if "sampler" in sampling and sampling["sampler"] not in SAMPLERS:
+            raise ValueError(
+                f"{config_path}: sampling.sampler {sampling['sampler']!r} is unknown; "
+                f"valid: {', '.join(SAMPLERS)}"
+            )
+        check_sampling(config, sampling.get("steps"), sampling.get("guidance"), f"{config_path}: sampling.")
     return config
+
+
+def _check_weights_header(weights_path: Path, expected: dict[str, torch.Tensor], config: dict) -> None:
+    """Compare the safetensors header (names, shapes, dtypes) with the configured model's tensors.
+
+    Read before the model is built, so a tampered file costs no memory.
+    """
+    try:
+        with safe_open(str(weights_path), "pt") as handle:
+            metadata = handle.metadata() or {}
+            header = {name: handle.get_slice(name) for name in handle.keys()}  # noqa: SIM118
+            shapes = {name: tuple(part.get_shape()) for name, part in header.items()}
+            dtypes = {name: part.get_dtype() for name, part in header.items()}
+    except (SafetensorError, OSError, ValueError) as error:
+        raise ValueError(f"{weights_path} is not a readable safetensors file: {error}") from None
+    if WEIGHTS_ID in config and metadata.get(WEIGHTS_ID) != config[WEIGHTS_ID]:
+        raise ValueError(
+            f"{weights_path} and its {CONFIG_FILE} were not saved together (weights_id "
+            f"{metadata.get(WEIGHTS_ID)!r} vs {config[WEIGHTS_ID]!r}); save the checkpoint again"
+        )
+    missing = sorted(set(expected) - set(shapes))
+    unexpected = sorted(set(shapes) - set(expected))
+    if missing or unexpected:
+        raise ValueError(
+            f"{weights_path} does not match a {config['kind']} with the configured "
+            f"hyper-parameters: missing {missing[:5]}, unexpected {unexpected[:5]}"
+        )
+    wrong = [
+        f"{name}: file {shapes[name]}, model {tuple(tensor.shape)}"
+        for name, tensor in expected.items()
+        if shapes[name] != tuple(tensor.shape)
+    ]
+    if wrong:
+        raise ValueError(f"{weights_path} has tensors of the wrong shape: {'; '.join(wrong[:5])}")
+    not_float = sorted(name for name, dtype in dtypes.items() if dtype not in FLOAT_DTYPES)
+    if not_float:
+        raise ValueError(
+            f"{weights_path}: tensor(s) {not_float[:5]} are not floating point "
+            f"({dtypes[not_float[0]]}); valid: {', '.join(FLOAT_DTYPES)}"
+        )
 
 
 def load_checkpoint(folder: str | os.PathLike | None = None) -> Checkpoint:
     """Load a checkpoint folder, a shipped name or (None) the shipped default.
+
+    The config is validated, the weights file's header compared with the configured shapes
+    (on a model built on the meta device, which allocates nothing), and only then is the model
+    built and the weights loaded and checked for finiteness.
 
     :param folder: checkpoint folder, its config.json, a shipped name or None
     """
@@ -228,35 +466,27 @@ def load_checkpoint(folder: str | os.PathLike | None = None) -> Checkpoint:
     weights_path = folder / WEIGHTS_FILE
     if not weights_path.is_file():
         raise FileNotFoundError(f"checkpoint {folder} has no weights file {WEIGHTS_FILE}")
-    model = build_model(config["kind"], config["hyperparameters"])
-    try:
-        state = load_file(str(weights_path))
-    except Exception as error:  # safetensors raises its own error types for corrupt files
-        raise ValueError(f"{weights_path} is not a readable safetensors file: {error}") from None
-    expected = model.state_dict()
-    missing = sorted(set(expected) - set(state))
-    unexpected = sorted(set(state) - set(expected))
-    if missing or unexpected:
-        raise ValueError(
-            f"{weights_path} does not match a {config['kind']} with the configured "
-            f"hyper-parameters: missing {missing[:5]}, unexpected {unexpected[:5]}"
-        )
-    wrong = [
-        f"{name}: file {tuple(state[name].shape)}, model {tuple(tensor.shape)}"
-        for name, tensor in expected.items()
-        if state[name].shape != tensor.shape
-    ]
-    if wrong:
-        raise ValueError(f"{weights_path} has tensors of the wrong shape: {'; '.join(wrong[:5])}")
+    where = f"{folder / CONFIG_FILE}: hyperparameters"
+    with torch.device("meta"):
+        skeleton = build_model(config["kind"], config["hyperparameters"], where)
+    expected = skeleton.state_dict()
+    parameters = sum(tensor.numel() for tensor in expected.values())
+    if parameters > MAX_MODEL_PARAMETERS:
+        raise ValueError(f"{where} asks for {parameters:,} weights, more than {MAX_MODEL_PARAMETERS:,}")
+    _check_weights_header(weights_path, expected, config)
+    state = load_file(str(weights_path))
+    not_finite = sorted(name for name, tensor in state.items() if not torch.isfinite(tensor).all())
+    if not_finite:
+        raise ValueError(f"{weights_path}: tensor(s) {not_finite[:5]} hold NaN or infinite values")
+    model = build_model(config["kind"], config["hyperparameters"], where)
     model.load_state_dict({name: tensor.to(torch.float32) for name, tensor in state.items()})
     model.eval()
     diffusion = DiffusionConfig(**config["diffusion"]) if config.get("diffusion") else None
-    if config["kind"] == "transfusor" and diffusion is None:
-        raise ValueError(f"transfusor checkpoint {folder} lacks its diffusion settings")
+    speed_conditioned = bool(model.config.speed_conditioned)
     return Checkpoint(
         model=model,
         kind=config["kind"],
-        normalisation=Normalisation(**config["normalisation"]),
+        normalisation=_check_normalisation(config["normalisation"], speed_conditioned, where),
         diffusion=diffusion,
         config=config,
         path=folder,

@@ -13,9 +13,11 @@ varies: the checkpoint records how many there were).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import hashlib
+import io
 import json
 import math
 import os
@@ -32,13 +34,14 @@ from torch.optim.swa_utils import AveragedModel
 from tqdm import tqdm
 
 from transfusor_env.checkpoint import (
+    CONFIG_FILE,
     MODEL_KINDS,
     Normalisation,
-    _atomic_write,
     build_model,
     save_checkpoint,
 )
 from transfusor_env.diffusion import Diffusion, DiffusionConfig
+from transfusor_env.files import atomic_write_text
 from transfusor_env.labels import LABELS
 
 STATE_WEIGHTS = "training_state.safetensors"
@@ -154,6 +157,7 @@ def train(
     resume: bool = False,
     command: str | None = None,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> Path:
     """Train on a lane-change dataset file (all of it: pass the training split's file).
 
@@ -163,6 +167,7 @@ def train(
     :param resume: continue from the training state in ``out``
     :param command: the command line to record (default: sys.argv)
     :param progress: show a tqdm progress bar
+    :param overwrite: start afresh in an ``out`` that holds a checkpoint (else that is an error)
     """
     from transfusor_env.data.dataset import LaneChangeDataset
 
@@ -186,7 +191,21 @@ def train(
         data_info=data_info,
         time_step=float(np.median(dataset.time_step)),
         progress=progress,
+        overwrite=overwrite,
     )
+
+
+def _trim_loss_log(path: Path, epoch: int) -> None:
+    """Keep the header and the rows of epochs 1..epoch: what a run logged after its last checkpoint
+    (cut short by a failed write or a kill) is dropped, so the log and the checkpoint agree."""
+    with path.open(newline="") as handle:
+        rows = list(csv.reader(handle))
+    kept = rows[:1] + [
+        row for row in rows[1:] if len(row) == len(rows[0]) and row[0].isdigit() and int(row[0]) <= epoch
+    ]
+    buffer = io.StringIO()
+    csv.writer(buffer).writerows(kept)
+    atomic_write_text(path, buffer.getvalue())
 
 
 def _optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict, dict]:
@@ -235,6 +254,7 @@ def fit(
     data_info: dict | None = None,
     time_step: float = 0.4,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> Path:
     """Train on arrays: (N, 15, 2) increments in metres and (N,) class indices.
 
@@ -247,6 +267,7 @@ def fit(
     :param data_info: description of the data to record in the checkpoint
     :param time_step: seconds between trajectory points
     :param progress: show a tqdm progress bar
+    :param overwrite: start afresh in an ``out`` that holds a checkpoint (else that is an error)
     """
     increments = np.asarray(increments, dtype=np.float32)
     labels = np.asarray(labels, dtype=np.int64)
@@ -262,6 +283,18 @@ def fit(
     state_json = out / STATE_JSON
     state_weights = out / STATE_WEIGHTS
     saved_state = None
+    if resume and overwrite:
+        raise ValueError("--resume continues the run in --out and --overwrite replaces it: give one")
+    existing = [name for name in (CONFIG_FILE, STATE_JSON, LOSS_LOG) if (out / name).exists()]
+    if existing and not resume:
+        if not overwrite:
+            raise ValueError(
+                f"{out} already holds a training run ({', '.join(existing)}); pass --resume to "
+                "continue it or --overwrite to replace it"
+            )
+        # A fresh run must not be resumable from the old run's state.
+        for name in (STATE_JSON, STATE_WEIGHTS):
+            (out / name).unlink(missing_ok=True)
     if resume:
         if not state_json.is_file() or not state_weights.is_file():
             raise FileNotFoundError(f"--resume: {out} has no {STATE_JSON}/{STATE_WEIGHTS}")
@@ -312,7 +345,6 @@ def fit(
     saved = {"epoch": epoch if resume else None}
 
     def record(final: bool, last_loss: float) -> None:
-        saved["epoch"] = epoch
         wall = elapsed_before + time.perf_counter() - started
         training = {
             "command": command if command is not None else " ".join(sys.argv),
@@ -327,21 +359,11 @@ def fit(
             "machine": machine_info(),
             "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }
-        save_checkpoint(
-            out,
-            ema.module,
-            options.model,
-            normalisation,
-            diffusion_config,
-            training,
-            options.sampling if options.model == "transfusor" else {},
-        )
         tensors = {f"model.{k}": v.detach().clone() for k, v in model.state_dict().items()}
         tensors.update({f"ema.{k}": v.detach().clone() for k, v in ema.state_dict().items()})
         optimizer_tensors, optimizer_groups = _optimizer_tensors(optimizer)
         tensors.update(optimizer_tensors)
         tensors["rng"] = generator.get_state()
-        _atomic_write(state_weights, lambda p: save_file(tensors, str(p)))
         state = {
             "options": dataclasses.asdict(options),
             "normalisation": normalisation.to_json(),
@@ -350,11 +372,35 @@ def fit(
             "wall_time_s": wall,
             **optimizer_groups,
         }
-        _atomic_write(state_json, lambda p: p.write_text(json.dumps(state, indent=2) + "\n"))
+        # One group with the checkpoint: the training state never disagrees with it.
+        training_state = {
+            state_weights: lambda p: save_file(tensors, str(p)),
+            state_json: lambda p: p.write_text(json.dumps(state, indent=2) + "\n"),
+        }
+        try:
+            save_checkpoint(
+                out,
+                ema.module,
+                options.model,
+                normalisation,
+                diffusion_config,
+                training,
+                options.sampling if options.model == "transfusor" else {},
+                also=training_state,
+            )
+        except OSError:
+            # The previous checkpoint stands: the log must not list epochs it lacks.
+            log_file.flush()
+            with contextlib.suppress(OSError):
+                _trim_loss_log(log_path, saved["epoch"] or 0)
+            raise
+        saved["epoch"] = epoch
 
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / LOSS_LOG
     new_log = not (resume and log_path.is_file())
+    if not new_log:
+        _trim_loss_log(log_path, epoch)
     writer = None
     try:
         from torch.utils.tensorboard import SummaryWriter

@@ -1,0 +1,106 @@
+"""Atomic file writes: every file the project writes goes to a temporary name and is renamed into place.
+
+A write cut short (disk full, a signal, an exception in the writer) leaves the previous file as it
+was and no temporary file behind. The temporary file lies in the destination's folder, so the
+final ``os.replace`` is a rename within one file system, which POSIX and Windows make atomic.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+
+def _fsync_file(path: Path) -> None:
+    descriptor = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)
+
+
+def _fsync_folder(folder: Path) -> None:
+    # A rename is durable once its folder is synced; not every platform can open a folder.
+    with contextlib.suppress(OSError):
+        _fsync_file(folder)
+
+
+def temporary_path(path: str | os.PathLike) -> Path:
+    """A new, empty, private file next to ``path``, keeping its suffix (savefig reads the format there)."""
+    path = Path(path)
+    descriptor, name = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=f".tmp{path.suffix}", dir=path.parent)
+    os.close(descriptor)
+    return Path(name)
+
+
+@contextlib.contextmanager
+def staged(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path next to ``path``; on success it is synced and renamed onto ``path``.
+
+    On any exception the temporary file is removed and ``path`` is left untouched.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = temporary_path(path)
+    try:
+        yield temporary
+        _fsync_file(temporary)
+        os.replace(temporary, path)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+    _fsync_folder(path.parent)
+
+
+def atomic_write(path: str | os.PathLike, write: Callable[[Path], object]) -> Path:
+    """Call ``write(temporary_path)`` and rename the result onto ``path``; returns ``path``.
+
+    :param path: destination file (its folder is created)
+    :param write: writes the whole file at the path it is given
+    """
+    path = Path(path)
+    with staged(path) as temporary:
+        write(temporary)
+    return path
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically."""
+    return atomic_write(path, lambda temporary: temporary.write_bytes(data))
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    return atomic_write(path, lambda temporary: temporary.write_text(text, encoding="utf-8"))
+
+
+def replace_together(files: dict[str | os.PathLike, Callable[[Path], object]]) -> None:
+    """Write several files that belong together (weights + config), all or none replaced.
+
+    Every file is first written to its temporary name; only when all have been written are they
+    renamed into place, in the order given, so put the file a reader checks last (the config)
+    last. A failure while writing leaves every old file as it was; the renames themselves do not
+    allocate, so they do not fail for a full disk.
+
+    :param files: destination path -> writer called with a temporary path
+    """
+    staged_files: list[tuple[Path, Path]] = []
+    try:
+        for path, write in files.items():
+            path = Path(path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            temporary = temporary_path(path)
+            staged_files.append((temporary, path))
+            write(temporary)
+            _fsync_file(temporary)
+    except BaseException:
+        for temporary, _ in staged_files:
+            temporary.unlink(missing_ok=True)
+        raise
+    for temporary, path in staged_files:
+        os.replace(temporary, path)
+    for folder in {path.parent for _, path in staged_files}:
+        _fsync_folder(folder)
