@@ -1,14 +1,21 @@
 """The default synthetic corpus: synth -> extract (fixed window) -> split by recording, cached.
 
 Later stages (training, evaluation) use its training and test splits; building it takes about
-a minute on 2 cores and is done once per cache folder.
+a minute on 2 cores and is done once per cache folder. Processes that want it at the same time
+take turns under a file lock; a build happens in a private temporary folder whose complete files
+are then renamed into place, so a reader never sees half a file and no build deletes another's
+work. A cached split that does not load (e.g. a truncated file) is rebuilt, with a warning.
 """
 
 from __future__ import annotations
 
 import os
 import shutil
+import tempfile
+import warnings
 from pathlib import Path
+
+from filelock import FileLock
 
 from transfusor_env.data.dataset import LaneChangeDataset
 from transfusor_env.data.extract import extract_lane_changes
@@ -29,6 +36,46 @@ def split_paths(folder: Path) -> dict[str, Path]:
     return {split: folder / f"{split}.npz" for split in SPLITS}
 
 
+def _cache_problem(paths: dict[str, Path]) -> str | None:
+    """Why the cached splits cannot be used, or None when every one of them loads."""
+    for path in paths.values():
+        try:
+            LaneChangeDataset.load(path)
+        except (ValueError, FileNotFoundError) as error:
+            return str(error)
+    return None
+
+
+def _usable(folder: Path, paths: dict[str, Path], keep_recordings: bool) -> bool:
+    return (
+        all(path.is_file() for path in paths.values())
+        and _cache_problem(paths) is None
+        and (not keep_recordings or (folder / "highd").is_dir())
+    )
+
+
+def _build(folder: Path, keep_recordings: bool) -> None:
+    """Build the corpus in a private folder beside ``folder``, then rename its files into ``folder``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    private = Path(tempfile.mkdtemp(prefix=f".{folder.name}-build-", dir=folder.parent))
+    try:
+        recordings = private / "highd"
+        write_corpus(recordings, DEFAULT_SETTINGS, seed=DEFAULT_SEED)
+        dataset = extract_lane_changes(recordings, window="fixed")
+        train, test = dataset.split_by_recording(TEST_FRACTION, seed=SPLIT_SEED)
+        built = split_paths(private)
+        dataset.save(built["all"])
+        train.save(built["train"])
+        test.save(built["test"])
+        if keep_recordings:
+            shutil.rmtree(folder / "highd", ignore_errors=True)
+            os.replace(recordings, folder / "highd")
+        for split, path in split_paths(folder).items():
+            os.replace(built[split], path)
+    finally:
+        shutil.rmtree(private, ignore_errors=True)
+
+
 def build_default_corpus(folder: str | Path | None = None, keep_recordings: bool = False) -> dict[str, Path]:
     """Write the default corpus's lane changes (all, train, test npz) into ``folder`` unless present.
 
@@ -37,17 +84,21 @@ def build_default_corpus(folder: str | Path | None = None, keep_recordings: bool
     """
     folder = Path(folder) if folder is not None else cache_folder() / "default-corpus"
     paths = split_paths(folder)
-    if all(path.is_file() for path in paths.values()):
+    if _usable(folder, paths, keep_recordings):
         return paths
-    recordings = folder / "highd"
-    write_corpus(recordings, DEFAULT_SETTINGS, seed=DEFAULT_SEED)
-    dataset = extract_lane_changes(recordings, window="fixed")
-    train, test = dataset.split_by_recording(TEST_FRACTION, seed=SPLIT_SEED)
-    dataset.save(paths["all"])
-    train.save(paths["train"])
-    test.save(paths["test"])
-    if not keep_recordings:
-        shutil.rmtree(recordings)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(folder.with_name(f".{folder.name}.lock")):
+        # Another process may have built it while this one waited for the lock.
+        if _usable(folder, paths, keep_recordings):
+            return paths
+        if any(path.exists() for path in paths.values()):
+            problem = _cache_problem(paths)
+            if problem is not None:
+                warnings.warn(
+                    f"the cached default corpus in {folder} is unusable ({problem}); rebuilding it",
+                    stacklevel=2,
+                )
+        _build(folder, keep_recordings)
     return paths
 
 

@@ -8,12 +8,15 @@ seconds after the origin. Increments are point k minus point k-1, the first minu
 from __future__ import annotations
 
 import json
+import zipfile
+import zlib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from transfusor_env.data.labelling import AggressivenessThresholds, table1_rows
+from transfusor_env.files import staged
 from transfusor_env.labels import DIRECTIONS, LABELS, VEHICLE_TYPES, Label
 
 FORMAT_VERSION = 1
@@ -157,8 +160,8 @@ class LaneChangeDataset:
         return table1_rows(self.speed_ratio, self.vehicle_type, self.direction, self.aggressiveness)
 
     def save(self, path: str | Path) -> Path:
+        """Write the dataset as one npz file (to a temporary name, renamed into place); returns ``path``."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         meta = {
             "format_version": FORMAT_VERSION,
             "window": self.window,
@@ -166,7 +169,7 @@ class LaneChangeDataset:
             "thresholds": self.thresholds.to_json() if self.thresholds else [],
             "extraction": self.extraction,
         }
-        with path.open("wb") as handle:
+        with staged(path) as temporary, temporary.open("wb") as handle:
             np.savez_compressed(
                 handle,
                 meta=np.array(json.dumps(meta)),
@@ -182,12 +185,22 @@ class LaneChangeDataset:
         try:
             with np.load(path, allow_pickle=False) as archive:
                 arrays = {name: archive[name] for name in archive.files}
-        except (ValueError, OSError) as error:
-            raise ValueError(f"{path} is not a lane-change dataset npz: {error}") from None
+        except IsADirectoryError:
+            raise ValueError(f"{path} is a folder, not a lane-change dataset npz") from None
+        except PermissionError:
+            raise
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as error:
+            # A truncated or foreign file: numpy and zipfile raise all of these.
+            raise ValueError(f"{path} is not a (complete) lane-change dataset npz: {error}") from None
         missing = [name for name in ("meta", *_ARRAY_FIELDS) if name not in arrays]
         if missing:
             raise ValueError(f"{path} is not a lane-change dataset: missing arrays {missing}")
-        meta = json.loads(str(arrays.pop("meta")))
+        try:
+            meta = json.loads(str(arrays.pop("meta")))
+        except json.JSONDecodeError as error:
+            raise ValueError(f"{path}: its meta array is not valid JSON: {error}") from None
+        if not isinstance(meta, dict) or not {"window", "thresholds", "extraction"} <= set(meta):
+            raise ValueError(f"{path}: its meta array lacks window, thresholds or extraction")
         if meta.get("format_version") != FORMAT_VERSION:
             raise ValueError(
                 f"{path} has dataset format version {meta.get('format_version')}, "
@@ -195,8 +208,20 @@ class LaneChangeDataset:
             )
         if meta.get("labels") != list(LABELS):
             raise ValueError(f"{path} uses class order {meta.get('labels')}, expected {list(LABELS)}")
-        thresholds = AggressivenessThresholds.from_json(meta["thresholds"]) if meta["thresholds"] else None
-        return cls(**arrays, window=meta["window"], thresholds=thresholds, extraction=meta["extraction"])
+        try:
+            stored = meta["thresholds"]
+            thresholds = AggressivenessThresholds.from_json(stored) if stored else None
+            dataset = cls(
+                **{name: arrays[name] for name in _ARRAY_FIELDS},
+                window=meta["window"],
+                thresholds=thresholds,
+                extraction=meta["extraction"],
+            )
+        except (KeyError, TypeError, ValueError) as error:
+            raise ValueError(f"{path} holds an invalid lane-change dataset: {error}") from None
+        if not np.isfinite(dataset.positions).all() or not np.isfinite(dataset.speed_ratio).all():
+            raise ValueError(f"{path}: positions or speed_ratio hold NaN or infinite values")
+        return dataset
 
     @classmethod
     def concatenate(cls, parts: list[LaneChangeDataset]) -> LaneChangeDataset:

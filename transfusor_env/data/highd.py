@@ -17,6 +17,8 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.csv as pa_csv
 
+from transfusor_env.files import staged
+
 FRAME_RATE = 25.0
 
 RECORDING_META_COLUMNS = (
@@ -35,8 +37,9 @@ TRACKS_COLUMNS = (
     "precedingXVelocity", "precedingId", "followingId", "leftPrecedingId", "leftAlongsideId",
     "leftFollowingId", "rightPrecedingId", "rightAlongsideId", "rightFollowingId", "laneId",
 )  # fmt: skip
-# Columns the pipeline computes with: a NaN in one of these is an error, not a guess.
-_TRACKS_NUMERIC_REQUIRED = ("frame", "id", "x", "y", "width", "height", "xVelocity", "yVelocity", "laneId")
+# Columns that hold text; every other column of the three files is numeric, and a missing,
+# non-numeric or non-finite cell there is an error naming the file, the column and the row.
+TEXT_COLUMNS = {"month", "weekDay", "startTime", "upperLaneMarkings", "lowerLaneMarkings", "class"}
 VEHICLE_CLASSES = {"Car": "car", "Truck": "truck"}
 UPPER, LOWER = 1, 2  # drivingDirection: upper carriageway drives toward -x, lower toward +x
 
@@ -70,6 +73,7 @@ class HighDRecording:
 
 
 def _read_csv(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
+    """The file's columns, numeric ones as numbers; a file without data rows is an error."""
     if not path.is_file():
         raise FileNotFoundError(f"highD file {path} does not exist")
     try:
@@ -79,18 +83,30 @@ def _read_csv(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
     missing = [column for column in columns if column not in frame.columns]
     if missing:
         raise ValueError(f"{path} lacks column(s) {', '.join(missing)}")
+    if frame.empty:
+        raise ValueError(f"{path} has a header but no data rows")
+    for column in columns:
+        if column not in TEXT_COLUMNS:
+            frame[column] = _finite_column(frame[column], path, column)
     return frame
 
 
-def _require_no_nan(frame: pd.DataFrame, columns: tuple[str, ...], path: Path) -> None:
-    for column in columns:
-        values = pd.to_numeric(frame[column], errors="coerce")
-        if values.isna().any():
-            first_row = int(np.flatnonzero(values.isna().to_numpy())[0])
-            raise ValueError(
-                f"{path}: column {column} has a missing or non-numeric value "
-                f"(first at data row {first_row + 1})"
-            )
+def _finite_column(values: pd.Series, path: Path, column: str) -> pd.Series:
+    """A numeric column whose every value is finite and fits a float32 (positions are float32)."""
+    numbers = pd.to_numeric(values, errors="coerce")
+    as_float = numbers.to_numpy(dtype=np.float64, na_value=np.nan)
+    bad = ~np.isfinite(as_float) | (np.abs(as_float) > np.finfo(np.float32).max)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise ValueError(
+            f"{path}: column {column} has a missing, non-numeric, infinite or too large value "
+            f"{values.iloc[row]!r} (first at data row {row + 1})"
+        )
+    return numbers
+
+
+def _first_row(mask: np.ndarray) -> int:
+    return int(np.flatnonzero(mask)[0]) + 1
 
 
 def _parse_markings(text: object, path: Path, column: str) -> np.ndarray:
@@ -124,54 +140,87 @@ def _recording_prefix(path: Path) -> Path:
 
 
 def read_recording(path: str | Path) -> HighDRecording:
-    """Read one recording, given as ``DIR/NN`` or the path of one of its three files."""
+    """Read one recording, given as ``DIR/NN`` or the path of one of its three files.
+
+    Every numeric cell must be finite; frameRate > 0; the recordingMeta id must be the NN of the
+    file names; each vehicle's initialFrame, finalFrame and numFrames must match its rows, whose
+    frames are consecutive. A violation is a ValueError naming the file, the column and the row.
+    """
     prefix = _recording_prefix(Path(path))
     tracks_path, tracks_meta_path, recording_meta_path = recording_paths(prefix)
 
     recording_meta_frame = _read_csv(recording_meta_path, RECORDING_META_COLUMNS)
     if len(recording_meta_frame) != 1:
         raise ValueError(f"{recording_meta_path} must have one data row, has {len(recording_meta_frame)}")
-    _require_no_nan(recording_meta_frame, ("id", "frameRate"), recording_meta_path)
     recording_meta = recording_meta_frame.iloc[0]
+    if recording_meta["id"] != int(prefix.name):
+        raise ValueError(
+            f"{recording_meta_path}: column id is {recording_meta['id']!r} (data row 1), but the file "
+            f"name says recording {int(prefix.name)}"
+        )
+    if not recording_meta["frameRate"] > 0:
+        raise ValueError(
+            f"{recording_meta_path}: column frameRate must be > 0 frames per second, got "
+            f"{recording_meta['frameRate']!r} (data row 1)"
+        )
     upper = _parse_markings(recording_meta["upperLaneMarkings"], recording_meta_path, "upperLaneMarkings")
     lower = _parse_markings(recording_meta["lowerLaneMarkings"], recording_meta_path, "lowerLaneMarkings")
 
     tracks_meta = _read_csv(tracks_meta_path, TRACKS_META_COLUMNS)
-    _require_no_nan(tracks_meta, ("id", "width", "height", "drivingDirection"), tracks_meta_path)
     if tracks_meta["id"].duplicated().any():
-        duplicate = int(tracks_meta.loc[tracks_meta["id"].duplicated(), "id"].iloc[0])
-        raise ValueError(f"{tracks_meta_path}: column id repeats vehicle {duplicate}")
-    unknown_classes = sorted(set(tracks_meta["class"].astype(str)) - set(VEHICLE_CLASSES))
-    if unknown_classes:
+        row = _first_row(tracks_meta["id"].duplicated().to_numpy())
         raise ValueError(
-            f"{tracks_meta_path}: column class has unknown value(s) {unknown_classes}; "
-            f"valid: {', '.join(VEHICLE_CLASSES)}"
+            f"{tracks_meta_path}: column id repeats vehicle {tracks_meta['id'].iloc[row - 1]!r} "
+            f"(data row {row})"
         )
-    unknown_directions = sorted(set(tracks_meta["drivingDirection"].astype(int)) - {UPPER, LOWER})
-    if unknown_directions:
+    classes = tracks_meta["class"].astype(str)
+    unknown_classes = ~classes.isin(list(VEHICLE_CLASSES)).to_numpy()
+    if unknown_classes.any():
+        row = _first_row(unknown_classes)
         raise ValueError(
-            f"{tracks_meta_path}: column drivingDirection has unknown value(s) {unknown_directions}; "
+            f"{tracks_meta_path}: column class has unknown value {classes.iloc[row - 1]!r} "
+            f"(first at data row {row}); valid: {', '.join(VEHICLE_CLASSES)}"
+        )
+    unknown_directions = ~tracks_meta["drivingDirection"].isin([UPPER, LOWER]).to_numpy()
+    if unknown_directions.any():
+        row = _first_row(unknown_directions)
+        raise ValueError(
+            f"{tracks_meta_path}: column drivingDirection has unknown value "
+            f"{tracks_meta['drivingDirection'].iloc[row - 1]!r} (first at data row {row}); "
             f"valid: {UPPER} (upper, toward -x), {LOWER} (lower, toward +x)"
         )
+    tracks_meta["drivingDirection"] = tracks_meta["drivingDirection"].astype(np.int64)
     tracks_meta = tracks_meta.set_index("id", drop=False)
     tracks_meta["vehicle_type"] = tracks_meta["class"].map(VEHICLE_CLASSES)
 
     tracks = _read_csv(tracks_path, TRACKS_COLUMNS)
-    _require_no_nan(tracks, _TRACKS_NUMERIC_REQUIRED, tracks_path)
+    for column in ("frame", "id", "laneId"):
+        fractional = (tracks[column] % 1 != 0).to_numpy()
+        if fractional.any():
+            row = _first_row(fractional)
+            raise ValueError(
+                f"{tracks_path}: column {column} must hold integers, got {tracks[column].iloc[row - 1]!r} "
+                f"(first at data row {row})"
+            )
     track_ids = pd.unique(tracks["id"])
-    not_in_meta = np.setdiff1d(track_ids, tracks_meta.index.to_numpy())
-    if not_in_meta.size:
+    not_in_meta = ~np.isin(tracks["id"].to_numpy(), tracks_meta.index.to_numpy())
+    if not_in_meta.any():
+        row = _first_row(not_in_meta)
+        unlisted = pd.unique(tracks["id"].to_numpy()[not_in_meta])[:5].tolist()
         raise ValueError(
-            f"{tracks_path}: column id has vehicle(s) {not_in_meta[:5].tolist()} "
+            f"{tracks_path}: column id has vehicle(s) {unlisted} (first at data row {row}) "
             f"that {tracks_meta_path.name} does not list"
         )
-    without_rows = np.setdiff1d(tracks_meta.index.to_numpy(), track_ids)
-    if without_rows.size:
+    without_rows = ~np.isin(tracks_meta.index.to_numpy(), track_ids)
+    if without_rows.any():
+        row = _first_row(without_rows)
         raise ValueError(
-            f"{tracks_meta_path}: column id lists vehicle(s) {without_rows[:5].tolist()} "
-            f"that have no rows in {tracks_path.name}"
+            f"{tracks_meta_path}: column id lists vehicle(s) {tracks_meta.index[without_rows][:5].tolist()} "
+            f"(first at data row {row}) that have no rows in {tracks_path.name}"
         )
-    tracks = tracks.sort_values(["id", "frame"], kind="stable", ignore_index=True)
+    tracks = tracks.sort_values(["id", "frame"], kind="stable")
+    _check_track_frames(tracks, tracks_meta, tracks_path, tracks_meta_path)
+    tracks = tracks.reset_index(drop=True)
     tracks["x_center"] = tracks["x"] + tracks["width"] / 2
     tracks["y_center"] = tracks["y"] + tracks["height"] / 2
     return HighDRecording(
@@ -183,6 +232,36 @@ def read_recording(path: str | Path) -> HighDRecording:
         upper_markings=upper,
         lower_markings=lower,
     )
+
+
+def _check_track_frames(
+    tracks: pd.DataFrame, tracks_meta: pd.DataFrame, tracks_path: Path, tracks_meta_path: Path
+) -> None:
+    """Each vehicle's rows (sorted by id, frame; index = data row - 1) have consecutive frames that
+    agree with its initialFrame, finalFrame and numFrames."""
+    vehicle = tracks["id"].to_numpy()
+    frame = tracks["frame"].to_numpy()
+    same_vehicle = vehicle[1:] == vehicle[:-1]
+    gap = same_vehicle & (np.diff(frame) != 1)
+    if gap.any():
+        position = int(np.flatnonzero(gap)[0]) + 1
+        row = int(tracks.index[position]) + 1
+        raise ValueError(
+            f"{tracks_path}: column frame of vehicle {vehicle[position]!r} jumps from "
+            f"{frame[position - 1]!r} to {frame[position]!r} (data row {row}); a vehicle's frames "
+            "must be consecutive"
+        )
+    extent = tracks.groupby("id")["frame"].agg(["min", "max", "size"])
+    for column, statistic in (("initialFrame", "min"), ("finalFrame", "max"), ("numFrames", "size")):
+        stated = tracks_meta[column].to_numpy()
+        actual = extent[statistic].reindex(tracks_meta.index).to_numpy()
+        wrong = stated != actual
+        if wrong.any():
+            row = _first_row(wrong)
+            raise ValueError(
+                f"{tracks_meta_path}: column {column} of vehicle {tracks_meta.index[row - 1]!r} is "
+                f"{stated[row - 1]!r} (data row {row}), but {tracks_path.name} has {actual[row - 1]!r}"
+            )
 
 
 def find_recordings(folder: str | Path) -> list[Path]:
@@ -216,7 +295,7 @@ def _write_csv(frame: pd.DataFrame, path: Path) -> None:
     frame[floats] = frame[floats].round(2)
     # highD's files quote nothing, header included.
     options = pa_csv.WriteOptions(include_header=False, quoting_style="none")
-    with path.open("wb") as handle:
+    with staged(path) as temporary, temporary.open("wb") as handle:
         handle.write((",".join(frame.columns) + "\n").encode())
         pa_csv.write_csv(pa.Table.from_pandas(frame, preserve_index=False), handle, options)
 
