@@ -1,0 +1,109 @@
+"""Ray backends: the actor pool, RLlib training and its export to the project's policy format."""
+
+import dataclasses
+import json
+import os
+import sys
+
+import gymnasium as gym
+import highway_env  # noqa: F401  (registers highway-fast-v0)
+import numpy as np
+import pytest
+import torch
+
+ray = pytest.importorskip("ray", reason="the ray extra is not installed")
+
+from agents.policy_io import load_policy  # noqa: E402
+from agents.ray_pool import RayPool  # noqa: E402
+from agents.train_rllib import hidden_layers, main, sb3_state_dict, train_rllib  # noqa: E402
+
+INIT_COUNT = "TRANSFUSOR_TEST_POOL_INITIALISED"
+
+
+def _count_init(tag: str) -> None:
+    os.environ[INIT_COUNT] = str(int(os.environ.get(INIT_COUNT, "0")) + 1)
+
+
+def _square_with_worker(task: int) -> tuple[int, int, int]:
+    return task * task, os.getpid(), int(os.environ.get(INIT_COUNT, "0"))
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    # Workers cannot import this test module: ship its functions by value.
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def test_pool_returns_results_in_task_order_and_initialises_each_worker_once(local_ray):
+    with RayPool(2, _count_init, ("policy",)) as pool:
+        results = list(pool.imap(_square_with_worker, range(12)))
+    assert [value for value, _, _ in results] == [task * task for task in range(12)]
+    assert len({pid for _, pid, _ in results}) == 2  # two worker processes, neither of them this one
+    assert os.getpid() not in {pid for _, pid, _ in results}
+    assert {count for _, _, count in results} == {1}  # the initializer ran once per worker
+
+
+def test_pool_refuses_no_workers():
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        RayPool(0)
+
+
+def test_exported_weights_give_the_rllib_modules_logits_and_values():
+    from ray.rllib.algorithms.ppo.torch.default_ppo_torch_rl_module import DefaultPPOTorchRLModule
+    from ray.rllib.core.columns import Columns
+    from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
+    from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+    from stable_baselines3 import PPO
+
+    env = gym.make("highway-fast-v0")
+    flat = gym.spaces.Box(-np.inf, np.inf, (int(np.prod(env.observation_space.shape)),), np.float32)
+    model_config = DefaultModelConfig(fcnet_hiddens=[16, 8], fcnet_activation="tanh", vf_share_layers=False)
+    module = RLModuleSpec(
+        module_class=DefaultPPOTorchRLModule, observation_space=flat, action_space=env.action_space,
+        model_config=dataclasses.asdict(model_config),
+    ).build()  # fmt: skip
+    rllib_state = {name: tensor.detach().numpy() for name, tensor in module.state_dict().items()}
+    sb3 = PPO("MlpPolicy", env, policy_kwargs={"net_arch": {"pi": [16, 8], "vf": [16, 8]}}, n_steps=8,
+              batch_size=8, device="cpu")  # fmt: skip
+    sb3.policy.load_state_dict(sb3_state_dict(rllib_state, 2))
+
+    observations = torch.rand(7, *env.observation_space.shape) * 2 - 1
+    with torch.no_grad():
+        logits = module.forward_inference({Columns.OBS: observations.flatten(1)})[Columns.ACTION_DIST_INPUTS]
+        values = module.compute_values({Columns.OBS: observations.flatten(1)})
+        distribution = sb3.policy.get_distribution(observations)
+        sb3_values = sb3.policy.predict_values(observations).squeeze(-1)
+    np.testing.assert_allclose(distribution.distribution.logits, torch.log_softmax(logits, -1), atol=1e-6)
+    np.testing.assert_allclose(sb3_values, values, atol=1e-6)
+
+
+def test_hidden_layers_need_one_mlp_shape():
+    assert hidden_layers({"net_arch": {"pi": [256, 256], "vf": [256, 256]}}) == [256, 256]
+    assert hidden_layers({"net_arch": [64]}) == [64]
+    with pytest.raises(ValueError, match="equal pi and vf layers"):
+        hidden_layers({"net_arch": {"pi": [64], "vf": [32]}})
+
+
+def test_tiny_rllib_training_exports_a_policy_that_load_policy_runs(local_ray, tmp_path):
+    tiny = {"n_steps": 32, "n_envs": 1, "batch_size": 32, "n_epochs": 1}
+    tiny["policy_kwargs"] = "dict(net_arch=[16])"
+    folder = train_rllib(
+        "TransfusorHighwayFast-v0", 32, 2, 0, tmp_path, env_config={"duration": 5}, hyperparameters=tiny
+    )
+    record = json.loads((folder / "policy.json").read_text())
+    assert record["algo"] == "ppo" and record["training"]["trainer"] == "rllib"
+    assert record["training"]["env_runners"] == 2 and record["training"]["timesteps"] >= 32
+    assert (folder / "progress.csv").read_text().count("\n") >= 2  # header + one iteration
+    env = gym.make("TransfusorHighwayFast-v0", config={"duration": 5})
+    policy = load_policy(folder, env)
+    observation, _ = env.reset(seed=0)
+    action, _ = policy.predict(observation, deterministic=True)
+    assert env.action_space.contains(int(action))
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    assert main(["--env", "NoSuchHighway-v0", "--timesteps", "10", "--out", str(tmp_path)]) == 2
+    assert "unknown env id 'NoSuchHighway-v0'" in capsys.readouterr().err
