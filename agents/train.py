@@ -114,6 +114,11 @@ def parse_policy_kwargs(text: str | dict | None) -> dict:
     return value
 
 
+def machine_record() -> dict:
+    """Where a training ran, for the policy's record."""
+    return {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()}
+
+
 def tensorboard_folder(out: Path, tensorboard: bool | None) -> str | None:
     """Where SB3 logs TensorBoard events, or None when it should not log.
 
@@ -209,11 +214,7 @@ def train(
         "hyperparameters": {**algo_kwargs, "policy_kwargs": policy_kwargs},
         "wall_time_s": round(wall_time, 1),
         "last_eval_mean_reward": float(callback.last_mean_reward) if callback.n_calls else None,
-        "machine": {
-            "platform": platform.platform(),
-            "cpus": os.cpu_count(),
-            "python": platform.python_version(),
-        },
+        "machine": machine_record(),
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
     return save_policy(model, out, algo, policy_kwargs, training)
