@@ -30,6 +30,7 @@ from transfusor_env.evaluation.protocol import (
     format_csv,
     format_markdown,
     generate,
+    speed_bands,
 )
 from transfusor_env.evaluation.realism import (
     controllability,
@@ -110,6 +111,7 @@ class ReplaySampler:
     kind = "transfusor"
     checkpoint = SimpleNamespace(path="replay", config={})
     default_guidance = 1.0
+    built_in_guidance = None
 
     def __init__(self, source: LaneChangeDataset, speed_conditioned: bool = True) -> None:
         self.source = source
@@ -281,6 +283,27 @@ def test_evaluate_sampler_reports_na_for_classes_without_reference(splits):
         evaluate_sampler(ReplaySampler(train), test.subset(test.labels < 0), train)
 
 
+def test_speed_bands_split_both_sides_by_their_own_initial_speed(splits):
+    _, test = splits
+    bands = {band["band"]: band for band in speed_bands(test.positions, test.labels, test, Protocol())}
+    assert list(bands) == ["<15", "15-25", "25-35", ">35"]
+    assert sum(band["n_reference"] for band in bands.values()) == len(test)
+    for name in ("15-25", "25-35"):  # the tiny data's speeds are 20-35 m/s
+        assert bands[name]["n_reference"] == bands[name]["n_generated"] > 0
+        assert bands[name]["c1"]["1.0"] == bands[name]["c2"]["1.0"] == 1.0
+        assert bands[name]["direction_accuracy"] == 1.0
+    assert bands[">35"]["n_reference"] == 0 and bands[">35"]["c1"]["1.0"] is None
+    assert bands["<15"]["direction_accuracy"] is None
+    # Generated trajectories 2 m to the side cover nothing, in every band.
+    shifted = test.positions + np.array([0.0, 2.0])
+    assert all(band["c1"]["1.0"] in (0.0, None) for band in speed_bands(shifted, test.labels, test, Protocol()))
+    # Generated trajectories all at 30 m/s: only the 25-35 band has generated ones.
+    slow = test.positions.copy()
+    slow[..., 0] = 30.0 * TIME
+    counts = [band["n_generated"] for band in speed_bands(slow, test.labels, test, Protocol())]
+    assert counts == [0, 0, len(test), 0]
+
+
 def test_evaluate_report_cli_and_bad_checkpoint(tmp_path, splits, tiny_checkpoints, capsys):
     train, test = splits
     reference = test.subset(test.labels != int(np.bincount(test.labels, minlength=12).argmax()))
@@ -288,6 +311,9 @@ def test_evaluate_report_cli_and_bad_checkpoint(tmp_path, splits, tiny_checkpoin
     checkpoints = [str(tiny_checkpoints["transfusor"]), str(tiny_checkpoints["cvae"])]
     document = evaluate(checkpoints, reference, train, Protocol(guidance_weights=(1.0,)))
     assert set(document["models"]) == {"transfusor", "cvae"}
+    assert not any(result["default"] for result in document["models"].values())
+    assert [band["band"] for band in document["ceiling"]["speed_bands"]] == ["<15", "15-25", "25-35", ">35"]
+    assert "Per initial-speed band" in format_markdown(document)
     assert "guidance_sweep" not in document["models"]["cvae"]
     markdown, table = format_markdown(document), format_csv(document)
     assert "n/a" in markdown and "data ceiling" in markdown and "different data" in markdown
@@ -334,3 +360,13 @@ def test_figures_write_pngs(tmp_path, splits, tiny_checkpoints):
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="CVAE checkpoint"):
         write_figures(tmp_path / "again", train, transfusor=str(tiny_checkpoints["cvae"]), cvae=None)
+
+
+def test_the_checkpoint_from_checkpoint_loads_is_marked_default(splits):
+    from transfusor_env.checkpoint import DEFAULT_CHECKPOINT
+
+    train, test = splits
+    reference = test.subset(np.flatnonzero(test.labels == np.bincount(test.labels).argmax())[:10])
+    document = evaluate([DEFAULT_CHECKPOINT], reference, train, Protocol(min_per_class=1), sweep=False)
+    assert document["models"][DEFAULT_CHECKPOINT]["default"] is True
+    assert document["targets"]  # about the default model

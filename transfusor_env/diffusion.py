@@ -1,22 +1,14 @@
-"""Noise schedule, training loss, classifier-free guidance and samplers of the Transfusor.
+"""Training loss, classifier-free guidance and sampling of the Transfusor.
 
-The schedulers are those of ``diffusers``, not hand-written ones:
+The schedule (linear betas from 1e-4 to 0.05, the paper's, or cosine) and the three samplers'
+coefficients come from :mod:`transfusor_env.schedule`, computed once per (sampler, steps) and
+kept: ``"ddpm"`` (the paper's ancestral sampler over all K steps, Sigma = beta_k I), ``"ddim"``
+(deterministic, any number of steps) and ``"dpmsolver++"`` (the fast default, second-order
+multistep DPM-Solver++). The same ``alphas_cumprod`` drive the training loss, so there is one
+definition of the schedule. Sample clipping is off: normalised increments are not confined to
+[-1, 1].
 
-- ``"ddpm"``: :class:`diffusers.DDPMScheduler`, the paper's ancestral sampler over all K steps
-  with variance beta_k (``variance_type="fixed_large"``, the paper's Sigma = beta_k I);
-- ``"ddim"``: :class:`diffusers.DDIMScheduler`, deterministic (eta = 0), any number of steps;
-- ``"dpmsolver++"`` (the fast default): :class:`diffusers.DPMSolverMultistepScheduler`, the
-  second-order multistep DPM-Solver++, which needs 10-20 model calls where DDPM needs 100.
-
-Why diffusers: the three samplers are tested against the papers that define them, take the
-same schedule configuration (so training and every sampler share one beta schedule), and their
-per-step cost is a handful of tensor operations on a (batch, 15, 2) array, which is negligible
-next to the denoiser. The schedule is built by diffusers too (``beta_schedule="linear"`` from
-1e-4 to 0.05, or ``"squaredcos_cap_v2"`` for the cosine option) and its ``alphas_cumprod``
-drive the training loss, so there is exactly one definition of the schedule. Sample clipping
-is off: normalised increments are not confined to [-1, 1].
-
-Step indexing: diffusers' timestep t = 0..K-1 is the paper's step k = t + 1; the model sees t.
+Step indexing: timestep t = 0..K-1 is the paper's step k = t + 1; the model sees t.
 The paper's x_K is the initial noise and x_0 the result.
 """
 
@@ -25,11 +17,11 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import torch
-from diffusers import DDIMScheduler, DDPMScheduler, DPMSolverMultistepScheduler
 from torch import nn
 
-SCHEDULES = {"linear": "linear", "cosine": "squaredcos_cap_v2"}
-SAMPLERS = ("ddpm", "ddim", "dpmsolver++")
+from transfusor_env.schedule import SAMPLERS, SCHEDULES, SamplerPlan, alphas_cumprod, make_plan
+
+__all__ = ["SAMPLERS", "SCHEDULES", "Diffusion", "DiffusionConfig"]
 
 
 @dataclass(frozen=True)
@@ -74,29 +66,21 @@ class Diffusion:
 
     def __init__(self, config: DiffusionConfig | None = None) -> None:
         self.config = config or DiffusionConfig()
-        self._scheduler_config = {
-            "num_train_timesteps": self.config.num_steps,
-            "beta_schedule": SCHEDULES[self.config.schedule],
-            "beta_start": self.config.beta_start,
-            "beta_end": self.config.beta_end,
-            "prediction_type": "epsilon",
-        }
-        self.alphas_cumprod = self.make_scheduler("ddpm").alphas_cumprod.float()
+        self.alphas_cumprod = alphas_cumprod(
+            self.config.num_steps, self.config.schedule, self.config.beta_start, self.config.beta_end
+        )
+        self._plans: dict[tuple[str, int | None], SamplerPlan] = {}
 
-    def make_scheduler(self, sampler: str) -> DDPMScheduler | DDIMScheduler | DPMSolverMultistepScheduler:
-        """A fresh diffusers scheduler of this schedule (schedulers keep per-run state).
+    def plan(self, sampler: str, steps: int | None = None) -> SamplerPlan:
+        """The coefficients of a sampler at a step count, computed on first use and kept.
 
         :param sampler: ``"ddpm"``, ``"ddim"`` or ``"dpmsolver++"``
+        :param steps: model calls for ddim/dpmsolver++; ddpm always takes K
         """
-        if sampler == "ddpm":
-            return DDPMScheduler(**self._scheduler_config, variance_type="fixed_large", clip_sample=False)
-        if sampler == "ddim":
-            return DDIMScheduler(**self._scheduler_config, clip_sample=False, set_alpha_to_one=True)
-        if sampler == "dpmsolver++":
-            return DPMSolverMultistepScheduler(
-                **self._scheduler_config, algorithm_type="dpmsolver++", solver_order=2
-            )
-        raise ValueError(f"unknown sampler {sampler!r}; valid choices: {', '.join(SAMPLERS)}")
+        key = (sampler, None if sampler == "ddpm" else steps)
+        if key not in self._plans:
+            self._plans[key] = make_plan(self.alphas_cumprod, sampler, steps)
+        return self._plans[key]
 
     def loss(
         self,
@@ -198,10 +182,9 @@ class Diffusion:
             raise ValueError(f"record_steps {bad} outside 0..{num_steps}")
         if record_steps and sampler != "ddpm":
             raise ValueError("record_steps needs the ddpm sampler, which visits every step")
+        plan = self.plan(sampler, steps)
         batch = class_index.shape[0]
         tokens, channels = model.config.tokens, model.config.channels
-        scheduler = self.make_scheduler(sampler)
-        scheduler.set_timesteps(int(steps))
         if initial_noise is None:
             x = torch.randn((batch, tokens, channels), generator=generator)
         elif initial_noise.shape != (batch, tokens, channels):
@@ -211,12 +194,21 @@ class Diffusion:
         else:
             x = initial_noise.float()
         recorded = {num_steps: x.clone()} if num_steps in record_steps else {}
+        steps_tensor = {t: torch.full((batch,), t, dtype=torch.long) for t in plan.timesteps}
+        denoised_before = None
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bfloat16"):
-            for t in scheduler.timesteps:
-                step = torch.full((batch,), int(t), dtype=torch.long)
-                noise = self.guided_noise(model, x, step, class_index, speed, guidance).float()
-                x = scheduler.step(noise, t, x, generator=generator).prev_sample
-                if int(t) in record_steps:
-                    # after the step at diffusers timestep t the sample is the paper's x_t
-                    recorded[int(t)] = x.clone()
+            for i, t in enumerate(plan.timesteps):
+                noise = self.guided_noise(model, x, steps_tensor[t], class_index, speed, guidance).float()
+                denoised = (x - plan.noise[i] * noise) / plan.signal[i]
+                update = plan.denoised[i] * denoised
+                if plan.keep[i]:
+                    update = update + plan.keep[i] * x
+                if plan.previous[i]:
+                    update = update + plan.previous[i] * denoised_before
+                if plan.fresh[i]:
+                    update = update + plan.fresh[i] * torch.randn(x.shape, generator=generator)
+                x, denoised_before = update, denoised
+                if t in record_steps:
+                    # after the step at timestep t the sample is the paper's x_t
+                    recorded[t] = x.clone()
         return x, recorded

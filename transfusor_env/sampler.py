@@ -82,6 +82,10 @@ class TrajectorySampler:
         self.default_sampler = defaults.get("sampler", "dpmsolver++")
         self.default_steps = defaults.get("steps", 10)
         self.default_guidance = float(defaults.get("guidance", 1.0))
+        # A distilled student (transfusor_env.distill) has its teacher's guidance built into its
+        # one pass per step; guiding it again would not be the weight the user asked for.
+        distillation = checkpoint.config.get("training", {}).get("distillation") or {}
+        self.built_in_guidance: float | None = distillation.get("guidance")
         self.speed_conditioned = bool(self.model.config.speed_conditioned)
         self._mean = torch.tensor(self.normalisation.increment_mean, dtype=torch.float32)
         self._std = torch.tensor(self.normalisation.increment_std, dtype=torch.float32)
@@ -228,6 +232,12 @@ class TrajectorySampler:
                 raise ValueError(f"unknown sampler {sampler!r}; valid choices: {', '.join(SAMPLERS)}")
             if sampler != "ddpm" and steps is None:
                 steps = self.default_steps
+            if self.built_in_guidance is not None and guidance not in (None, 1.0):
+                raise ValueError(
+                    f"checkpoint {self.checkpoint.path} is a distilled student with guidance "
+                    f"{self.built_in_guidance:g} built in: leave guidance None, or sample its "
+                    "teacher for another guidance weight"
+                )
             guidance = self.default_guidance if guidance is None else float(guidance)
             if not np.isfinite(guidance) or guidance < 0:
                 raise ValueError(f"guidance must be a finite scale >= 0, got {guidance}")

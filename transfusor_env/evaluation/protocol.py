@@ -169,6 +169,59 @@ def _coverage_summary(coverages, protocol: Protocol) -> dict:
     }
 
 
+# Initial-speed bands of the per-band report, m/s: (name, low inclusive, high exclusive).
+SPEED_BANDS: tuple[tuple[str, float, float], ...] = (
+    ("<15", 0.0, 15.0),
+    ("15-25", 15.0, 25.0),
+    ("25-35", 25.0, 35.0),
+    (">35", 35.0, float("inf")),
+)
+
+
+def speed_bands(
+    positions: np.ndarray, classes: np.ndarray, reference: LaneChangeDataset, protocol: Protocol
+) -> list[dict]:
+    """Coverage (class mean) and control per initial-speed band.
+
+    Both sides are banded by their own initial speed (the first point over 0.4 s), so the
+    same definition serves speed-conditioned models, labels-only ones and the ceiling; c1 and c2
+    are None where a band lacks generated or reference trajectories.
+
+    :param positions: (n, 15, 2) generated positions in metres
+    :param classes: (n,) their class indices
+    :param reference: the reference lane changes
+    :param protocol: the protocol (thresholds, chunk)
+    """
+    generated_speed = positions[:, 0, 0] / 0.4
+    bands = []
+    for name, low, high in SPEED_BANDS:
+        in_reference = (reference.initial_speed >= low) & (reference.initial_speed < high)
+        in_generated = (generated_speed >= low) & (generated_speed < high)
+        coverages = coverage_by_class(
+            positions[in_generated],
+            classes[in_generated],
+            reference.positions[in_reference],
+            reference.labels[in_reference],
+            protocol.chunk,
+        )
+        means = {threshold_key(t): mean_coverage(coverages, t) for t in protocol.thresholds}
+        control = {"direction_accuracy": None, "aggressiveness_accuracy": None}
+        if in_generated.any():
+            measured = controllability(positions[in_generated], classes[in_generated], reference.thresholds)
+            control = {key: measured[key] for key in control}
+        bands.append(
+            {
+                "band": name,
+                "n_reference": int(in_reference.sum()),
+                "n_generated": int(in_generated.sum()),
+                "c1": {key: mean["c1"] for key, mean in means.items()},
+                "c2": {key: mean["c2"] for key, mean in means.items()},
+                **control,
+            }
+        )
+    return bands
+
+
 def _measure(
     positions: np.ndarray,
     classes: np.ndarray,
@@ -185,6 +238,7 @@ def _measure(
         **feasibility(positions),
         controllability=control,
         wasserstein=wasserstein_by_class(positions, classes, reference.positions, reference.labels),
+        speed_bands=speed_bands(positions, classes, reference, protocol),
     )
     if train is not None:
         # Compare like with like: the first n_reference generated slots of each class give the
@@ -275,9 +329,11 @@ def evaluate_sampler(
         "kind": sampler.kind,
         "speed_conditioned": bool(sampler.speed_conditioned),
         "sampling": dict(sampler.checkpoint.config.get("sampling", {})) if sampler.kind != "cvae" else {},
+        "built_in_guidance": sampler.built_in_guidance,
         **_measure(positions, classes, reference, train, protocol),
     }
-    if sweep and sampler.kind != "cvae" and protocol.guidance_weights:
+    # A distilled student has its guidance built in: there is no weight to sweep.
+    if sweep and sampler.kind != "cvae" and sampler.built_in_guidance is None and protocol.guidance_weights:
         # The checkpoint's default weight was just sampled with the same seed: reuse it.
         known = {float(sampler.default_guidance): (positions, classes)}
         result["guidance_sweep"] = guidance_sweep(sampler, reference, protocol, known)
@@ -354,6 +410,7 @@ def evaluate(
     :param protocol: the protocol; None is the default one
     :param sweep: run the guidance sweep of diffusion checkpoints
     """
+    from transfusor_env.checkpoint import resolve
     from transfusor_env.sampler import TrajectorySampler
 
     protocol = protocol or Protocol()
@@ -373,6 +430,17 @@ def evaluate(
         "ceiling": data_ceiling(reference, train, protocol),
         "paper": {"note": PAPER_NOTE, "cvae": paper_rows("cvae"), "transfusor": paper_rows("transfusor")},
     }
+    # "default" marks the checkpoint TrajectorySampler.from_checkpoint() loads.
+    # "teacher" names the evaluated checkpoint a distilled student was distilled from.
+    default_folder = resolve(None).resolve()
+    folders = {name: Path(sampler.checkpoint.path).resolve() for name, sampler in samplers.items()}
+    for name, sampler in samplers.items():
+        result = document["models"][name]
+        result["default"] = folders[name] == default_folder
+        distilled_from = sampler.checkpoint.config.get("training", {}).get("distillation", {}).get("teacher")
+        if distilled_from is not None:
+            teacher_folder = resolve(distilled_from).resolve()
+            result["teacher"] = next((n for n, f in folders.items() if f == teacher_folder), None)
     document["targets"] = targets(document)
     return document
 
@@ -380,19 +448,32 @@ def evaluate(
 # --- the issue's targets ---------------------------------------------------------------------
 
 TARGET_MIN_REFERENCE = 50
+TARGET_MIN_BAND_REFERENCE = 30
 TARGET_THRESHOLD = "1.0"
+TARGET_TEACHER_GAP = 0.02
 
 
-def targets(document: dict, model: str = "transfusor", baseline: str = "cvae") -> list[dict]:
+def _default_model(models: dict) -> str:
+    marked = [name for name, result in models.items() if result.get("default")]
+    return marked[0] if marked else "transfusor"
+
+
+def targets(
+    document: dict, model: str | None = None, baseline: str = "cvae", teacher: str | None = None
+) -> list[dict]:
     """The issue's targets for ``model`` (when evaluated): ``[{"target", "value", "met"}, ...]``.
 
     :param document: the output of :func:`evaluate`
-    :param model: name of the model the targets are about
+    :param model: name of the model the targets are about; None: the one marked ``default``
     :param baseline: name of the baseline whose mean c1 it must beat
+    :param teacher: name of the model whose coverage it must stay within 0.02 of; None: the
+        evaluated teacher of a distilled ``model``, if there is one
     """
     models = document["models"]
+    model = model or _default_model(models)
     if model not in models:
         return []
+    teacher = teacher or models[model].get("teacher")
     ours, ceiling = models[model], document["ceiling"]
     results = []
     # A speed-conditioned model is also held to the stricter speed-matched ceiling (information).
@@ -416,7 +497,41 @@ def targets(document: dict, model: str = "transfusor", baseline: str = "cvae") -
                         "met": bool(value >= 0.9 * bound),
                     }
                 )
-    if baseline in models:
+    ceiling_bands = {band["band"]: band for band in ceiling.get("speed_bands", [])}
+    for band in ours.get("speed_bands", []):
+        bound_band = ceiling_bands.get(band["band"])
+        if band["n_reference"] < TARGET_MIN_BAND_REFERENCE or bound_band is None:
+            continue
+        for key in ("c1", "c2"):
+            value, bound = band[key][TARGET_THRESHOLD], bound_band[key][TARGET_THRESHOLD]
+            if value is None or bound is None:
+                continue
+            results.append(
+                {
+                    "target": f"speed band {band['band']} m/s {key}@{TARGET_THRESHOLD} m >= 0.9 x ceiling "
+                    f"({0.9 * bound:.3f})",
+                    "value": value,
+                    "met": bool(value >= 0.9 * bound),
+                }
+            )
+    if teacher in models:
+        theirs = {row["label"]: row for row in models[teacher]["rows"]}
+        for row in ours["rows"]:
+            if row["n_reference"] < TARGET_MIN_REFERENCE:
+                continue
+            for key in ("c1", "c2"):
+                value, bound = row[key][TARGET_THRESHOLD], theirs[row["label"]][key][TARGET_THRESHOLD]
+                if value is None or bound is None:
+                    continue
+                results.append(
+                    {
+                        "target": f"{row['label']} {key}@{TARGET_THRESHOLD} m >= teacher {teacher}'s "
+                        f"- {TARGET_TEACHER_GAP} ({bound - TARGET_TEACHER_GAP:.3f})",
+                        "value": value,
+                        "met": bool(value >= bound - TARGET_TEACHER_GAP),
+                    }
+                )
+    if baseline in models and baseline != model:
         mine = ours["mean"][TARGET_THRESHOLD]["c1"]
         theirs = models[baseline]["mean"][TARGET_THRESHOLD]["c1"]
         results.append(
@@ -434,9 +549,9 @@ def targets(document: dict, model: str = "transfusor", baseline: str = "cvae") -
             "met": ours["direction_accuracy"] >= 0.99,
         },
         {
-            "target": "aggressiveness accuracy >= 0.80",
+            "target": "aggressiveness accuracy >= 0.95",
             "value": ours["aggressiveness_accuracy"],
-            "met": ours["aggressiveness_accuracy"] >= 0.80,
+            "met": ours["aggressiveness_accuracy"] >= 0.95,
         },
         {
             "target": "feasible share >= 0.99",
@@ -550,6 +665,23 @@ def format_markdown(document: dict) -> str:
             f"{result['feasible_share']:.3f} | {' | '.join(w1)} | {nearest} | {ratio} |"
         )
     own = ceiling["reference_controllability"]
+    lines += [
+        "",
+        f"**Per initial-speed band** (class-mean c1 / c2 at {TARGET_THRESHOLD} m, direction and "
+        "aggressiveness accuracy; each side banded by its own initial speed; n_ref / n_gen trajectories)",
+        "",
+        "| model | " + " | ".join(f"{band} m/s" for band, _, _ in SPEED_BANDS) + " |",
+        "|---|" + "---:|" * len(SPEED_BANDS),
+    ]
+    for name, result in (*models.items(), ("data ceiling", ceiling)):
+        cells = [
+            f"{_cell(band['c1'][TARGET_THRESHOLD])} / {_cell(band['c2'][TARGET_THRESHOLD])}, "
+            f"{_cell(band['direction_accuracy'])} / {_cell(band['aggressiveness_accuracy'])} "
+            f"({band['n_reference']} / {band['n_generated']})"
+            for band in result["speed_bands"]
+        ]
+        marker = " (default)" if result.get("default") else ""
+        lines.append(f"| {name}{marker} | " + " | ".join(cells) + " |")
     lines += [
         "",
         "Memorisation ratio: median ADE of the generated trajectories to their nearest neighbour in "

@@ -1,0 +1,92 @@
+"""The hand-held schedule and samplers against diffusers' schedulers on the same noise."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from diffusers import DDIMScheduler, DDPMScheduler, DPMSolverMultistepScheduler
+from tiny_models import TINY
+
+from transfusor_env.diffusion import Diffusion, DiffusionConfig
+from transfusor_env.model import Transfusor, TransfusorConfig
+from transfusor_env.schedule import make_plan
+
+
+def diffusers_scheduler(sampler: str, config: DiffusionConfig):
+    common = {
+        "num_train_timesteps": config.num_steps,
+        "beta_schedule": {"linear": "linear", "cosine": "squaredcos_cap_v2"}[config.schedule],
+        "beta_start": config.beta_start,
+        "beta_end": config.beta_end,
+        "prediction_type": "epsilon",
+    }
+    if sampler == "ddpm":
+        return DDPMScheduler(**common, variance_type="fixed_large", clip_sample=False)
+    if sampler == "ddim":
+        return DDIMScheduler(**common, clip_sample=False, set_alpha_to_one=True, timestep_spacing="trailing")
+    return DPMSolverMultistepScheduler(**common, algorithm_type="dpmsolver++", solver_order=2)
+
+
+def diffusers_sample(model, scheduler, steps, x, class_index, generator):
+    scheduler.set_timesteps(steps)
+    for t in scheduler.timesteps:
+        step = torch.full((len(x),), int(t), dtype=torch.long)
+        noise = Diffusion.guided_noise(model, x, step, class_index, None, 2.0)
+        x = scheduler.step(noise, t, x, generator=generator).prev_sample
+    return x
+
+
+@pytest.fixture(scope="module")
+def tiny_denoiser():
+    torch.manual_seed(0)
+    return Transfusor(TransfusorConfig(**TINY)).eval()
+
+
+@pytest.mark.parametrize("schedule", ["linear", "cosine"])
+def test_schedule_matches_diffusers(schedule):
+    config = DiffusionConfig(schedule=schedule)
+    expected = diffusers_scheduler("ddpm", config).alphas_cumprod
+    assert torch.allclose(Diffusion(config).alphas_cumprod, expected, rtol=1e-6, atol=0)
+
+
+@pytest.mark.parametrize(
+    ("sampler", "steps"),
+    [("dpmsolver++", 10), ("dpmsolver++", 4), ("dpmsolver++", 20), ("ddim", 4), ("ddim", 10), ("ddpm", 100)],
+)
+def test_samplers_match_diffusers_on_the_same_noise(tiny_denoiser, sampler, steps):
+    config = DiffusionConfig()
+    diffusion = Diffusion(config)
+    classes = torch.arange(12) % 12
+    x_init = torch.randn((12, 15, 2), generator=torch.Generator().manual_seed(1))
+    ours, _ = diffusion.sample(
+        tiny_denoiser,
+        classes,
+        sampler=sampler,
+        steps=None if sampler == "ddpm" else steps,
+        guidance=2.0,
+        generator=torch.Generator().manual_seed(2),
+        initial_noise=x_init,
+    )
+    with torch.inference_mode():
+        theirs = diffusers_sample(
+            tiny_denoiser,
+            diffusers_scheduler(sampler, config),
+            steps,
+            x_init,
+            classes,
+            torch.Generator().manual_seed(2),
+        )
+    assert diffusion.plan(sampler, None if sampler == "ddpm" else steps).timesteps[0] == 99
+    torch.testing.assert_close(ours, theirs, rtol=1e-4, atol=2e-5)
+
+
+def test_plans_are_computed_once_and_validated():
+    diffusion = Diffusion()
+    assert diffusion.plan("dpmsolver++", 10) is diffusion.plan("dpmsolver++", 10)
+    assert diffusion.plan("ddim", 4).timesteps == (99, 74, 49, 24)
+    with pytest.raises(ValueError, match="valid choices"):
+        make_plan(diffusion.alphas_cumprod, "euler", 4)
+    with pytest.raises(ValueError, match="steps must be in 1..100"):
+        make_plan(diffusion.alphas_cumprod, "ddim", 0)
+    with pytest.raises(ValueError, match="all 100 steps"):
+        make_plan(diffusion.alphas_cumprod, "ddpm", 10)

@@ -1,0 +1,166 @@
+"""The noise schedule and the samplers' per-step coefficients, computed once per sampler.
+
+Three samplers of an epsilon-predicting denoiser, each reduced to the same update, so that one
+loop runs them all:
+
+    x0   = (x - noise_i * eps) / signal_i                      (the denoised estimate)
+    x   <- keep_i * x + denoised_i * x0 + previous_i * x0_prev + fresh_i * z,   z ~ N(0, I)
+
+- ``"ddpm"``: the paper's ancestral sampler over all K steps, variance beta_k (Ho et al. 2020,
+  "fixed_large");
+- ``"ddim"``: deterministic DDIM (eta = 0) on a "trailing" grid of steps (K-1, ..., ending at
+  the clean sample; Lin et al. 2024, Table 2), so that the first step sees the noise level the
+  initial noise has, whatever the number of steps;
+- ``"dpmsolver++"``: the second-order multistep DPM-Solver++ (Lu et al. 2022) on a "linspace"
+  grid, first order at the first and the last step, ending at sigma = 0.
+
+The coefficients are a few dozen floats; they reproduce diffusers' DDPMScheduler,
+DDIMScheduler (``timestep_spacing="trailing"``) and DPMSolverMultistepScheduler on the same
+noise (tests/test_schedule.py compares them), without importing diffusers at run time.
+
+Step indexing: timestep t = 0..K-1 is the paper's step k = t + 1; the model sees t.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+SCHEDULES = ("linear", "cosine")
+SAMPLERS = ("ddpm", "ddim", "dpmsolver++")
+
+
+def alphas_cumprod(num_steps: int, schedule: str, beta_start: float, beta_end: float) -> torch.Tensor:
+    """(K,) float32 cumulative products of 1 - beta_k.
+
+    :param num_steps: K, the number of diffusion steps
+    :param schedule: ``"linear"`` (betas from beta_start to beta_end) or ``"cosine"`` (Nichol
+        and Dhariwal 2021, betas capped at 0.999)
+    :param beta_start: first beta of the linear schedule
+    :param beta_end: last beta of the linear schedule
+    """
+    if schedule == "linear":
+        betas = torch.linspace(beta_start, beta_end, num_steps, dtype=torch.float32)
+    elif schedule == "cosine":
+
+        def alpha_bar(t: float) -> float:
+            return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
+
+        betas = torch.tensor(
+            [
+                min(1 - alpha_bar((i + 1) / num_steps) / alpha_bar(i / num_steps), 0.999)
+                for i in range(num_steps)
+            ],
+            dtype=torch.float32,
+        )
+    else:
+        raise ValueError(f"unknown schedule {schedule!r}; valid choices: {', '.join(SCHEDULES)}")
+    return torch.cumprod(1.0 - betas, dim=0)
+
+
+@dataclass(frozen=True)
+class SamplerPlan:
+    """The model's timesteps and the update coefficients of one sampler at one step count.
+
+    :param sampler: ``"ddpm"``, ``"ddim"`` or ``"dpmsolver++"``
+    :param timesteps: the model's step index at each call, from noisy to clean
+    :param signal: sqrt(alpha_bar) at each call's timestep
+    :param noise: sqrt(1 - alpha_bar) at each call's timestep
+    :param keep: coefficient of the current sample in the update
+    :param denoised: coefficient of this call's denoised estimate
+    :param previous: coefficient of the previous call's denoised estimate (multistep solvers)
+    :param fresh: standard deviation of the fresh noise added (ancestral sampler)
+    """
+
+    sampler: str
+    timesteps: tuple[int, ...]
+    signal: tuple[float, ...]
+    noise: tuple[float, ...]
+    keep: tuple[float, ...]
+    denoised: tuple[float, ...]
+    previous: tuple[float, ...]
+    fresh: tuple[float, ...]
+
+    def __len__(self) -> int:
+        return len(self.timesteps)
+
+
+def trailing_timesteps(num_steps: int, steps: int) -> np.ndarray:
+    """DDIM's "trailing" grid: K-1 first, evenly spaced, the last call one spacing above clean."""
+    return np.round(np.arange(num_steps, 0, -num_steps / steps)).astype(np.int64) - 1
+
+
+def make_plan(alpha_bar: torch.Tensor, sampler: str, steps: int | None = None) -> SamplerPlan:
+    """Coefficients of a sampler over a schedule (float64 arithmetic, float32 schedule).
+
+    :param alpha_bar: (K,) cumulative products of 1 - beta
+    :param sampler: ``"ddpm"`` (always all K steps), ``"ddim"`` or ``"dpmsolver++"``
+    :param steps: model calls of ddim / dpmsolver++ (1..K)
+    """
+    ab = alpha_bar.double().numpy()
+    num_steps = len(ab)
+    if sampler == "ddpm":
+        if steps not in (None, num_steps):
+            raise ValueError(f"the ddpm sampler takes all {num_steps} steps, got steps={steps}")
+        timesteps = np.arange(num_steps - 1, -1, -1)
+        ab_t = ab[timesteps]
+        ab_prev = np.append(ab[timesteps[1:]], 1.0)
+        beta = 1 - ab_t / ab_prev
+        keep = np.sqrt(1 - beta) * (1 - ab_prev) / (1 - ab_t)
+        denoised = np.sqrt(ab_prev) * beta / (1 - ab_t)
+        fresh = np.where(timesteps > 0, np.sqrt(beta), 0.0)
+        return _plan(sampler, timesteps, ab_t, keep, denoised, np.zeros(num_steps), fresh)
+    if sampler not in SAMPLERS:
+        raise ValueError(f"unknown sampler {sampler!r}; valid choices: {', '.join(SAMPLERS)}")
+    if steps is None or not 1 <= int(steps) <= num_steps:
+        raise ValueError(f"steps must be in 1..{num_steps}, got {steps}")
+    steps = int(steps)
+    zeros = np.zeros(steps)
+    if sampler == "ddim":
+        timesteps = trailing_timesteps(num_steps, steps)
+        ab_t = ab[timesteps]
+        ab_prev = np.append(ab[timesteps[1:]], 1.0)
+        # x' = sqrt(ab') x0 + sqrt(1 - ab') eps with eps = (x - sqrt(ab) x0) / sqrt(1 - ab)
+        keep = np.sqrt((1 - ab_prev) / (1 - ab_t))
+        denoised = np.sqrt(ab_prev) - keep * np.sqrt(ab_t)
+        return _plan(sampler, timesteps, ab_t, keep, denoised, zeros, zeros)
+    timesteps = np.linspace(0, num_steps - 1, steps + 1).round()[::-1][:-1].astype(np.int64)
+    ab_t = ab[timesteps]
+    # DPM-Solver++ in (alpha, sigma, lambda = log alpha / sigma); the last step goes to sigma 0
+    alphas = np.append(np.sqrt(ab_t), 1.0)
+    sigmas = np.append(np.sqrt(1 - ab_t), 0.0)
+    lambdas = np.log(alphas[:-1]) - np.log(sigmas[:-1])
+    keep, denoised, previous = np.zeros(steps), np.zeros(steps), np.zeros(steps)
+    for i in range(steps):
+        if i == steps - 1:  # to sigma = 0: the update is the denoised estimate itself
+            denoised[i] = 1.0
+            continue
+        h = lambdas[i + 1] - lambdas[i]
+        phi = -alphas[i + 1] * np.expm1(-h)
+        keep[i] = sigmas[i + 1] / sigmas[i]
+        if i == 0:  # no previous estimate yet
+            denoised[i] = phi
+        else:  # midpoint second-order multistep update, D1 = (x0 - x0_prev) / r
+            half_over_r = 0.5 * h / (lambdas[i] - lambdas[i - 1])
+            denoised[i] = phi * (1 + half_over_r)
+            previous[i] = -phi * half_over_r
+    return _plan(sampler, timesteps, ab_t, keep, denoised, previous, zeros)
+
+
+def _plan(sampler, timesteps, ab_t, keep, denoised, previous, fresh) -> SamplerPlan:
+    def floats(values) -> tuple[float, ...]:
+        return tuple(float(v) for v in values)
+
+    return SamplerPlan(
+        sampler=sampler,
+        timesteps=tuple(int(t) for t in timesteps),
+        signal=floats(np.sqrt(ab_t)),
+        noise=floats(np.sqrt(1 - ab_t)),
+        keep=floats(keep),
+        denoised=floats(denoised),
+        previous=floats(previous),
+        fresh=floats(fresh),
+    )
