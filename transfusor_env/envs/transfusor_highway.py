@@ -18,7 +18,10 @@ from highway_env import utils
 from highway_env.envs.highway_env import HighwayEnv, HighwayEnvFast
 from highway_env.road.road import LaneIndex
 
+from transfusor_env.envs.idm import FastIDMVehicle
 from transfusor_env.envs.label_mix import aggressiveness_probabilities, parse_label_mix
+from transfusor_env.envs.observation import fast_observation
+from transfusor_env.envs.road import LaneIndexedRoad
 from transfusor_env.envs.vehicles import (
     TRUCK_LENGTH,
     CutInEvent,
@@ -28,8 +31,11 @@ from transfusor_env.envs.vehicles import (
     plan_manoeuvre,
 )
 from transfusor_env.labels import Label
+from transfusor_env.limits import MAX_PER_BIN
 
 TRAFFIC_VEHICLE_PATH = f"{TrafficVehicle.__module__}.{TrafficVehicle.__qualname__}"
+# With config["transfusor"]["enabled"] False: highway-env's IDMVehicle, on the accelerated core.
+IDM_VEHICLE_PATH = f"{FastIDMVehicle.__module__}.{FastIDMVehicle.__qualname__}"
 
 TRANSFUSOR_DEFAULTS: dict = {
     "checkpoint": None,  # checkpoint folder or shipped name; None: the shipped speed-conditioned one
@@ -53,6 +59,9 @@ TRANSFUSOR_DEFAULTS: dict = {
         "speed_bin_width": 2.0,  # m/s
         "threads": 1,  # torch CPU threads of the sampler (1 suits vectorised environments)
     },
+    # False: the scene and traffic of highway-v0 / highway-fast-v0 exactly (same episodes for the
+    # same seed and actions), still on the accelerated core; the knobs above are then unused.
+    "enabled": True,
 }
 
 
@@ -92,6 +101,10 @@ def merge_transfusor_config(base: Mapping, override: Mapping) -> dict:
 
 def validate_transfusor_config(section: Mapping) -> None:
     """Raise ValueError naming the first bad value of a complete ``config["transfusor"]``."""
+    if not isinstance(section["enabled"], bool):
+        raise ValueError(
+            f'config["transfusor"]["enabled"] must be True or False, got {section["enabled"]!r}'
+        )
     checkpoint = section["checkpoint"]
     if checkpoint is not None and not isinstance(checkpoint, str):
         raise ValueError(
@@ -118,18 +131,73 @@ def validate_transfusor_config(section: Mapping) -> None:
     _check_number(gap[0], '["cut_in"]["gap"][0]', -50, 500)
     _check_number(gap[1], '["cut_in"]["gap"][1]', gap[0], 500)
     sampler = section["sampler"]
-    steps = sampler["steps"]
-    if isinstance(steps, bool) or not isinstance(steps, int) or not 1 <= steps <= 1000:
-        raise ValueError(
-            f'config["transfusor"]["sampler"]["steps"] must be an int in [1, 1000], got {steps!r}'
-        )
-    if sampler["guidance"] is not None:
-        _check_number(sampler["guidance"], '["sampler"]["guidance"]', 0, 50)
-    for key in ("per_bin", "threads"):
+    for key, high in (("steps", None), ("per_bin", MAX_PER_BIN), ("threads", None)):
         value = sampler[key]
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f'config["transfusor"]["sampler"][{key!r}] must be an int >= 1, got {value!r}')
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1 or (high and value > high):
+            raise ValueError(
+                f'config["transfusor"]["sampler"][{key!r}] must be an int in 1..{high or "inf"}, '
+                f"got {value!r}"
+            )
     _check_number(sampler["speed_bin_width"], '["sampler"]["speed_bin_width"]', 0.1, 20)
+    if section.get("enabled", True):
+        _check_checkpoint(section)
+
+
+def _check_checkpoint(section: Mapping) -> None:
+    """The checkpoint is a diffusion checkpoint that accepts the sampler settings, within the
+    limits the sampler applies itself (read from its config.json: no weights are loaded)."""
+    from transfusor_env.checkpoint import check_sampling, read_config
+
+    where = 'config["transfusor"]["checkpoint"]'
+    try:
+        config = read_config(section["checkpoint"])
+    except (ValueError, FileNotFoundError) as error:
+        raise type(error)(f"{where} {section['checkpoint']!r}: {error}") from None
+    if config["kind"] != "transfusor":
+        raise ValueError(
+            f"{where} {section['checkpoint']!r} is a {config['kind']} checkpoint; the environment "
+            "samples lane changes with a diffusion sampler (steps, guidance): use a transfusor checkpoint"
+        )
+    sampler = section["sampler"]
+    check_sampling(config, sampler["steps"], sampler["guidance"], 'config["transfusor"]["sampler"][{!r}]')
+
+
+# highway-env settings that gym.make accepts but an episode crashes on (or silently mis-runs):
+# key -> (kind, lowest value); the count keys must be integers.
+HIGHWAY_LIMITS: dict[str, tuple[type, float]] = {
+    "lanes_count": (int, 1),
+    "vehicles_count": (int, 0),
+    "controlled_vehicles": (int, 1),
+    "simulation_frequency": (float, 1),
+    "policy_frequency": (float, 0.01),
+    "duration": (float, 0.01),
+    "vehicles_density": (float, 0.01),
+}
+
+
+def validate_highway_config(config: Mapping) -> None:
+    """Raise ValueError naming the first highway-env setting an episode cannot run with."""
+    for key, (kind, low) in HIGHWAY_LIMITS.items():
+        if key not in config:
+            continue
+        value = config[key]
+        number = isinstance(value, (int, float)) and np.isfinite(value)
+        valid = isinstance(value, int) if kind is int else number
+        if isinstance(value, bool) or not valid or value < low:
+            what = "an integer" if kind is int else "a finite number"
+            raise ValueError(f"config[{key!r}] must be {what} >= {low:g}, got {value!r}")
+    if config.get("policy_frequency", 1) > config.get("simulation_frequency", 1):
+        raise ValueError(
+            f"config['policy_frequency'] ({config['policy_frequency']}) must not exceed "
+            f"config['simulation_frequency'] ({config['simulation_frequency']}): each action is simulated "
+            "for simulation_frequency / policy_frequency steps"
+        )
+    lane = config.get("initial_lane_id")
+    lanes = config["lanes_count"]
+    if lane is not None and (isinstance(lane, bool) or not isinstance(lane, int) or not 0 <= lane < lanes):
+        raise ValueError(
+            f"config['initial_lane_id'] must be None or a lane index in 0..{lanes - 1}, got {lane!r}"
+        )
 
 
 @lru_cache(maxsize=4)
@@ -343,6 +411,7 @@ class TransfusorHighwayEnv(HighwayEnv):
                 self.config["transfusor"], config.pop("transfusor")
             )
         super().configure(config)
+        validate_highway_config(self.config)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         # A seeded reset starts a new trajectory bank, so that the episode does not depend on what
@@ -369,7 +438,28 @@ class TransfusorHighwayEnv(HighwayEnv):
             self._bank_key = key
         return self._bank
 
+    def define_spaces(self) -> None:
+        super().define_spaces()
+        self.observation_type = self._make_observation_type()
+        self.observation_space = self.observation_type.space()
+
+    def _make_observation_type(self):
+        """The observation: highway-env's Kinematics in numpy, highway-env's own for other types."""
+        return fast_observation(self, self.config["observation"])
+
+    def _create_road(self) -> None:
+        self.road = self._make_road()
+
+    def _make_road(self) -> LaneIndexedRoad:
+        """highway-env's road for this config, as a lane-indexed road (the accelerated core)."""
+        super()._create_road()
+        return LaneIndexedRoad.from_road(self.road)
+
     def _create_vehicles(self) -> None:
+        if not self.config["transfusor"]["enabled"]:
+            self.planner = None
+            self._create_parent_vehicles()
+            return
         other_type = utils.class_from_path(self.config["other_vehicles_type"])
         if not issubclass(other_type, TrafficVehicle):
             raise ValueError(
@@ -390,6 +480,17 @@ class TransfusorHighwayEnv(HighwayEnv):
                 driven.transfusor_id = index
                 self.road.vehicles[index] = driven
 
+    def _create_parent_vehicles(self) -> None:
+        """highway-v0's traffic: its IDM vehicles (or the configured type, if not the default)."""
+        configured = self.config["other_vehicles_type"]
+        if configured == TRAFFIC_VEHICLE_PATH:
+            # HighwayEnv._create_vehicles reads the type from the config: lend it highway-env's IDM.
+            self.config["other_vehicles_type"] = IDM_VEHICLE_PATH
+        try:
+            HighwayEnv._create_vehicles(self)
+        finally:
+            self.config["other_vehicles_type"] = configured
+
     def _make_truck(self, vehicle: TrafficVehicle) -> None:
         length = float(self.np_random.uniform(*TRUCK_LENGTH))
         lane = vehicle.lane
@@ -404,6 +505,8 @@ class TransfusorHighwayEnv(HighwayEnv):
 
     def _simulate(self, action=None) -> None:
         super()._simulate(action)
+        if not self.config["transfusor"]["enabled"]:
+            return
         # highway-env's ego slides on with its heading after a crash; keep it on the road too.
         for vehicle in self.controlled_vehicles:
             keep_crashed_on_road(vehicle)
@@ -420,7 +523,7 @@ class TransfusorHighwayEnv(HighwayEnv):
         self._episode_speeds.append(float(self.vehicle.speed))
         if terminated or truncated:
             info["episode_summary"] = {
-                **self.planner.summary(),
+                **(self.planner.summary() if self.planner is not None else {}),
                 "crashed": bool(self.vehicle.crashed),
                 "mean_speed": float(np.mean(self._episode_speeds)),
                 "steps": len(self._episode_speeds),

@@ -19,10 +19,11 @@ from dataclasses import dataclass
 
 import numpy as np
 from highway_env.road.road import LaneIndex, Road
-from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from scipy.interpolate import CubicSpline
 
+from transfusor_env.envs.idm import FastIDMVehicle
+from transfusor_env.envs.road import SPHERICAL_PRECHECKS
 from transfusor_env.labels import Label
 
 TRAJECTORY_TIME_STEP = 0.4  # s between the points of a sampled trajectory
@@ -42,7 +43,7 @@ def keep_crashed_on_road(vehicle: Vehicle) -> None:
         vehicle.position = vehicle.lane.position(s, float(np.clip(lateral, -half_width, half_width)))
 
 
-class TrafficVehicle(IDMVehicle):
+class TrafficVehicle(FastIDMVehicle):
     """An IDM/MOBIL vehicle of a type ('car' or 'truck') with a size-aware jam distance."""
 
     vehicle_type = "car"
@@ -80,6 +81,9 @@ class TrafficVehicle(IDMVehicle):
         # highway-env measures gaps centre to centre: add both half lengths to a bumper jam distance.
         gap = super().desired_gap(ego_vehicle, front_vehicle, projected)
         return gap - self.DISTANCE_WANTED + JAM_GAP + (ego_vehicle.LENGTH + front_vehicle.LENGTH) / 2
+
+
+SPHERICAL_PRECHECKS.add(TrafficVehicle._is_colliding)
 
 
 @dataclass
