@@ -54,7 +54,7 @@ def test_default_config_states_every_knob_and_partial_overrides_merge():
             r"unknown aggressiveness 'wild'.*less, normal, over",
         ),
         ({"label_mix": {"bus-left-over": 1}}, r"neither a class"),
-        ({"sampler": {"steps": 0}}, r"steps.*must be an int in \[1, 1000\]"),
+        ({"sampler": {"steps": 0}}, r"steps.*must be an int in 1\.\.inf"),
     ],
 )
 def test_bad_config_is_a_clear_error(section, message):

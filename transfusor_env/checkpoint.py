@@ -238,30 +238,31 @@ def check_guidance(guidance: object, where: str = "guidance") -> float:
     return float(guidance)
 
 
-def check_sampling(config: dict, steps: object = None, guidance: object = None, where: str = "") -> None:
+def check_sampling(config: dict, steps: object = None, guidance: object = None, key: str = "{}") -> None:
     """Check sampler settings against a checkpoint's config: the limits the sampler itself applies.
 
     :param config: a validated checkpoint config (:func:`read_config`)
     :param steps: fast-sampler steps (None: not given); diffusion checkpoints only, 1..K
     :param guidance: classifier-free guidance weight (None: not given); diffusion checkpoints only
-    :param where: prefix of the setting names in error messages (e.g. ``config["transfusor"]["sampler"]``)
+    :param key: how error messages name a setting, e.g. ``'config["transfusor"]["sampler"][{!r}]'``
     """
     if config["kind"] != "transfusor":
-        given = [name for name, value in (("steps", steps), ("guidance", guidance)) if value is not None]
+        settings = (("steps", steps), ("guidance", guidance))
+        given = [key.format(name) for name, value in settings if value is not None]
         if given:
             raise ValueError(
-                f"{where}{'/'.join(given)} apply to diffusion checkpoints only; "
+                f"{' and '.join(given)} apply to diffusion checkpoints only; "
                 f"the checkpoint is a {config['kind']}"
             )
         return
     num_steps = config["diffusion"].get("num_steps", DiffusionConfig.num_steps)
     if steps is not None and (not _is_int(steps) or not 1 <= steps <= num_steps):
         raise ValueError(
-            f"{where}steps must be an integer in 1..{num_steps} (the checkpoint's diffusion steps), "
-            f"got {steps!r}"
+            f"{key.format('steps')} must be an integer in 1..{num_steps} (the checkpoint's diffusion "
+            f"steps), got {steps!r}"
         )
     if guidance is not None:
-        check_guidance(guidance, f"{where}guidance")
+        check_guidance(guidance, key.format("guidance"))
 
 
 def _check_normalisation(values: object, speed_conditioned: bool, where: str) -> Normalisation:
@@ -408,7 +409,8 @@ def read_config(folder: str | os.PathLike | None) -> dict:
                 f"{config_path}: sampling.sampler {sampling['sampler']!r} is unknown; "
                 f"valid: {', '.join(SAMPLERS)}"
             )
-        check_sampling(config, sampling.get("steps"), sampling.get("guidance"), f"{config_path}: sampling.")
+        key = f"{config_path}: sampling.{{}}"
+        check_sampling(config, sampling.get("steps"), sampling.get("guidance"), key)
     return config
 
 

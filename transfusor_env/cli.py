@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import zipfile
 from collections.abc import Sequence
 
 
@@ -23,6 +24,9 @@ def _add_synth(commands: argparse._SubParsersAction) -> None:
         "--recordings", type=int, default=60, help="number of recordings (lane changes scale with it)"
     )
     parser.add_argument("--seed", type=int, default=0, help="random seed")
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace the highD files the folder already holds"
+    )
     parser.set_defaults(handler=_run_synth)
 
 
@@ -32,7 +36,7 @@ def _run_synth(args: argparse.Namespace) -> int:
     from transfusor_env.data.synthetic import DEFAULT_SETTINGS, write_corpus
 
     settings = replace(DEFAULT_SETTINGS, recordings=args.recordings)
-    prefixes = write_corpus(args.out, settings, seed=args.seed)
+    prefixes = write_corpus(args.out, settings, seed=args.seed, overwrite=args.overwrite)
     print(f"wrote {len(prefixes)} highD-format recordings to {args.out}", file=sys.stderr)
     return 0
 
@@ -60,15 +64,25 @@ def _run_extract(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from transfusor_env.data.extract import extract_lane_changes
+    from transfusor_env.data.highd import recording_files
 
+    stem = Path(args.out).with_suffix("")
+    outputs = [Path(args.out)]
+    if args.test_fraction is not None:
+        outputs += [Path(f"{stem}_train.npz"), Path(f"{stem}_test.npz")]
+    inputs = {path.resolve() for path in recording_files(args.highd)}
+    for output in outputs:
+        if output.resolve() in inputs:
+            raise ValueError(f"--out would overwrite the input {output}; choose another file")
+        if output.is_dir():
+            raise ValueError(f"--out {output} is a folder; give an npz file name")
     dataset = extract_lane_changes(args.highd, window=args.window, half_width=args.half_width)
     out = dataset.save(args.out)
     summary = {"out": str(out), "lane_changes": len(dataset), **dataset.extraction}
     if args.test_fraction is not None:
         train, test = dataset.split_by_recording(args.test_fraction, seed=args.split_seed)
-        stem = Path(args.out).with_suffix("")
-        summary["train"] = {"out": str(train.save(f"{stem}_train.npz")), "lane_changes": len(train)}
-        summary["test"] = {"out": str(test.save(f"{stem}_test.npz")), "lane_changes": len(test)}
+        summary["train"] = {"out": str(train.save(outputs[1])), "lane_changes": len(train)}
+        summary["test"] = {"out": str(test.save(outputs[2])), "lane_changes": len(test)}
     if args.json:
         _print_json(summary)
     else:
@@ -142,6 +156,9 @@ def _add_train(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--checkpoint-every", type=int, default=25, help="epochs between checkpoints")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out")
+    parser.add_argument(
+        "--overwrite", action="store_true", help="start afresh in an --out that holds a checkpoint"
+    )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.set_defaults(handler=_run_train)
 
@@ -173,7 +190,13 @@ def _run_train(args: argparse.Namespace) -> int:
     command = "transfusor " + " ".join(sys.argv[1:]) if sys.argv[1:] else None
     try:
         out = train(
-            args.data, args.out, options, resume=args.resume, command=command, progress=not args.no_progress
+            args.data,
+            args.out,
+            options,
+            resume=args.resume,
+            command=command,
+            progress=not args.no_progress,
+            overwrite=args.overwrite,
         )
     except TrainingDiverged as error:
         print(f"transfusor train: {error}", file=sys.stderr)
@@ -211,10 +234,19 @@ def _run_sample(args: argparse.Namespace) -> int:
 
     import numpy as np
 
+    from transfusor_env.checkpoint import check_guidance
+    from transfusor_env.files import atomic_savefig, staged
     from transfusor_env.labels import Label
     from transfusor_env.sampler import TrajectorySampler
 
     label = str(Label.parse(args.label))
+    if args.guidance is not None:
+        check_guidance(args.guidance, "--guidance")
+    out = Path(args.out)
+    out = out if out.suffix == ".npz" else out.with_name(f"{out.name}.npz")  # as numpy names it
+    for path, option in ((out, "--out"), (args.plot, "--plot")):
+        if path is not None and Path(path).is_dir():
+            raise ValueError(f"{option} {path} is a folder; give a file name")
     sampler = TrajectorySampler.from_checkpoint(args.checkpoint)
     positions = sampler.sample(
         label,
@@ -225,11 +257,13 @@ def _run_sample(args: argparse.Namespace) -> int:
         guidance=args.guidance,
         sampler=args.sampler,
     )
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(
-        out, positions=positions, label=np.array(label), checkpoint=np.array(str(sampler.checkpoint.path))
-    )
+    with staged(out) as temporary, temporary.open("wb") as handle:
+        np.savez_compressed(
+            handle,
+            positions=positions,
+            label=np.array(label),
+            checkpoint=np.array(str(sampler.checkpoint.path)),
+        )
     print(f"{len(positions)} trajectories of {label} written to {out}")
     if args.plot:
         import matplotlib
@@ -244,8 +278,7 @@ def _run_sample(args: argparse.Namespace) -> int:
         axes.set_ylabel("y to the left (m)")
         axes.set_title(f"{label}, {sampler.checkpoint.path.name}")
         figure.tight_layout()
-        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
-        figure.savefig(args.plot, dpi=120)
+        atomic_savefig(figure, args.plot, dpi=120)
         plt.close(figure)
         print(f"plot written to {args.plot}")
     return 0
@@ -317,7 +350,6 @@ def _training_split_beside(data: str) -> str:
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
-    from pathlib import Path
 
     from transfusor_env.checkpoint import SHIPPED
     from transfusor_env.data.corpus import build_default_corpus
@@ -329,6 +361,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         format_csv,
         format_markdown,
     )
+    from transfusor_env.files import atomic_write_text
 
     _set_threads(args.threads)
     if args.data is None:
@@ -350,9 +383,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     )
     document["protocol"].update(reference=data, train=train)
     if args.csv:
-        out = Path(args.csv)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(format_csv(document))
+        out = atomic_write_text(args.csv, format_csv(document))
         print(f"transfusor evaluate: coverage rows written to {out}", file=sys.stderr)
     if args.json:
         _print_json(document)
@@ -410,12 +441,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# Errors a user causes with a bad argument or file: one line on stderr and exit status 2.
+# (json.JSONDecodeError is a ValueError; readers turn truncated or foreign files into ValueErrors
+# naming the file, and these catch what the operating system says about a path.)
+USER_ERRORS = (ValueError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError,
+               FileExistsError, zipfile.BadZipFile, EOFError)  # fmt: skip
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.handler(args) or 0)
-    except (ValueError, FileNotFoundError) as error:
-        print(f"transfusor {args.command}: error: {error}", file=sys.stderr)
+    except USER_ERRORS as error:
+        message = str(error).splitlines()[0] if str(error) else type(error).__name__
+        print(f"transfusor {args.command}: error: {message}", file=sys.stderr)
         return 2
 
 

@@ -104,3 +104,17 @@ def replace_together(files: dict[str | os.PathLike, Callable[[Path], object]]) -
         os.replace(temporary, path)
     for folder in {path.parent for _, path in staged_files}:
         _fsync_folder(folder)
+
+
+def atomic_savefig(figure, path: str | os.PathLike, **savefig_kwargs) -> Path:
+    """``figure.savefig`` to ``path`` atomically, in the format of its suffix (PNG without one).
+
+    :param figure: a matplotlib Figure
+    :param path: destination image file
+    :param savefig_kwargs: passed to ``savefig`` (dpi, ...)
+    """
+    path = Path(path)
+    image_format = path.suffix[1:].lower() or "png"
+    with staged(path) as temporary, temporary.open("wb") as handle:
+        figure.savefig(handle, format=image_format, **savefig_kwargs)
+    return path

@@ -44,6 +44,7 @@ VEHICLE_CLASSES = {"Car": "car", "Truck": "truck"}
 UPPER, LOWER = 1, 2  # drivingDirection: upper carriageway drives toward -x, lower toward +x
 
 _RECORDING_FILE = re.compile(r"^(\d+)_recordingMeta\.csv$")
+HIGHD_FILE = re.compile(r"^\d+_(tracks|tracksMeta|recordingMeta)\.csv$")
 
 
 @dataclass
@@ -277,6 +278,13 @@ def find_recordings(folder: str | Path) -> list[Path]:
     if not prefixes:
         raise ValueError(f"{folder} holds no highD recording (no NN_recordingMeta.csv file)")
     return prefixes
+
+
+def recording_files(path: str | Path) -> list[Path]:
+    """The files :func:`read_recordings` reads for a folder or one recording (e.g. to protect them)."""
+    path = Path(path)
+    prefixes = find_recordings(path) if path.is_dir() else [_recording_prefix(path)]
+    return [file for prefix in prefixes for file in recording_paths(prefix)]
 
 
 def read_recordings(path: str | Path) -> Iterator[HighDRecording]:

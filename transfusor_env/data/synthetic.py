@@ -39,6 +39,7 @@ from scipy.signal import lfilter
 from scipy.special import expit, logit
 
 from transfusor_env.data.highd import (
+    HIGHD_FILE,
     LOWER,
     RECORDING_META_COLUMNS,
     TRACKS_COLUMNS,
@@ -827,9 +828,28 @@ def corpus_lane_changes(
     return [[changes[i] for i in part] for part in np.array_split(order, settings.recordings)]
 
 
-def write_corpus(out: str | Path, settings: CorpusSettings = DEFAULT_SETTINGS, seed: int = 0) -> list[Path]:
-    """Write ``settings.recordings`` highD-format recordings into ``out``; returns the recording prefixes."""
+def write_corpus(
+    out: str | Path, settings: CorpusSettings = DEFAULT_SETTINGS, seed: int = 0, overwrite: bool = False
+) -> list[Path]:
+    """Write ``settings.recordings`` highD-format recordings into ``out``; returns the recording prefixes.
+
+    :param out: folder for the NN_*.csv files
+    :param settings: what to generate
+    :param seed: random seed
+    :param overwrite: replace the highD files ``out`` already holds (else they are an error, since
+        old recordings would mix into the new corpus); other files are left alone
+    """
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out} is a file; synth writes recordings into a folder")
+    existing = sorted(p for p in out.glob("*.csv") if HIGHD_FILE.match(p.name)) if out.is_dir() else []
+    if existing and not overwrite:
+        raise ValueError(
+            f"{out} already holds {len(existing)} highD file(s) such as {existing[0].name}; "
+            "choose an empty folder or pass --overwrite to replace them"
+        )
+    for path in existing:
+        path.unlink()
     out.mkdir(parents=True, exist_ok=True)
     root = np.random.SeedSequence(seed)
     plan = corpus_lane_changes(settings, np.random.default_rng(root.spawn(1)[0]))

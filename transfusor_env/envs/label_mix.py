@@ -48,9 +48,10 @@ def _weight(value: object, where: str) -> float:
 
 
 def parse_label_mix(spec: Mapping | None) -> np.ndarray:
-    """Weights over :data:`LABELS` from a per-class or per-factor mix (see the module docstring)."""
+    """Probabilities over :data:`LABELS` (summing to 1) from a per-class or per-factor mix (see the
+    module docstring)."""
     if spec is None:
-        return NATURALISTIC_WEIGHTS.copy()
+        return NATURALISTIC_WEIGHTS / NATURALISTIC_WEIGHTS.sum()
     if not isinstance(spec, Mapping) or not spec:
         raise ValueError(f"label_mix must be None or a non-empty dict, got {spec!r}")
     keys = set(spec)
@@ -80,9 +81,17 @@ def parse_label_mix(spec: Mapping | None) -> np.ndarray:
                     f"nor a factor ({', '.join(FACTORS)})"
                 ) from None
             weights[index] = _weight(value, label)
-    if weights.sum() <= 0:
+    with np.errstate(over="ignore"):  # an overflow is reported below, as an error
+        total = weights.sum()
+    if not np.isfinite(total):
+        raise ValueError(
+            f"label_mix {spec!r}: the weights sum to {total} (float overflow); only their ratios "
+            "matter, so scale them down"
+        )
+    if total <= 0:
         raise ValueError(f"label_mix {spec!r} gives every class weight 0")
-    return weights
+    # Only ratios matter: normalised, the weights' partial sums cannot overflow either.
+    return weights / total
 
 
 def aggressiveness_probabilities(weights: np.ndarray, vehicle_type: str, direction: str) -> np.ndarray | None:

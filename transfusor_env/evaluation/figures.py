@@ -18,6 +18,7 @@ from matplotlib.lines import Line2D
 from scipy.stats import gaussian_kde
 
 from transfusor_env.data.dataset import LaneChangeDataset
+from transfusor_env.files import atomic_savefig
 from transfusor_env.labels import AGGRESSIVENESS, DIRECTIONS, LABELS, VEHICLE_TYPES, Label
 
 LEVEL_COLOURS = {"less": "tab:blue", "normal": "tab:gray", "over": "tab:red"}
@@ -46,10 +47,7 @@ def _with_origin(positions: np.ndarray) -> np.ndarray:
 
 
 def _save(figure: Figure, path: str | os.PathLike, dpi: int) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=dpi)
-    return path
+    return atomic_savefig(figure, path, dpi=dpi)
 
 
 def _level_legend(axes, title: str = "aggressiveness") -> None:
