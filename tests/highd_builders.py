@@ -99,3 +99,14 @@ def write_test_recording(
     return write_recording(
         folder / f"{recording_id:02d}", rows, pd.DataFrame(meta), pd.DataFrame([recording])
     )
+
+
+def write_tiny_recording(folder: Path, recording_id: int = 1) -> Path:
+    """A recording of four lane changes (left and right on both carriageways), 1200 rows."""
+    tracks = [
+        vehicle_track(1, logistic_lane_change(300, 150, 4.0), UPPER, 10.5),
+        vehicle_track(2, logistic_lane_change(300, 140, -4.0), UPPER, 14.5, speed=25.0, first_frame=20),
+        vehicle_track(3, logistic_lane_change(300, 160, 4.0), 2, 27.0, speed=33.0, first_frame=5),
+        vehicle_track(4, logistic_lane_change(300, 150, -4.0), 2, 23.0, length=12.0, first_frame=40),
+    ]
+    return write_test_recording(folder, tracks, recording_id=recording_id, classes={4: "Truck"})

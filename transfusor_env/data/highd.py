@@ -101,9 +101,14 @@ def _finite_column(values: pd.Series, path: Path, column: str) -> pd.Series:
         row = int(np.flatnonzero(bad)[0])
         raise ValueError(
             f"{path}: column {column} has a missing, non-numeric, infinite or too large value "
-            f"{values.iloc[row]!r} (first at data row {row + 1})"
+            f"{_show(values.iloc[row])} (first at data row {row + 1})"
         )
     return numbers
+
+
+def _show(value: object) -> str:
+    """A cell's value for an error message: 7, not np.int64(7)."""
+    return repr(value.item() if isinstance(value, np.generic) else value)
 
 
 def _first_row(mask: np.ndarray) -> int:
@@ -156,13 +161,13 @@ def read_recording(path: str | Path) -> HighDRecording:
     recording_meta = recording_meta_frame.iloc[0]
     if recording_meta["id"] != int(prefix.name):
         raise ValueError(
-            f"{recording_meta_path}: column id is {recording_meta['id']!r} (data row 1), but the file "
+            f"{recording_meta_path}: column id is {_show(recording_meta['id'])} (data row 1), but the file "
             f"name says recording {int(prefix.name)}"
         )
     if not recording_meta["frameRate"] > 0:
         raise ValueError(
             f"{recording_meta_path}: column frameRate must be > 0 frames per second, got "
-            f"{recording_meta['frameRate']!r} (data row 1)"
+            f"{_show(recording_meta['frameRate'])} (data row 1)"
         )
     upper = _parse_markings(recording_meta["upperLaneMarkings"], recording_meta_path, "upperLaneMarkings")
     lower = _parse_markings(recording_meta["lowerLaneMarkings"], recording_meta_path, "lowerLaneMarkings")
@@ -171,7 +176,7 @@ def read_recording(path: str | Path) -> HighDRecording:
     if tracks_meta["id"].duplicated().any():
         row = _first_row(tracks_meta["id"].duplicated().to_numpy())
         raise ValueError(
-            f"{tracks_meta_path}: column id repeats vehicle {tracks_meta['id'].iloc[row - 1]!r} "
+            f"{tracks_meta_path}: column id repeats vehicle {_show(tracks_meta['id'].iloc[row - 1])} "
             f"(data row {row})"
         )
     classes = tracks_meta["class"].astype(str)
@@ -179,7 +184,7 @@ def read_recording(path: str | Path) -> HighDRecording:
     if unknown_classes.any():
         row = _first_row(unknown_classes)
         raise ValueError(
-            f"{tracks_meta_path}: column class has unknown value {classes.iloc[row - 1]!r} "
+            f"{tracks_meta_path}: column class has unknown value {_show(classes.iloc[row - 1])} "
             f"(first at data row {row}); valid: {', '.join(VEHICLE_CLASSES)}"
         )
     unknown_directions = ~tracks_meta["drivingDirection"].isin([UPPER, LOWER]).to_numpy()
@@ -187,7 +192,7 @@ def read_recording(path: str | Path) -> HighDRecording:
         row = _first_row(unknown_directions)
         raise ValueError(
             f"{tracks_meta_path}: column drivingDirection has unknown value "
-            f"{tracks_meta['drivingDirection'].iloc[row - 1]!r} (first at data row {row}); "
+            f"{_show(tracks_meta['drivingDirection'].iloc[row - 1])} (first at data row {row}); "
             f"valid: {UPPER} (upper, toward -x), {LOWER} (lower, toward +x)"
         )
     tracks_meta["drivingDirection"] = tracks_meta["drivingDirection"].astype(np.int64)
@@ -200,8 +205,8 @@ def read_recording(path: str | Path) -> HighDRecording:
         if fractional.any():
             row = _first_row(fractional)
             raise ValueError(
-                f"{tracks_path}: column {column} must hold integers, got {tracks[column].iloc[row - 1]!r} "
-                f"(first at data row {row})"
+                f"{tracks_path}: column {column} must hold integers, got "
+                f"{_show(tracks[column].iloc[row - 1])} (first at data row {row})"
             )
     track_ids = pd.unique(tracks["id"])
     not_in_meta = ~np.isin(tracks["id"].to_numpy(), tracks_meta.index.to_numpy())
@@ -248,8 +253,8 @@ def _check_track_frames(
         position = int(np.flatnonzero(gap)[0]) + 1
         row = int(tracks.index[position]) + 1
         raise ValueError(
-            f"{tracks_path}: column frame of vehicle {vehicle[position]!r} jumps from "
-            f"{frame[position - 1]!r} to {frame[position]!r} (data row {row}); a vehicle's frames "
+            f"{tracks_path}: column frame of vehicle {_show(vehicle[position])} jumps from "
+            f"{_show(frame[position - 1])} to {_show(frame[position])} (data row {row}); a vehicle's frames "
             "must be consecutive"
         )
     extent = tracks.groupby("id")["frame"].agg(["min", "max", "size"])
@@ -260,8 +265,9 @@ def _check_track_frames(
         if wrong.any():
             row = _first_row(wrong)
             raise ValueError(
-                f"{tracks_meta_path}: column {column} of vehicle {tracks_meta.index[row - 1]!r} is "
-                f"{stated[row - 1]!r} (data row {row}), but {tracks_path.name} has {actual[row - 1]!r}"
+                f"{tracks_meta_path}: column {column} of vehicle {_show(tracks_meta.index[row - 1])} is "
+                f"{_show(stated[row - 1])} (data row {row}), but {tracks_path.name} has "
+                f"{_show(actual[row - 1])}"
             )
 
 
