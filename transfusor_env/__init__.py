@@ -8,6 +8,7 @@ __version__ = "0.1.0"
 ENV_IDS = {
     "TransfusorHighway-v0": "transfusor_env.envs.transfusor_highway:TransfusorHighwayEnv",
     "TransfusorHighwayFast-v0": "transfusor_env.envs.transfusor_highway:TransfusorHighwayFastEnv",
+    "TransfusorCutIn-v0": "transfusor_env.envs.cut_in:TransfusorCutInEnv",
 }
 
 

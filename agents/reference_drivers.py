@@ -1,0 +1,97 @@
+"""Reference drivers, usable wherever a policy name goes (``--policy idm``, ``--policy constant``).
+
+Both act through the environment's own action space (a DiscreteMetaAction ego), so that they
+face the same limits as a learned policy:
+
+- ``idm``: the Intelligent Driver Model with the project's bumper-aware gap (TrafficVehicle),
+  its desired speed the ego's speed at the start, its leader the vehicle highway-env's
+  ``Road.neighbour_vehicles`` puts ahead in the ego's lane. Each decision picks the target speed
+  whose tracking gives IDM's acceleration (target = speed + acceleration x the controller's time
+  constant), one step of the target-speed grid at a time; it never changes lanes.
+- ``constant``: keeps its lane and target speed (always IDLE): the floor a policy must beat.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from highway_env.envs.common.action import DiscreteMetaAction
+from highway_env.vehicle.controller import ControlledVehicle
+
+from transfusor_env.envs.vehicles import TrafficVehicle
+
+REFERENCE_DRIVERS: tuple[str, ...] = ("idm", "constant")
+
+
+def _meta_action(env: gym.Env) -> DiscreteMetaAction:
+    action_type = env.unwrapped.action_type
+    if not isinstance(action_type, DiscreteMetaAction) or "SLOWER" not in action_type.actions_indexes:
+        raise ValueError(
+            f"reference drivers act through a DiscreteMetaAction with speed actions, "
+            f"the environment has {type(action_type).__name__}"
+        )
+    return action_type
+
+
+class ConstantDriver:
+    """Holds its lane and target speed.
+
+    :param env: the environment it drives in
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        self.idle = _meta_action(env).actions_indexes["IDLE"]
+
+    def __call__(self, observation: np.ndarray) -> int:
+        return self.idle
+
+
+class IDMDriver:
+    """IDM through the meta actions (see the module docstring).
+
+    :param env: the environment it drives in (its ego is read from ``env.unwrapped.vehicle``)
+    :param desired_speed: IDM's desired speed in m/s; None: the ego's speed at the first decision
+        of each episode
+    """
+
+    def __init__(self, env: gym.Env, desired_speed: float | None = None) -> None:
+        self.env = env.unwrapped
+        indexes = _meta_action(env).actions_indexes
+        self.idle, self.faster, self.slower = indexes["IDLE"], indexes["FASTER"], indexes["SLOWER"]
+        self.desired_speed = desired_speed
+        self._episode_speed: tuple[int, float] | None = None
+
+    def _desired(self, ego) -> float:
+        if self.desired_speed is not None:
+            return self.desired_speed
+        # A new episode is a new ego object: take its starting speed.
+        if self._episode_speed is None or self._episode_speed[0] != id(ego):
+            self._episode_speed = (id(ego), float(ego.speed))
+        return self._episode_speed[1]
+
+    def acceleration(self) -> float:
+        """IDM's acceleration for the ego now, m/s^2."""
+        road, ego = self.env.road, self.env.vehicle
+        front, _ = road.neighbour_vehicles(ego, ego.lane_index)
+        model = TrafficVehicle(road, ego.position, ego.heading, ego.speed, target_speed=self._desired(ego))
+        model.LENGTH, model.WIDTH = ego.LENGTH, ego.WIDTH
+        return float(np.clip(model.acceleration(model, front), -model.ACC_MAX, model.ACC_MAX))
+
+    def __call__(self, observation: np.ndarray) -> int:
+        ego = self.env.vehicle
+        wanted = ego.speed + self.acceleration() * ControlledVehicle.TAU_ACC
+        wanted_index, current = ego.speed_to_index(wanted), ego.speed_index
+        if wanted_index < current:
+            return self.slower
+        if wanted_index > current:
+            return self.faster
+        return self.idle
+
+
+def reference_driver(name: str, env: gym.Env):
+    """The reference driver ``name`` ('idm' or 'constant') on ``env``: a callable observation -> action."""
+    if name == "idm":
+        return IDMDriver(env)
+    if name == "constant":
+        return ConstantDriver(env)
+    raise ValueError(f"unknown reference driver {name!r}; valid: {', '.join(REFERENCE_DRIVERS)}")

@@ -1,0 +1,435 @@
+"""TransfusorCutIn-v0: exactly one controlled cut-in per episode, measured as one event.
+
+UN Regulation 157 (ALKS) defines a cut-in by the bumper gap and the relative speed (cutter minus
+ego) at the start of the cutting vehicle's lateral movement, plus its lateral motion. Here the
+episode's gap and relative speed hold exactly at that moment (the episode's start), and the
+lateral motion is the label's: a Transfusor trajectory of the label, sampled at the cutter's
+speed and taken from the point where it starts to move sideways, or, for the label
+``highway-env``, highway-env's own lane-change controller (the one MOBIL uses). The cutter is of
+the label's vehicle type and starts in the lane beside the ego's (right of it for a left change).
+The rest is TransfusorHighway traffic with lane changes off, so that this cut-in is the only one;
+the ego's lane is clear ahead of the cutter and around both.
+
+The episode ends at the ego's crash, or ``settle_time`` seconds after the cutter is centred in
+the ego's lane. ``info["cut_in"]`` reports the event: label, gap and relative speed at the start,
+minimum 2D TTC, minimum gap, peak ego deceleration, time with TTC below 1.5 s, and whether the ego
+collided with the cutter or with another vehicle.
+
+The benchmark's ego acts through DiscreteMetaAction with target speeds 0, 5, .., 30 m/s (the
+default 20, 25, 30 cannot slow for a slower cutter), 2.5 decisions per second (the dataset's
+0.4 s step) and a 10 Hz simulation.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+from highway_env import utils
+
+from transfusor_env.envs.transfusor_highway import (
+    LaneChangePlanner,
+    TransfusorHighwayEnv,
+    time_to_collision_and_gap,
+)
+from transfusor_env.envs.vehicles import (
+    TRUCK_LENGTH,
+    CutInEvent,
+    TrafficVehicle,
+    TransfusorVehicle,
+    plan_manoeuvre,
+)
+from transfusor_env.labels import AGGRESSIVENESS, LABELS, Label
+
+HIGHWAY_ENV_LABEL = "highway-env"  # the cut-in by highway-env's lane-change controller
+CUT_IN_LABELS: tuple[str, ...] = (*LABELS, HIGHWAY_ENV_LABEL)
+LEVELS: tuple[str, ...] = (*AGGRESSIVENESS, HIGHWAY_ENV_LABEL)  # aggressiveness of a cut-in label
+TARGET_SPEEDS: tuple[float, ...] = tuple(float(v) for v in range(0, 35, 5))  # m/s, the ego's actions
+LATERAL_ONSET = 0.1  # m toward the target lane: a sampled trajectory's lateral movement starts here
+TTC_THRESHOLD = 1.5  # s; time spent below it is reported
+CENTRED = 0.1  # m from the target lane's centre: highway-env's controller has completed the change
+CLEAR_BEHIND, CLEAR_AHEAD = 30.0, 150.0  # m cleared of background traffic around the scenario
+
+CUT_IN_SCENARIO_DEFAULTS: dict = {
+    "label": None,  # class string, "highway-env", a list (uniform) or a dict label -> weight; None: all 13
+    "gap": [5.0, 40.0],  # m bumper to bumper at the start of the lateral movement; a number or [min, max]
+    "relative_speed": [-10.0, 0.0],  # m/s, cutter minus ego, at that moment; a number or [min, max]
+    "ego_speed": 25.0,  # m/s of the ego at the start
+    "settle_time": 3.0,  # s the episode goes on after the cutter is centred in the ego's lane
+    "truck_length": 14.0,  # m, the length of a truck cutter (one length: exposure stays controlled)
+}
+
+
+def label_level(label: str) -> str:
+    """The aggressiveness of a cut-in label ('less', 'normal', 'over' or 'highway-env')."""
+    return HIGHWAY_ENV_LABEL if label == HIGHWAY_ENV_LABEL else Label.parse(label).aggressiveness
+
+
+def label_vehicle_type(label: str) -> str:
+    """The cutter's vehicle type: highway-env's controller drives a car."""
+    return "car" if label == HIGHWAY_ENV_LABEL else Label.parse(label).vehicle_type
+
+
+def _range(value, name: str, low: float, high: float) -> tuple[float, float]:
+    where = f'config["cut_in_scenario"][{name!r}]'
+    values = [value] * 2 if not isinstance(value, (list, tuple)) else list(value)
+    if len(values) != 2:
+        raise ValueError(f"{where} must be a number or [min, max], got {value!r}")
+    for v in values:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or not low <= v <= high:
+            raise ValueError(f"{where} must be numbers in [{low:g}, {high:g}], got {value!r}")
+    if values[0] > values[1]:
+        raise ValueError(f"{where} must be [min, max] with min <= max, got {value!r}")
+    return float(values[0]), float(values[1])
+
+
+def _number(value, name: str, low: float, high: float) -> float:
+    if isinstance(value, (list, tuple)):
+        raise ValueError(f'config["cut_in_scenario"][{name!r}] must be a number, got {value!r}')
+    return _range(value, name, low, high)[0]
+
+
+def _canonical_label(label) -> str:
+    if label == HIGHWAY_ENV_LABEL:
+        return label
+    try:
+        return str(Label.parse(label))
+    except ValueError:
+        raise ValueError(
+            f'config["cut_in_scenario"]["label"] has unknown label {label!r}; valid: {", ".join(CUT_IN_LABELS)}'
+        ) from None
+
+
+@dataclass(frozen=True)
+class CutInScenario:
+    """A validated ``config["cut_in_scenario"]``: what each episode's cut-in draws from.
+
+    :param labels: the labels a cut-in may have
+    :param weights: their probabilities (sum 1)
+    :param gap: (min, max) bumper gap in m at the start of the lateral movement
+    :param relative_speed: (min, max) cutter speed minus ego speed in m/s at that moment
+    :param ego_speed: the ego's speed at the start, m/s
+    :param settle_time: s the episode lasts after the cut-in is complete
+    :param truck_length: m, length of a truck cutter
+    """
+
+    labels: tuple[str, ...]
+    weights: tuple[float, ...]
+    gap: tuple[float, float]
+    relative_speed: tuple[float, float]
+    ego_speed: float
+    settle_time: float
+    truck_length: float
+    config: dict = field(compare=False, repr=False, default_factory=dict)
+
+    @classmethod
+    def from_config(cls, section: Mapping) -> CutInScenario:
+        """Validate a complete section (every key of :data:`CUT_IN_SCENARIO_DEFAULTS`)."""
+        label = section["label"]
+        if label is None:
+            labels, weights = list(CUT_IN_LABELS), [1.0] * len(CUT_IN_LABELS)
+        elif isinstance(label, str):
+            labels, weights = [label], [1.0]
+        elif isinstance(label, Mapping):
+            labels, weights = list(label), list(label.values())
+        elif isinstance(label, (list, tuple)):
+            labels, weights = list(label), [1.0] * len(label)
+        else:
+            raise ValueError(
+                'config["cut_in_scenario"]["label"] must be None, a label, a list of labels or a dict '
+                f"label -> weight, got {label!r}"
+            )
+        labels = [_canonical_label(name) for name in labels]
+        if not labels or len(set(labels)) != len(labels):
+            raise ValueError(f'config["cut_in_scenario"]["label"] must name distinct labels, got {label!r}')
+        for w in weights:
+            if isinstance(w, bool) or not isinstance(w, (int, float)) or not np.isfinite(w) or w < 0:
+                raise ValueError(f'config["cut_in_scenario"]["label"] weights must be >= 0, got {label!r}')
+        if sum(weights) <= 0:
+            raise ValueError(f'config["cut_in_scenario"]["label"] gives every label weight 0: {label!r}')
+        ego_speed = _number(section["ego_speed"], "ego_speed", 1.0, 40.0)
+        relative_speed = _range(section["relative_speed"], "relative_speed", -40.0, 20.0)
+        if ego_speed + relative_speed[0] < 1.0 or ego_speed + relative_speed[1] > 45.0:
+            raise ValueError(
+                f'config["cut_in_scenario"]: the cutter\'s speed ego_speed + relative_speed must stay in '
+                f"[1, 45] m/s, got {ego_speed:g} + {list(relative_speed)}"
+            )
+        return cls(
+            labels=tuple(labels),
+            weights=tuple(float(w) / sum(weights) for w in weights),
+            gap=_range(section["gap"], "gap", 0.0, 200.0),
+            relative_speed=relative_speed,
+            ego_speed=ego_speed,
+            settle_time=_number(section["settle_time"], "settle_time", 0.0, 60.0),
+            truck_length=_number(section["truck_length"], "truck_length", *TRUCK_LENGTH),
+            config=copy.deepcopy(dict(section)),
+        )
+
+    def draw(self, rng: np.random.Generator) -> tuple[str, float, float]:
+        """(label, gap, relative speed) of one episode."""
+        label = self.labels[int(rng.choice(len(self.labels), p=self.weights))]
+        return label, float(rng.uniform(*self.gap)), float(rng.uniform(*self.relative_speed))
+
+
+def merge_cut_in_scenario(base: Mapping, override: Mapping) -> dict:
+    """``base`` with ``override``'s keys replaced, validated (:class:`CutInScenario`)."""
+    if not isinstance(override, Mapping):
+        raise ValueError(f'config["cut_in_scenario"] must be a dict, got {override!r}')
+    unknown = sorted(set(override) - set(CUT_IN_SCENARIO_DEFAULTS))
+    if unknown:
+        raise ValueError(
+            f'unknown key(s) {unknown} in config["cut_in_scenario"]; valid: {", ".join(CUT_IN_SCENARIO_DEFAULTS)}'
+        )
+    merged = {**copy.deepcopy(dict(base)), **copy.deepcopy(dict(override))}
+    CutInScenario.from_config(merged)
+    return merged
+
+
+def from_lateral_onset(trajectory: np.ndarray, direction: str) -> np.ndarray:
+    """A (15, 2) sample from the start of its lateral movement, as positions relative to that point.
+
+    The start is the last point (the origin included) before the offset toward the target side
+    first exceeds :data:`LATERAL_ONSET`; the sample's earlier, straight part is dropped, so that
+    the episode's gap and relative speed hold when the cutter starts to move sideways.
+    """
+    points = np.vstack([np.zeros((1, 2)), trajectory])
+    toward = points[:, 1] * (1.0 if direction == "left" else -1.0)
+    beyond = np.flatnonzero(toward > LATERAL_ONSET)
+    start = int(beyond[0]) - 1 if beyond.size else 0
+    return points[start + 1 :] - points[start]
+
+
+@dataclass
+class CutInOutcome(CutInEvent):
+    """A benchmark cut-in: the parent's TTC and gap, and what the ego went through."""
+
+    gap_at_start: float = float("nan")
+    relative_speed_at_start: float = float("nan")
+    peak_deceleration: float = 0.0  # m/s^2, the ego's largest speed loss per second before any crash
+    time_ttc_below: float = 0.0  # s with TTC < TTC_THRESHOLD
+    collided_with_cutter: bool = False
+    collided_with_other: bool = False
+    completed_at: float | None = None  # s after the start when the cutter was centred in the ego's lane
+
+    def to_dict(self) -> dict:
+        return {
+            **super().to_dict(),
+            "gap_at_start": self.gap_at_start,
+            "relative_speed_at_start": self.relative_speed_at_start,
+            "peak_deceleration": self.peak_deceleration,
+            "time_ttc_below_1_5": self.time_ttc_below,
+            "collided_with_cutter": self.collided_with_cutter,
+            "collided_with_other": self.collided_with_other,
+            "completed_at": self.completed_at,
+        }
+
+
+class CutInPlanner(LaneChangePlanner):
+    """Measures the episode's one cut-in every simulation step; starts no lane change of its own."""
+
+    def __init__(self, env: TransfusorCutInEnv, bank) -> None:
+        super().__init__(env, bank)
+        # The event is measured until the episode ends, not for a while after the manoeuvre.
+        self.cut_in = {**self.cut_in, "enabled": False, "measure_after": float("inf")}
+        self.lane_change_rate = 0.0
+        self.elapsed = 0.0
+        self._ego_speed: float | None = None
+
+    def consider(self, vehicle: TransfusorVehicle) -> None:
+        return  # background vehicles keep their lanes: the episode's cut-in is the only one
+
+    def measure_cut_in(self, vehicle: TrafficVehicle, event: CutInOutcome) -> None:
+        """Called by the cutter after every vehicle has moved, each simulation step."""
+        ego = self.ego
+        self.elapsed += self.dt
+        if event.finished and event.completed_at is None:
+            event.completed_at = self.elapsed
+        if self.resolve_collision(vehicle, event):
+            return
+        ttc, gap = time_to_collision_and_gap(ego, vehicle)
+        event.min_ttc = min(event.min_ttc, ttc)
+        if gap is not None:
+            event.min_gap = min(event.min_gap, gap)
+        if ttc < TTC_THRESHOLD:
+            event.time_ttc_below += self.dt
+        if self._ego_speed is not None:
+            event.peak_deceleration = max(event.peak_deceleration, (self._ego_speed - ego.speed) / self.dt)
+        self._ego_speed = float(ego.speed)
+
+    def resolve_collision(self, vehicle: TrafficVehicle, event: CutInOutcome) -> bool:
+        """Once the ego has crashed: with the cutter if the cutter is crashed too. True if crashed."""
+        if not self.ego.crashed:
+            return False
+        if not (event.collided_with_cutter or event.collided_with_other):
+            event.collided_with_cutter = bool(vehicle.crashed)
+            event.collided_with_other = not vehicle.crashed
+            event.crashed = event.collided_with_cutter
+            if event.collided_with_cutter:
+                event.min_ttc = event.min_gap = 0.0
+        return True
+
+
+class ControllerCutInVehicle(TrafficVehicle):
+    """The ``highway-env`` cutter: highway-env's lane-change controller steers it into the ego's lane."""
+
+    planner: CutInPlanner | None = None
+    measured_cut_in: CutInOutcome | None = None
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        event = self.measured_cut_in
+        if event is None:
+            return
+        if not event.finished:
+            lateral = self.road.network.get_lane(self.target_lane_index).local_coordinates(self.position)[1]
+            event.finished = abs(lateral) < CENTRED or self.crashed
+        self.planner.measure_cut_in(self, event)
+
+
+class TransfusorCutInEnv(TransfusorHighwayEnv):
+    """One controlled cut-in per episode into the ego's lane; the event in ``info["cut_in"]``."""
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        utils.update_config(
+            config,
+            {
+                "action": {"type": "DiscreteMetaAction", "target_speeds": list(TARGET_SPEEDS)},
+                "simulation_frequency": 10,  # Hz; agrees with 15 Hz (benchmarks/check_cut_in_frequency.py)
+                "policy_frequency": 2.5,  # Hz: one decision per 0.4 s, the dataset's time step
+                "lanes_count": 3,
+                "initial_lane_id": 1,  # the middle lane: a cutter can come from either side
+                "vehicles_count": 12,
+                "duration": 30,  # s, a cap: the episode normally ends settle_time after the cut-in
+                "cut_in_scenario": copy.deepcopy(CUT_IN_SCENARIO_DEFAULTS),
+            },
+        )
+        config["transfusor"].update(
+            {"share": 0.0, "lane_change_rate": 0.0, "mobil": False, "cut_in": {
+                **config["transfusor"]["cut_in"], "enabled": False}}
+        )  # fmt: skip
+        return config
+
+    def __init__(self, config: dict | None = None, render_mode: str | None = None) -> None:
+        self.scenario: CutInScenario | None = None
+        self.cutter: TrafficVehicle | None = None
+        self.event: CutInOutcome | None = None
+        super().__init__(config, render_mode)
+
+    def configure(self, config: dict | None) -> None:
+        if config and "cut_in_scenario" in config:
+            config = dict(config)
+            merged = merge_cut_in_scenario(self.config["cut_in_scenario"], config.pop("cut_in_scenario"))
+            self.config["cut_in_scenario"] = merged
+            self.scenario = CutInScenario.from_config(merged)
+        super().configure(config)
+
+    def _create_vehicles(self) -> None:
+        super()._create_vehicles()
+        self.planner = CutInPlanner(self, self.planner.bank)
+        for vehicle in self.road.vehicles:
+            if vehicle is not self.vehicle:
+                vehicle.enable_lane_change = False  # the episode's cut-in is the only lane change
+                if isinstance(vehicle, TransfusorVehicle):
+                    vehicle.planner = self.planner
+        if self.scenario is None:  # the defaults, never passed through configure()
+            self.scenario = CutInScenario.from_config(self.config["cut_in_scenario"])
+        label, gap, relative_speed = self.scenario.draw(self.np_random)
+        ego = self.vehicle
+        ego.speed = self.scenario.ego_speed
+        if hasattr(ego, "speed_to_index"):  # a DiscreteMetaAction ego tracks the nearest target speed
+            ego.speed_index = ego.speed_to_index(ego.speed)
+            ego.target_speed = ego.index_to_speed(ego.speed_index)
+        direction = (
+            ("left", "right")[int(self.np_random.integers(2))]
+            if label == HIGHWAY_ENV_LABEL
+            else Label.parse(label).direction
+        )
+        # highway-env's lane 0 is the leftmost: a left change comes from the lane of index + 1.
+        origin = (*ego.lane_index[:2], ego.lane_index[2] + (1 if direction == "left" else -1))
+        if not 0 <= origin[2] < self.config["lanes_count"]:
+            raise ValueError(
+                f"the ego's lane {ego.lane_index[2]} has no lane to its {'right' if direction == 'left' else 'left'} "
+                f"for a {direction} cut-in: use lanes_count >= 3 and an inner initial_lane_id"
+            )
+        length = self.scenario.truck_length if label_vehicle_type(label) == "truck" else ego.LENGTH
+        lane = self.road.network.get_lane(origin)
+        ego_s = lane.local_coordinates(ego.position)[0]
+        cutter_s = ego_s + gap + (ego.LENGTH + length) / 2
+        self._clear_traffic(ego.lane_index, ego_s - CLEAR_BEHIND, cutter_s + CLEAR_AHEAD)
+        self._clear_traffic(origin, ego_s - CLEAR_BEHIND, cutter_s + length + CLEAR_BEHIND)
+        speed = self.scenario.ego_speed + relative_speed
+        # After its lane change, either cutter keeps its lane and speed (IDM).
+        kind = ControllerCutInVehicle if label == HIGHWAY_ENV_LABEL else TransfusorVehicle
+        cutter = kind(
+            self.road, lane.position(cutter_s, 0.0), lane.heading_at(cutter_s), speed,
+            target_lane_index=origin, target_speed=speed, enable_lane_change=False,
+        )  # fmt: skip
+        if length != ego.LENGTH:
+            cutter.make_truck(length)
+            cutter.target_speed = speed
+        event = CutInOutcome(len(self.road.vehicles), label, 0.0)
+        event.gap_at_start = float(lane.local_coordinates(cutter.position)[0] - ego_s - (ego.LENGTH + length) / 2)
+        event.relative_speed_at_start = float(cutter.speed - ego.speed)
+        cutter.planner = self.planner
+        if label == HIGHWAY_ENV_LABEL:
+            cutter.target_lane_index = ego.lane_index
+            cutter.measured_cut_in = event
+        else:
+            cutter.transfusor_id = event.vehicle_id
+            manoeuvre = plan_manoeuvre(
+                cutter, self._onset_trajectory(label, speed), ego.lane_index, self.planner.dt, Label.parse(label)
+            )
+            manoeuvre.cut_in = event
+            cutter.start_manoeuvre(manoeuvre)
+        # Last in the list: it measures after every other vehicle has moved in a simulation step.
+        self.road.vehicles.append(cutter)
+        self.planner.cut_ins.append(event)
+        self.cutter, self.event = cutter, event
+
+    def _onset_trajectory(self, label: str, speed: float, attempts: int = 20) -> np.ndarray:
+        """A trajectory of the label sampled at the cutter's speed, from its lateral onset on."""
+        direction = Label.parse(label).direction
+        sample_speed = float(np.clip(speed, 1.0, 60.0)) if self.planner.speed_conditioned else None
+        for _ in range(attempts):
+            trajectory = self.planner.bank.draw(label, sample_speed)
+            matched = self.planner._match_speed(from_lateral_onset(trajectory, direction), speed, direction)
+            if matched is not None:
+                return matched
+        raise RuntimeError(f"{attempts} samples of {label} at {speed:.1f} m/s in a row were degenerate")
+
+    def _clear_traffic(self, lane_index, start: float, end: float) -> None:
+        lane = self.road.network.get_lane(lane_index)
+        self.road.vehicles = [
+            v
+            for v in self.road.vehicles
+            if v is self.vehicle
+            or v.lane_index != lane_index
+            or not start <= lane.local_coordinates(v.position)[0] <= end
+        ]
+
+    def _is_truncated(self) -> bool:
+        event = self.event
+        settled = (
+            event is not None
+            and event.completed_at is not None
+            and self.planner.elapsed - event.completed_at >= self.scenario.settle_time - 1e-9
+        )
+        return settled or super()._is_truncated()
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        # A crash in the last simulation step of a decision is seen here, not by the cutter.
+        self.planner.resolve_collision(self.cutter, self.event)
+        info["cut_in"] = self.event.to_dict()
+        info["cut_ins"] = [info["cut_in"]]
+        return obs, reward, terminated, truncated, info
+
+    def _info(self, obs, action=None) -> dict:
+        info = super()._info(obs, action)
+        if self.event is not None:
+            info["cut_in"] = self.event.to_dict()
+        return info
