@@ -1,8 +1,10 @@
 """Speed of the Transfusor on this machine; prints one JSON document.
 
-Measures training throughput (trajectories/s through forward + backward + Adam, batch 128),
-sampling throughput of the fast sampler in batches, single-trajectory latency, and reads the
-recorded training wall time of each shipped checkpoint.
+Measures training throughput (trajectories/s through forward + backward + Adam, batch 128);
+for each shipped checkpoint at its own sampler settings, sampling throughput in batches of 1024,
+the latency of one trajectory and of the environment's bank refill (4 trajectories, one thread),
+side by side in alternating rounds; and reads the recorded training wall time of each shipped
+checkpoint. The targets are the default checkpoint's (the one from_checkpoint() loads).
 
     python benchmarks/bench_model.py [--threads 2] [--quick]
 """
@@ -16,14 +18,16 @@ import time
 import numpy as np
 import torch
 
-from transfusor_env.checkpoint import SHIPPED, build_model, read_config, shipped_path
+from transfusor_env.checkpoint import DEFAULT_CHECKPOINT, SHIPPED, build_model, read_config, shipped_path
 from transfusor_env.diffusion import Diffusion
 from transfusor_env.model import parameter_count
 from transfusor_env.sampler import TrajectorySampler
 from transfusor_env.train import machine_info
 
-TARGET_THROUGHPUT = 500.0  # trajectories/s, fast sampler, <= 20 steps, in batches
-TARGET_LATENCY_MS = 30.0  # one trajectory
+TARGET_THROUGHPUT = 1000.0  # trajectories/s of the default sampler in batches, 2 threads
+TARGET_LATENCY_MS = 10.0  # one trajectory, one thread
+TARGET_REFILL_MS = 15.0  # the environment's bank refill (4 trajectories), one thread
+BATCH = 1024
 
 
 def training_throughput(kind: str, speed: bool, steps: int, batch: int = 128) -> float:
@@ -48,25 +52,47 @@ def training_throughput(kind: str, speed: bool, steps: int, batch: int = 128) ->
     return batch * steps / (time.perf_counter() - started)
 
 
-def sampling_throughput(sampler: TrajectorySampler, n: int, repeats: int, **options) -> float:
-    """Trajectories per second of TrajectorySampler.sample in one call of n."""
+def sampling_throughput(sampler: TrajectorySampler, n: int) -> float:
+    """Trajectories per second of one TrajectorySampler.sample call of n (mixed classes)."""
     labels = [sampler.labels[i % 12] for i in range(n)]
-    sampler.sample(labels[:64], seed=0, **options)
     started = time.perf_counter()
-    for repeat in range(repeats):
-        sampler.sample(labels, seed=repeat, **options)
-    return n * repeats / (time.perf_counter() - started)
+    sampler.sample(labels, seed=0)
+    return n / (time.perf_counter() - started)
 
 
-def latency_ms(sampler: TrajectorySampler, repeats: int, **options) -> float:
-    """Median milliseconds of one single-trajectory call."""
-    sampler.sample("car-left-normal", n=1, seed=0, **options)
+def call_ms(sampler: TrajectorySampler, n: int, repeats: int) -> float:
+    """Median milliseconds of a call for n trajectories of one class at 30 m/s (n=4: a bank refill)."""
     times = []
     for repeat in range(repeats):
         started = time.perf_counter()
-        sampler.sample("car-left-normal", n=1, seed=repeat, **options)
+        sampler.sample("car-left-normal", n=n, initial_speed=30.0, seed=repeat)
         times.append(time.perf_counter() - started)
     return 1000 * float(np.median(times))
+
+
+def sampler_speeds(names: list[str], rounds: int, repeats: int, threads: int) -> dict:
+    """Throughput (batch, ``threads``), latency and refill (one thread) per checkpoint, in
+    alternating rounds so that a busy machine slows every checkpoint alike; medians of rounds."""
+    samplers = {name: TrajectorySampler.from_checkpoint(name) for name in names}
+    for sampler in samplers.values():  # warm-up
+        sampler.sample("car-left-normal", n=64, initial_speed=30.0, seed=0)
+    measured = {name: {"throughput": [], "latency": [], "refill": []} for name in names}
+    for _ in range(rounds):
+        for name, sampler in samplers.items():
+            torch.set_num_threads(threads)
+            measured[name]["throughput"].append(sampling_throughput(sampler, BATCH))
+            torch.set_num_threads(1)
+            measured[name]["latency"].append(call_ms(sampler, 1, repeats))
+            measured[name]["refill"].append(call_ms(sampler, 4, repeats))
+    return {
+        name: {
+            "settings": samplers[name].checkpoint.config.get("sampling", {}),
+            f"trajectories_per_s_batch{BATCH}_threads{threads}": round(float(np.median(m["throughput"]))),
+            "one_trajectory_ms_threads1": round(float(np.median(m["latency"])), 2),
+            "bank_refill_of_4_ms_threads1": round(float(np.median(m["refill"])), 2),
+        }
+        for name, m in measured.items()
+    }
 
 
 def main() -> None:
@@ -75,7 +101,6 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="fewer repeats (a smoke test)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    repeats = 1 if args.quick else 3
     report: dict = {"machine": machine_info(), "threads": args.threads}
     report["parameters"] = {
         "transfusor": parameter_count(build_model("transfusor", {})),
@@ -88,40 +113,26 @@ def main() -> None:
         "transfusor": round(training_throughput("transfusor", False, train_steps)),
         "cvae": round(training_throughput("cvae", False, train_steps)),
     }
-    sampler = TrajectorySampler.from_checkpoint(None)
-    sampling = {}
-    for steps in (10, 20):
-        for guidance in (1.0, 2.0):
-            for precision in ("float32", "bfloat16"):
-                key = f"dpmsolver++_steps{steps}_guidance{guidance:g}_{precision}"
-                sampling[key] = round(
-                    sampling_throughput(
-                        sampler, 2048, repeats, steps=steps, guidance=guidance, precision=precision
-                    )
-                )
-    report["sampling_trajectories_per_s_batch2048"] = sampling
-    cvae = TrajectorySampler.from_checkpoint("cvae")
-    sampling["cvae"] = round(sampling_throughput(cvae, 2048, repeats))
-    report["single_trajectory_latency_ms"] = {
-        f"dpmsolver++_steps{steps}_guidance{guidance:g}": round(
-            latency_ms(sampler, 10 if args.quick else 30, steps=steps, guidance=guidance), 2
-        )
-        for steps in (10, 20)
-        for guidance in (1.0, 2.0)
-    }
-    latency = report["single_trajectory_latency_ms"]
-    # The shipped Transfusors sample with guidance 2 by default (two passes per step, batched);
-    # guidance 1 is the plain conditional model.
-    report["targets"] = {
-        f"throughput_500_per_s_{key}": sampling[f"dpmsolver++_steps10_{key}"] >= TARGET_THROUGHPUT
-        for key in ("guidance1_float32", "guidance2_float32", "guidance2_bfloat16")
-    }
-    report["targets"].update(
-        {
-            f"latency_30_ms_{key}": latency[f"dpmsolver++_steps10_{key}"] <= TARGET_LATENCY_MS
-            for key in ("guidance1", "guidance2")
-        }
+    names = list(dict.fromkeys([DEFAULT_CHECKPOINT, *SHIPPED]))
+    names.remove("transfusor_paper")  # the same network as transfusor, slower settings
+    speeds = sampler_speeds(
+        names, rounds=1 if args.quick else 3, repeats=5 if args.quick else 20, threads=args.threads
     )
+    report["sampling"] = speeds
+    default = speeds[DEFAULT_CHECKPOINT]
+    report["targets"] = {
+        f"default ({DEFAULT_CHECKPOINT}) >= {TARGET_THROUGHPUT:g} trajectories/s, batch {BATCH}, "
+        f"{args.threads} threads": default[f"trajectories_per_s_batch{BATCH}_threads{args.threads}"]
+        >= TARGET_THROUGHPUT,
+        f"default <= {TARGET_LATENCY_MS:g} ms for one trajectory, 1 thread": default[
+            "one_trajectory_ms_threads1"
+        ]
+        <= TARGET_LATENCY_MS,
+        f"default <= {TARGET_REFILL_MS:g} ms for a bank refill of 4, 1 thread": default[
+            "bank_refill_of_4_ms_threads1"
+        ]
+        <= TARGET_REFILL_MS,
+    }
     walls = {}
     for name in SHIPPED:
         training = read_config(shipped_path(name)).get("training", {})

@@ -121,6 +121,45 @@ def _ddim(x: torch.Tensor, x0: torch.Tensor, alpha, sigma, alpha_next, sigma_nex
     return alpha_next * x0 + sigma_next * (x - alpha * x0) / sigma
 
 
+def _at(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    return values[index].view(-1, 1, 1)
+
+
+def two_step_target(
+    teacher: nn.Module,
+    guidance: float,
+    x_t: torch.Tensor,
+    point: torch.Tensor,
+    classes: torch.Tensor,
+    speed: torch.Tensor | None,
+    student_grid: _Grid,
+    teacher_grid: _Grid,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(x~, x_t''): the clean sample a student's one DDIM step must predict, and where the
+    teacher's two DDIM steps from x_t at student grid point ``point`` land.
+
+    :param teacher: the teacher denoiser
+    :param guidance: its guidance weight (1: one conditional pass)
+    :param x_t: (batch, tokens, channels) noisy samples at the student's grid points
+    :param point: (batch,) index of each sample's point on the student's grid
+    :param classes: (batch,) class indices
+    :param speed: (batch,) normalised speeds, or None
+    :param student_grid: the student's grid (n steps)
+    :param teacher_grid: the teacher's grid (2n steps)
+    """
+    alpha, sigma = _at(student_grid.alpha, point), _at(student_grid.sigma, point)
+    alpha_mid, sigma_mid = _at(teacher_grid.alpha, 2 * point + 1), _at(teacher_grid.sigma, 2 * point + 1)
+    alpha_next, sigma_next = _at(student_grid.alpha, point + 1), _at(student_grid.sigma, point + 1)
+    eps = Diffusion.guided_noise(teacher, x_t, student_grid.timesteps[point], classes, speed, guidance)
+    x_mid = _ddim(x_t, (x_t - sigma * eps) / alpha, alpha, sigma, alpha_mid, sigma_mid)
+    eps = Diffusion.guided_noise(
+        teacher, x_mid, teacher_grid.timesteps[2 * point + 1], classes, speed, guidance
+    )
+    x_next = _ddim(x_mid, (x_mid - sigma_mid * eps) / alpha_mid, alpha_mid, sigma_mid, alpha_next, sigma_next)
+    ratio = sigma_next / sigma
+    return (x_next - ratio * x_t) / (alpha_next - ratio * alpha), x_next
+
+
 def distil_round(
     teacher: nn.Module,
     teacher_guidance: float,
@@ -161,27 +200,13 @@ def distil_round(
         x0, classes = x_all[index], c_all[index]
         speed = None if s_all is None else s_all[index]
         point = torch.randint(0, student_steps, (options.batch_size,), generator=generator)
-
-        def coefficient(values: torch.Tensor, at: torch.Tensor) -> torch.Tensor:
-            return values[at].view(-1, 1, 1)
-
-        alpha, sigma = coefficient(student_grid.alpha, point), coefficient(student_grid.sigma, point)
-        alpha_mid = coefficient(teacher_grid.alpha, 2 * point + 1)
-        sigma_mid = coefficient(teacher_grid.sigma, 2 * point + 1)
-        alpha_next = coefficient(student_grid.alpha, point + 1)
-        sigma_next = coefficient(student_grid.sigma, point + 1)
+        alpha, sigma = _at(student_grid.alpha, point), _at(student_grid.sigma, point)
         x_t = alpha * x0 + sigma * torch.randn(x0.shape, generator=generator)
+        step = student_grid.timesteps[point]
         with torch.no_grad():
-            step = student_grid.timesteps[point]
-            eps = Diffusion.guided_noise(teacher, x_t, step, classes, speed, teacher_guidance)
-            x_mid = _ddim(x_t, (x_t - sigma * eps) / alpha, alpha, sigma, alpha_mid, sigma_mid)
-            step_mid = teacher_grid.timesteps[2 * point + 1]
-            eps = Diffusion.guided_noise(teacher, x_mid, step_mid, classes, speed, teacher_guidance)
-            x_next = _ddim(
-                x_mid, (x_mid - sigma_mid * eps) / alpha_mid, alpha_mid, sigma_mid, alpha_next, sigma_next
+            target, _ = two_step_target(
+                teacher, teacher_guidance, x_t, point, classes, speed, student_grid, teacher_grid
             )
-            ratio = sigma_next / sigma
-            target = (x_next - ratio * x_t) / (alpha_next - ratio * alpha)
         predicted = (x_t - sigma * student(x_t, step, classes, speed)) / alpha
         snr_weight = torch.clamp((alpha / sigma) ** 2, min=1.0).view(-1)
         loss = (snr_weight * ((predicted - target) ** 2).mean(dim=(1, 2))).mean()

@@ -6,9 +6,11 @@ IDM uses 10 m centre to centre, too short behind a 12-16 m truck).
 
 ``TransfusorVehicle`` changes lanes by following a Transfusor-sampled trajectory, mapped into the
 road frame (highway-env's +y is the driver's right: a left label moves to lane index - 1),
-completed to the target lane's centre where the 6 s window ends before the change does,
-interpolated with a cubic spline to the
-simulation frequency; heading and speed come from the spline's derivative, so that collision
+completed to the target lane's centre where the 6 s window ends before the change does, and
+fitted by a quintic spline (:func:`fit_path`) that starts from the vehicle's own position,
+velocity and acceleration and ends in the target lane's centre with no lateral speed or
+acceleration, so heading and lateral acceleration are continuous at the start and at the
+hand-over; heading and speed come from the spline's derivative, so that collision
 checks, followers' IDM and observations see what it really does. It stops following on impact,
 and at the end hands back to IDM/MOBIL with a cooldown.
 """
@@ -20,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from highway_env.road.road import LaneIndex, Road
 from highway_env.vehicle.kinematics import Vehicle
-from scipy.interpolate import CubicSpline
+from scipy.interpolate import BSpline
 
 from transfusor_env.envs.idm import FastIDMVehicle
 from transfusor_env.envs.road import SPHERICAL_PRECHECKS
@@ -32,6 +34,10 @@ TRUCK_WIDTH = 2.5  # m
 JAM_GAP = 4.0  # m bumper to bumper
 AGGRESSIVENESS_COLORS = {"less": (60, 180, 75), "normal": (70, 130, 230), "over": (230, 60, 40)}
 TRANSFUSOR_IDLE_COLOR = (170, 140, 210)
+# The followed path: a quintic spline with a knot every PATH_KNOT_SPACING s, penalised for jerk
+# (benchmarks/bench_lane_change_path.py measures the choice against the corpus's lane changes).
+PATH_KNOT_SPACING = 1.2  # s
+PATH_JERK_WEIGHT = 0.05  # s^6
 
 
 def keep_crashed_on_road(vehicle: Vehicle) -> None:
@@ -168,6 +174,69 @@ def complete_lane_change(
     )
 
 
+def fit_path(
+    times: np.ndarray,
+    values: np.ndarray,
+    start: np.ndarray,
+    end: np.ndarray,
+    knot_spacing: float = PATH_KNOT_SPACING,
+    jerk_weight: float = PATH_JERK_WEIGHT,
+) -> BSpline:
+    """A quintic spline near the knots with value, rate and acceleration fixed at both ends.
+
+    It minimises the squared misses of the knots plus ``jerk_weight`` times the integrated
+    squared jerk, subject to the six end conditions (one KKT system): the path starts from the
+    vehicle's own state and hands over to lane keeping without a step in heading or
+    acceleration, and it does not follow wiggles of the sample shorter than the knot spacing.
+
+    :param times: (m,) knot times in s from 0
+    :param values: (m, d) knot values
+    :param start: (3, d) value, rate and acceleration at time 0
+    :param end: (3, d) value, rate and acceleration at ``times[-1]``
+    :param knot_spacing: s between the spline's interior knots
+    :param jerk_weight: weight of the integrated squared jerk (s^6 per unit of squared miss)
+    """
+    duration = float(times[-1])
+    intervals = max(int(round(duration / knot_spacing)), 1)
+    order = 5
+    knots = np.concatenate(
+        [np.zeros(order), np.linspace(0.0, duration, intervals + 1), np.full(order, duration)]
+    )
+    count = len(knots) - order - 1
+    basis = BSpline(knots, np.eye(count), order)  # every basis function at once
+    design = basis(times)
+    fine = np.linspace(0.0, duration, 16 * intervals + 1)
+    third = basis(fine, 3)
+    penalty = third.T @ third * (duration / len(fine))
+    conditions = np.stack([basis(0.0, nu) for nu in range(3)] + [basis(duration, nu) for nu in range(3)])
+    system = np.block(
+        [[design.T @ design + jerk_weight * penalty, conditions.T], [conditions, np.zeros((6, 6))]]
+    )
+    right = np.concatenate([design.T @ values, np.concatenate([start, end])])
+    return BSpline(knots, np.linalg.solve(system, right)[:count], order)
+
+
+def follow_path(
+    trajectory: np.ndarray, needed_left: float, start_rate: np.ndarray, start_acceleration: float, dt: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The followed path in the origin lane's frame at the simulation's time steps.
+
+    :param trajectory: (15, 2) sampled positions, +x forward, +y to the driver's left
+    :param needed_left: lateral distance to the target lane's centre, + to the left
+    :param start_rate: (forward, left) velocity of the vehicle now, m/s
+    :param start_acceleration: its longitudinal acceleration now, m/s^2 (lateral: 0, in lane)
+    :param dt: simulation time step in s
+    :returns: times (k,), (k, 2) positions and (k, 2) velocities (forward, left) from 0 by dt
+    """
+    times, forward, left = complete_lane_change(trajectory, needed_left)
+    end_speed = (forward[-1] - forward[-2]) / TRAJECTORY_TIME_STEP
+    start = np.array([[0.0, 0.0], start_rate, [start_acceleration, 0.0]])
+    end = np.array([[forward[-1], needed_left], [end_speed, 0.0], [0.0, 0.0]])
+    spline = fit_path(times, np.stack([forward, left], axis=1), start, end)
+    grid = np.arange(0.0, times[-1] + 1e-9, dt)
+    return grid, spline(grid), spline(grid, 1)
+
+
 def plan_manoeuvre(
     vehicle: Vehicle, trajectory: np.ndarray, target_lane_index: LaneIndex, dt: float, label: Label
 ) -> Manoeuvre:
@@ -184,14 +253,15 @@ def plan_manoeuvre(
     start_s, start_lat = lane.local_coordinates(vehicle.position)
     # Lateral offsets in the origin lane's frame (+ = right); the target centre as seen from it.
     target_lat = lane.local_coordinates(target.position(start_s, 0.0))[1]
-    times, forward, left = complete_lane_change(trajectory, start_lat - target_lat)
     relative_heading = vehicle.heading - lane.heading_at(start_s)
-    start_rate = [vehicle.speed * np.cos(relative_heading), -vehicle.speed * np.sin(relative_heading)]
-    end_rate = [(forward[-1] - forward[-2]) / TRAJECTORY_TIME_STEP, 0.0]
-    spline = CubicSpline(times, np.stack([forward, left], axis=1), bc_type=((1, start_rate), (1, end_rate)))
-    grid = np.arange(0.0, times[-1] + 1e-9, dt)
-    along, leftward = spline(grid).T
-    along_rate, leftward_rate = spline(grid, 1).T
+    speed = vehicle.speed
+    start_rate = np.array([speed * np.cos(relative_heading), -speed * np.sin(relative_heading)])
+    action = vehicle.action if isinstance(vehicle.action, dict) else {}
+    _, path, rate = follow_path(
+        trajectory, start_lat - target_lat, start_rate, float(action.get("acceleration", 0.0)), dt
+    )
+    along, leftward = path.T
+    along_rate, leftward_rate = rate.T
     positions = np.array(
         [lane.position(start_s + s, start_lat - y) for s, y in zip(along, leftward, strict=True)]
     )
