@@ -26,6 +26,26 @@ def clip(value: float, low: float, high: float) -> float:
 class FastIDMVehicle(IDMVehicle):
     """highway-env's IDMVehicle (same decisions, same floats), with cheaper scalar arithmetic."""
 
+    @property
+    def direction(self) -> np.ndarray:
+        # RoadObject.direction, from math's cos/sin (the same floats as numpy's here).
+        return np.array([math.cos(self.heading), math.sin(self.heading)])
+
+    def desired_gap(
+        self, ego_vehicle: Vehicle, front_vehicle: Vehicle = None, projected: bool = True
+    ) -> float:
+        # IDMVehicle.desired_gap, the ego's direction computed once for its velocity and the projection.
+        if not projected or type(ego_vehicle).velocity is not Vehicle.velocity:
+            return super().desired_gap(ego_vehicle, front_vehicle, projected)
+        ab = -self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN
+        direction = ego_vehicle.direction
+        dv = np.dot(ego_vehicle.speed * direction - front_vehicle.velocity, direction)
+        return (
+            self.DISTANCE_WANTED
+            + ego_vehicle.speed * self.TIME_WANTED
+            + ego_vehicle.speed * dv / (2 * np.sqrt(ab))
+        )
+
     def act(self, action: dict | str = None) -> None:
         # IDMVehicle.act with np.clip on scalars replaced by clip().
         if self.crashed:

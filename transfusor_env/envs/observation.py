@@ -16,6 +16,7 @@ from highway_env.envs.common.observation import KinematicObservation, observatio
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import RoadObject
 
+from transfusor_env.envs.idm import FastIDMVehicle
 from transfusor_env.envs.road import lane_coordinates
 
 # Features highway-env's Vehicle.to_dict gives; those below are computed per vehicle through it.
@@ -40,7 +41,7 @@ def _is_plain_vehicle(obj) -> bool:
         isinstance(obj, Vehicle)
         and cls.to_dict is Vehicle.to_dict
         and cls.velocity is Vehicle.velocity
-        and cls.direction is RoadObject.direction
+        and cls.direction in (RoadObject.direction, FastIDMVehicle.direction)
     )
 
 

@@ -11,9 +11,10 @@ Results are those of highway-env, bit for bit; only the work is organised differ
   ``on_lane(margin=1)``) are sorted by their longitudinal coordinate, and ``neighbour_vehicles``
   is a bisection instead of a scan of every vehicle. Ties resolve as in highway-env's scan.
   Outside ``act`` (or with ``neighbour_vehicles_connected_lanes``) it is highway-env's scan.
-- ``LaneIndexedRoad.step``: the pairs that highway-env's spherical pre-check would reject are
-  rejected all at once with numpy, with a margin, and ``handle_collisions`` runs, in highway-env's
-  order, on the rest only.
+- ``LaneIndexedRoad.step``: the pairs that highway-env's spherical pre-check would reject, and
+  those whose boxes a separating axis keeps apart even after this step's motion, are rejected all
+  at once with numpy, with a margin, and ``handle_collisions`` runs, in highway-env's order, on
+  the rest only.
 """
 
 from __future__ import annotations
@@ -23,7 +24,10 @@ from bisect import bisect_left
 import numpy as np
 from highway_env.road.lane import AbstractLane, StraightLane
 from highway_env.road.road import LaneIndex, Road, RoadNetwork
+from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark, RoadObject
+
+from transfusor_env.envs.idm import FastIDMVehicle
 
 # Collision methods whose first step is highway-env's spherical pre-check (or a stricter one):
 # pairs beyond reach may be skipped without calling them. A vehicle class with another
@@ -33,6 +37,9 @@ SPHERICAL_PRECHECKS: set = {RoadObject._is_colliding}
 # Relative slack on the batched pre-check: numpy's vectorised distance may differ from
 # highway-env's np.linalg.norm in the last bit, so only pairs clearly beyond reach are skipped.
 _PRECHECK_SLACK = 1e-6
+# m: boxes are skipped only when separated by more than this beyond their relative motion, far
+# above the rounding of highway-env's polygon corners and projections.
+_SEPARATION_MARGIN = 1e-6
 
 
 class AxisStraightLane(StraightLane):
@@ -44,6 +51,7 @@ class AxisStraightLane(StraightLane):
             raise ValueError(f"AxisStraightLane needs a direction along an axis, got {self.direction}")
         self._start = (float(self.start[0]), float(self.start[1]))
         self._dir = (float(self.direction[0]), float(self.direction[1]))
+        self._heading = float(self.heading)
 
     @classmethod
     def from_lane(cls, lane: StraightLane) -> AxisStraightLane:
@@ -73,14 +81,43 @@ def is_axis_aligned(lane: AbstractLane) -> bool:
     return sorted(abs(float(c)) for c in lane.direction) == [0.0, 1.0]
 
 
-def accelerate_network(network: RoadNetwork) -> RoadNetwork:
-    """Replace every axis-aligned StraightLane of ``network`` by its AxisStraightLane twin, in place."""
-    for destinations in network.graph.values():
-        for lanes in destinations.values():
-            for i, lane in enumerate(lanes):
+class AxisRoadNetwork(RoadNetwork):
+    """highway-env's RoadNetwork whose closest-lane search (every vehicle, every step) is inlined
+    for AxisStraightLanes, with highway-env's arithmetic and its first-minimum (NaN-first) rule."""
+
+    def get_closest_lane_index(self, position: np.ndarray, heading: float | None = None) -> LaneIndex:
+        best_index, best = None, None
+        for _from, destinations in self.graph.items():
+            for _to, lanes in destinations.items():
+                for _id, lane in enumerate(lanes):
+                    if type(lane) is AxisStraightLane:
+                        s, r = lane.local_coordinates(position)
+                        distance = abs(r) + max(s - lane.length, 0) + max(0 - s, 0)
+                        if heading is not None:
+                            # AbstractLane.local_angle: wrap_to_pi(heading - lane heading), in
+                            # Python floats (the same IEEE operations, % included, as numpy's).
+                            angle = ((float(heading) - lane._heading + np.pi) % (2 * np.pi)) - np.pi
+                            distance = distance + 1.0 * abs(angle)
+                    else:
+                        distance = lane.distance_with_heading(position, heading)
+                    if distance != distance:  # np.argmin returns the first NaN
+                        return _from, _to, _id
+                    if best is None or distance < best:
+                        best_index, best = (_from, _to, _id), distance
+        return best_index
+
+
+def accelerate_network(network: RoadNetwork) -> AxisRoadNetwork:
+    """The same network as an AxisRoadNetwork, its axis-aligned StraightLanes as AxisStraightLanes."""
+    accelerated = AxisRoadNetwork()
+    accelerated.reversed_lane_indices = set(network.reversed_lane_indices)
+    for _from, destinations in network.graph.items():
+        for _to, lanes in destinations.items():
+            for lane in lanes:
                 if type(lane) is StraightLane and is_axis_aligned(lane):
-                    lanes[i] = AxisStraightLane.from_lane(lane)
-    return network
+                    lane = AxisStraightLane.from_lane(lane)
+                accelerated.add_lane(_from, _to, lane)
+    return accelerated
 
 
 class _LaneBucket:
@@ -242,7 +279,47 @@ class LaneIndexedRoad(Road):
         index = np.arange(len(colliders))
         candidate &= (index[None, :] > index[:n_vehicles, None]) | (index[None, :] >= n_vehicles)
         rows, cols = np.nonzero(candidate)
+        if len(rows) and all(_has_plain_box(o) for o in colliders):
+            keep = ~_boxes_clearly_apart(colliders, rows, cols, dt)
+            rows, cols = rows[keep], cols[keep]
         return list(zip(rows.tolist(), cols.tolist(), strict=True))
+
+
+def _has_plain_box(obj: RoadObject) -> bool:
+    """Whether highway-env's polygon and velocity (speed along the heading) describe ``obj``."""
+    cls = type(obj)
+    return (
+        cls.polygon is RoadObject.polygon
+        and cls.velocity in (RoadObject.velocity, Vehicle.velocity)
+        and cls.direction in (RoadObject.direction, FastIDMVehicle.direction)
+    )
+
+
+def _boxes_clearly_apart(colliders: list, rows: np.ndarray, cols: np.ndarray, dt: float) -> np.ndarray:
+    """For each pair, whether one of the boxes' axes separates them by more than their relative
+    displacement over ``dt`` (plus a margin): highway-env's separating-axis test would then find
+    them neither intersecting nor about to, and its collision handler would do nothing."""
+    heading = np.array([float(o.heading) for o in colliders])
+    half_length = np.array([o.LENGTH for o in colliders], dtype=float) / 2
+    half_width = np.array([o.WIDTH for o in colliders], dtype=float) / 2
+    speed = np.array([float(o.speed) for o in colliders])
+    position = np.array([o.position for o in colliders], dtype=float)
+    cos, sin = np.cos(heading), np.sin(heading)
+    velocity = speed[:, None] * np.stack([cos, sin], axis=1)
+    centre = position[cols] - position[rows]
+    displacement = (velocity[rows] - velocity[cols]) * dt
+    apart = np.zeros(len(rows), dtype=bool)
+    for owner in (rows, cols):
+        for axis in (np.stack([cos[owner], sin[owner]], 1), np.stack([-sin[owner], cos[owner]], 1)):
+            radius = 0.0
+            for box in (rows, cols):
+                along = np.abs(cos[box] * axis[:, 0] + sin[box] * axis[:, 1])
+                across = np.abs(-sin[box] * axis[:, 0] + cos[box] * axis[:, 1])
+                radius = radius + half_length[box] * along + half_width[box] * across
+            gap = np.abs(np.sum(centre * axis, axis=1)) - radius
+            motion = np.abs(np.sum(displacement * axis, axis=1))
+            apart |= gap > motion + _SEPARATION_MARGIN
+    return apart
 
 
 def lane_coordinates(lane: AbstractLane, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
