@@ -122,7 +122,7 @@ def resolve_policy(folder_or_name: str | Path) -> Path:
     named = resolve_name(folder_or_name, shipped, "policy")
     if named is not None:
         return named
-    folder = Path(folder_or_name)
+    folder = Path(folder_or_name).absolute()  # resolving it again keeps it a path
     if folder.is_dir():
         return folder
     raise FileNotFoundError(

@@ -169,7 +169,8 @@ def resolve(path: str | os.PathLike | None) -> Path:
     shipped = resolve_name(path, {name: shipped_path(name) for name in SHIPPED}, "checkpoint")
     if shipped is not None:
         return shipped
-    path = Path(path)
+    # Absolute, so that resolving the result again (pathlib drops a leading "./") keeps it a path.
+    path = Path(path).absolute()
     if path.is_file() and path.name in (WEIGHTS_FILE, CONFIG_FILE):
         path = path.parent
     return path

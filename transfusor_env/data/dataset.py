@@ -180,13 +180,13 @@ class LaneChangeDataset:
     @classmethod
     def load(cls, path: str | Path) -> LaneChangeDataset:
         path = Path(path)
+        if path.is_dir():
+            raise ValueError(f"{path} is a folder, not a lane-change dataset npz")
         if not path.is_file():
             raise FileNotFoundError(f"lane-change dataset {path} does not exist")
         try:
             with np.load(path, allow_pickle=False) as archive:
                 arrays = {name: archive[name] for name in archive.files}
-        except IsADirectoryError:
-            raise ValueError(f"{path} is a folder, not a lane-change dataset npz") from None
         except PermissionError:
             raise
         except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as error:

@@ -1,0 +1,283 @@
+"""Issue 9: tampered checkpoints and policies, shipped names, policy_kwargs without eval, safe training."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+from stable_baselines3 import DQN
+from tiny_models import TINY
+
+import transfusor_env.checkpoint as checkpoint_module
+from agents import policy_io
+from agents.train import parse_policy_kwargs
+from transfusor_env.checkpoint import (
+    Normalisation,
+    build_model,
+    check_guidance,
+    load_checkpoint,
+    resolve,
+    save_checkpoint,
+    shipped_path,
+)
+from transfusor_env.cli import main
+from transfusor_env.diffusion import DiffusionConfig
+from transfusor_env.labels import LABELS
+from transfusor_env.train import TrainOptions, fit
+
+
+def lane_changes(n: int = 48, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    increments = np.stack([rng.uniform(10, 13, (n, 15)), rng.normal(0, 0.1, (n, 15))], axis=-1)
+    return increments.astype(np.float32), rng.integers(0, len(LABELS), n)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    increments, labels = lane_changes()
+    folder = tmp_path_factory.mktemp("checkpoint") / "tiny"
+    model = build_model("transfusor", {**TINY, "speed_dim": 16})
+    normalisation = Normalisation.fit(increments, labels)
+    return save_checkpoint(folder, model, "transfusor", normalisation, DiffusionConfig())
+
+
+def tampered(checkpoint: Path, folder: Path, config=None, weights=None) -> Path:
+    """A copy of the checkpoint with its config and/or weights changed by the given functions."""
+    folder.mkdir()
+    document = json.loads((checkpoint / "config.json").read_text())
+    state = load_file(checkpoint / "model.safetensors")
+    weights_id = document.get("weights_id")
+    if config:
+        config(document)
+    if weights:
+        weights(state)
+    (folder / "config.json").write_text(json.dumps(document))
+    metadata = {"weights_id": weights_id} if weights_id else None  # checkpoints of before issue 9 have none
+    save_file(state, folder / "model.safetensors", metadata=metadata)
+    return folder
+
+
+HUGE = {"width": 2048, "feedforward": 16_384, "layers": 8, "heads": 8}
+
+
+@pytest.mark.parametrize(
+    "section, values, message",
+    [
+        ("hyperparameters", {"width": "128"}, r"hyperparameters.width must be an integer, got '128'"),
+        ("hyperparameters", {"layers": [4]}, r"hyperparameters.layers must be an integer"),
+        ("hyperparameters", {"layers": 100_000}, r"hyperparameters.layers must be in 0..64"),
+        ("hyperparameters", HUGE, r"asks for 6\d\d,\d{3},\d{3} weights, more than 100,000,000"),
+        ("normalisation", {"increment_std": [0.0, 1.0]}, r"increment_std and speed_std must be > 0"),
+        ("normalisation", {"speed_mean": "fast"}, r"normalisation.speed_mean must be a finite number"),
+        ("diffusion", {"num_steps": 10**9}, r"diffusion.num_steps must be in 2..10000"),
+        ("sampling", {"guidance": 1e30}, r"sampling.guidance must be a number in 0..20"),
+        ("sampling", {"steps": 500}, r"sampling.steps must be an integer in 1..100"),
+        (None, {"weights_id": "other"}, r"were not saved together"),
+    ],
+)
+def test_tampered_config_is_named_before_any_model_is_built(checkpoint, tmp_path, section, values, message):
+    folder = tampered(checkpoint, tmp_path / "bad", config=lambda c: c.get(section, c).update(values))
+    with pytest.raises(ValueError, match=message):
+        load_checkpoint(folder)
+
+
+def nan_weight(state: dict) -> None:
+    state["input_layer.weight"][0, 0] = float("nan")
+
+
+def integer_bias(state: dict) -> None:
+    state["input_layer.bias"] = state["input_layer.bias"].to(torch.int32)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (nan_weight, r"input_layer.weight.*NaN or infinite"),
+        (integer_bias, r"input_layer.bias.*not floating point"),
+    ],
+)
+def test_tampered_weights_are_refused(checkpoint, tmp_path, change, message):
+    folder = tampered(checkpoint, tmp_path / "bad", weights=change)
+    with pytest.raises(ValueError, match=message):
+        load_checkpoint(folder)
+
+
+def test_interrupted_checkpoint_save_keeps_the_old_pair(checkpoint, tmp_path, monkeypatch):
+    folder = tmp_path / "ckpt"
+    for name in ("config.json", "model.safetensors"):
+        folder.mkdir(exist_ok=True)
+        (folder / name).write_bytes((checkpoint / name).read_bytes())
+    before = {name: (folder / name).read_bytes() for name in ("config.json", "model.safetensors")}
+    original = Path.write_text
+
+    def disk_full(self, text, *args, **kwargs):
+        original(self, text[:10])
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_text", disk_full)  # the config fails after the weights were written
+    model = build_model("transfusor", {**TINY, "speed_dim": 16})
+    normalisation = load_checkpoint(checkpoint).normalisation
+    with pytest.raises(OSError, match="No space"):
+        save_checkpoint(folder, model, "transfusor", normalisation, DiffusionConfig())
+    assert {name: (folder / name).read_bytes() for name in before} == before
+    assert sorted(p.name for p in folder.iterdir()) == sorted(before)
+
+
+def test_guidance_is_bounded(checkpoint, tmp_path, capsys):
+    out = tmp_path / "samples.npz"
+    argv = ["sample", "--checkpoint", str(checkpoint), "--label", "car-left-over", "--n", "2", "--steps", "2"]
+    assert main([*argv, "--guidance", "1e30", "--out", str(out)]) == 2
+    assert "--guidance must be a number in 0..20" in capsys.readouterr().err and not out.exists()
+    with pytest.raises(ValueError, match="guidance must be a number in 0..20"):
+        check_guidance(float("inf"))
+
+
+def test_shipped_name_is_not_shadowed_by_a_local_folder(checkpoint, tmp_path, monkeypatch):
+    local = tmp_path / "transfusor"
+    local.mkdir()
+    for name in ("config.json", "model.safetensors"):
+        (local / name).write_bytes((checkpoint / name).read_bytes())
+    monkeypatch.chdir(tmp_path)
+    with pytest.warns(UserWarning, match=r"shipped checkpoint.*write ./transfusor"):
+        assert resolve("transfusor") == shipped_path("transfusor")
+    assert resolve("./transfusor") == local
+    assert load_checkpoint("./transfusor").model.config.width == TINY["width"]
+
+
+class TinySpaces(gym.Env):
+    """An environment with the Kinematics spaces of highway-fast-v0, for building policies only."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (5, 5), np.float32)
+    action_space = gym.spaces.Discrete(5)
+
+
+@pytest.fixture(scope="module")
+def policy(tmp_path_factory) -> Path:
+    model = DQN("MlpPolicy", TinySpaces(), policy_kwargs={"net_arch": [8]}, buffer_size=10, device="cpu")
+    return policy_io.save_policy(model, tmp_path_factory.mktemp("policy"), "dqn", {"net_arch": [8]}, {})
+
+
+def copy_policy(policy: Path, folder: Path) -> Path:
+    folder.mkdir()
+    for name in (policy_io.CONFIG, policy_io.WEIGHTS):
+        (folder / name).write_bytes((policy / name).read_bytes())
+    return folder
+
+
+@pytest.mark.parametrize(
+    "net_arch, message",
+    [([5000], r"net_arch must be a list of at most 16 layer sizes, each an integer in 1..4096"),
+     ([8] * 17, r"at most 16 layer sizes"), ({"pi": ["8"]}, r"net_arch.pi must be a list")],
+)  # fmt: skip
+def test_policy_net_arch_is_capped(policy, tmp_path, net_arch, message):
+    folder = copy_policy(policy, tmp_path / "bad")
+    document = json.loads((folder / policy_io.CONFIG).read_text())
+    document["policy_kwargs"]["net_arch"] = net_arch
+    (folder / policy_io.CONFIG).write_text(json.dumps(document))
+    with pytest.raises(ValueError, match=message):
+        policy_io.load_policy(folder, TinySpaces())
+
+
+def test_invalid_policy_json_is_named(policy, tmp_path):
+    folder = copy_policy(policy, tmp_path / "bad")
+    (folder / policy_io.CONFIG).write_text('{"format_version": 1,')
+    with pytest.raises(ValueError, match=r"bad/policy.json is not valid JSON"):
+        policy_io.read_policy_config(folder)
+
+
+def test_nan_policy_weights_are_refused(policy, tmp_path):
+    folder = copy_policy(policy, tmp_path / "bad")
+    state = load_file(folder / policy_io.WEIGHTS)
+    name = sorted(state)[0]
+    state[name] = torch.full_like(state[name], float("nan"))
+    save_file(state, folder / policy_io.WEIGHTS)
+    with pytest.raises(ValueError, match=f"{name}.*not finite"):
+        policy_io.load_policy(folder, TinySpaces())
+    assert policy_io.load_policy(policy, TinySpaces()).policy is not None
+
+
+def test_interrupted_policy_save_keeps_the_old_policy(policy, tmp_path, monkeypatch):
+    folder = copy_policy(policy, tmp_path / "kept")
+    before = {name: (folder / name).read_bytes() for name in (policy_io.CONFIG, policy_io.WEIGHTS)}
+
+    def disk_full(tensors, filename, metadata=None):
+        Path(filename).write_bytes(b"\x00" * 10)
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(policy_io, "save_file", disk_full)
+    model = policy_io.load_policy(policy, TinySpaces())
+    with pytest.raises(OSError, match="No space"):
+        policy_io.save_policy(model, folder, "dqn", {"net_arch": [8]}, {})
+    assert {name: (folder / name).read_bytes() for name in before} == before
+
+
+def test_shipped_policy_name_is_not_shadowed(tmp_path, monkeypatch, policy):
+    shipped = policy_io.shipped_policies()
+    name = sorted(shipped)[0]
+    copy_policy(policy, tmp_path / name)
+    monkeypatch.chdir(tmp_path)
+    with pytest.warns(UserWarning, match=f"shipped policy.*write ./{name}"):
+        assert policy_io.resolve_policy(name) == shipped[name]
+    assert policy_io.resolve_policy(f"./{name}") == tmp_path / name
+
+
+def test_policy_kwargs_are_parsed_not_evaluated():
+    assert parse_policy_kwargs("dict(net_arch=dict(pi=[256, 256], vf=[256, 256]))") == {
+        "net_arch": {"pi": [256, 256], "vf": [256, 256]}
+    }
+    assert parse_policy_kwargs("dict(net_arch=[64, 64])") == {"net_arch": [64, 64]}
+    for escape in (
+        "dict(x=().__class__.__base__.__subclasses__())",
+        "dict(x=[c for c in ().__class__.__base__.__subclasses__()])",
+        "dict(**{'a': 1})",
+        "dict(x=__import__('os').getcwd())",
+    ):
+        with pytest.raises(ValueError, match="policy_kwargs"):
+            parse_policy_kwargs(escape)
+
+
+def test_train_refuses_a_folder_with_a_checkpoint_and_resume_keeps_log_and_checkpoint_in_step(
+    tmp_path, monkeypatch
+):
+    increments, labels = lane_changes(32)
+    options = TrainOptions(epochs=2, batch_size=32, hyperparameters=TINY, checkpoint_every=1)
+    out = fit(increments, labels, tmp_path / "run", options, progress=False)
+    log = (out / "loss.csv").read_text()
+    with pytest.raises(ValueError, match="already holds a training run.*--resume.*--overwrite"):
+        fit(increments, labels, out, options, progress=False)
+    assert (out / "loss.csv").read_text() == log
+
+    original = checkpoint_module.save_file
+
+    def disk_full_at_epoch_4(tensors, filename, metadata=None):
+        if epochs_logged(out) == 4:  # the row of epoch 4 is logged just before its checkpoint
+            Path(filename).write_bytes(b"\x00" * 10)
+            raise OSError(28, "No space left on device")
+        return original(tensors, filename, metadata=metadata)
+
+    monkeypatch.setattr(checkpoint_module, "save_file", disk_full_at_epoch_4)
+    longer = dataclasses.replace(options, epochs=5)
+    with pytest.raises(OSError, match="No space"):
+        fit(increments, labels, out, longer, resume=True, progress=False)
+    monkeypatch.undo()
+    assert epochs_logged(out) == 3 == checkpoint_epochs(out)
+    fit(increments, labels, out, longer, resume=True, progress=False)
+    assert epochs_logged(out) == 5 == checkpoint_epochs(out)
+    rows = (out / "loss.csv").read_text().splitlines()[1:]
+    assert [row.split(",")[0] for row in rows] == ["1", "2", "3", "4", "5"]
+    fit(increments, labels, out, options, overwrite=True, progress=False)
+    assert epochs_logged(out) == 2 == checkpoint_epochs(out)
+
+
+def epochs_logged(out: Path) -> int:
+    return len((out / "loss.csv").read_text().splitlines()) - 1
+
+
+def checkpoint_epochs(out: Path) -> int:
+    return json.loads((out / "config.json").read_text())["training"]["epochs"]
