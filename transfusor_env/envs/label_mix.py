@@ -69,7 +69,8 @@ def parse_label_mix(spec: Mapping | None) -> np.ndarray:
                     )
                 level_weight[name] = _weight(value, f"{factor}={level}")
             factor_of_class = [getattr(Label.parse(label), factor) for label in LABELS]
-            weights *= np.array([level_weight.get(level, 0.0) for level in factor_of_class])
+            with np.errstate(over="ignore"):  # an overflow is reported below, as an error
+                weights *= np.array([level_weight.get(level, 0.0) for level in factor_of_class])
     else:
         weights = np.zeros(len(LABELS))
         for label, value in spec.items():
