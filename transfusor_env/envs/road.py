@@ -238,14 +238,15 @@ class LaneIndexedRoad(Road):
         for vehicle in self.vehicles:
             vehicle.step(dt)
         colliders = self.vehicles + self.objects
+        classes = set(map(type, colliders))
         if not all(
-            type(o)._is_colliding in SPHERICAL_PRECHECKS
-            and type(o).handle_collisions is RoadObject.handle_collisions
-            for o in colliders
+            cls._is_colliding in SPHERICAL_PRECHECKS and cls.handle_collisions is RoadObject.handle_collisions
+            for cls in classes
         ):
             self._handle_collisions_one_by_one(dt)
             return
-        for i, j in self._pairs_within_reach(colliders, dt):
+        boxes = all(_has_plain_box(cls) for cls in classes)
+        for i, j in self._pairs_within_reach(colliders, dt, boxes):
             colliders[i].handle_collisions(colliders[j], dt)
 
     def _handle_collisions_one_by_one(self, dt: float) -> None:
@@ -255,20 +256,26 @@ class LaneIndexedRoad(Road):
             for other in self.objects:
                 vehicle.handle_collisions(other, dt)
 
-    def _pairs_within_reach(self, colliders: list, dt: float) -> list[tuple[int, int]]:
+    def _pairs_within_reach(self, colliders: list, dt: float, boxes: bool) -> list[tuple[int, int]]:
         """The (vehicle, other) pairs of highway-env's collision loop, in its order, that may pass
-        its pre-check: both collidable, one checking collisions, within reach."""
+        its pre-check (both collidable, one checking collisions, within reach) and, if ``boxes``
+        (highway-env's polygons and velocities), are not kept apart by a separating axis."""
         n_vehicles = len(self.vehicles)
         if n_vehicles == 0:
             return []
-        positions = np.array([o.position for o in colliders], dtype=float)
-        diagonal = np.array([o.diagonal for o in colliders], dtype=float)
-        checks = np.array([bool(o.check_collisions) for o in colliders])
-        collidable = np.array([bool(o.collidable) for o in colliders])
-        speed = np.abs(np.array([float(o.speed) for o in self.vehicles]))
-        delta = positions[None, :, :] - positions[:n_vehicles, None, :]
+        state = np.array(
+            [
+                (*o.position, o.diagonal, o.speed, o.heading, o.LENGTH, o.WIDTH)
+                + (o.check_collisions, o.collidable)
+                for o in colliders
+            ],
+            dtype=float,
+        )
+        position, diagonal, speed = state[:, :2], state[:, 2], state[:, 3]
+        checks, collidable = state[:, 7] != 0, state[:, 8] != 0
+        delta = position[None, :, :] - position[:n_vehicles, None, :]
         distance = np.sqrt(delta[..., 0] ** 2 + delta[..., 1] ** 2)
-        reach = (diagonal[:n_vehicles, None] + diagonal[None, :]) / 2 + speed[:, None] * dt
+        reach = (diagonal[:n_vehicles, None] + diagonal[None, :]) / 2 + np.abs(speed[:n_vehicles, None]) * dt
         candidate = (
             (distance <= reach * (1 + _PRECHECK_SLACK) + _PRECHECK_SLACK)
             & (checks[:n_vehicles, None] | checks[None, :])
@@ -279,15 +286,14 @@ class LaneIndexedRoad(Road):
         index = np.arange(len(colliders))
         candidate &= (index[None, :] > index[:n_vehicles, None]) | (index[None, :] >= n_vehicles)
         rows, cols = np.nonzero(candidate)
-        if len(rows) and all(_has_plain_box(o) for o in colliders):
-            keep = ~_boxes_clearly_apart(colliders, rows, cols, dt)
+        if boxes and len(rows):
+            keep = ~_boxes_clearly_apart(state, rows, cols, dt)
             rows, cols = rows[keep], cols[keep]
         return list(zip(rows.tolist(), cols.tolist(), strict=True))
 
 
-def _has_plain_box(obj: RoadObject) -> bool:
-    """Whether highway-env's polygon and velocity (speed along the heading) describe ``obj``."""
-    cls = type(obj)
+def _has_plain_box(cls: type) -> bool:
+    """Whether highway-env's polygon and velocity (speed along the heading) describe ``cls``'s objects."""
     return (
         cls.polygon is RoadObject.polygon
         and cls.velocity in (RoadObject.velocity, Vehicle.velocity)
@@ -295,15 +301,15 @@ def _has_plain_box(obj: RoadObject) -> bool:
     )
 
 
-def _boxes_clearly_apart(colliders: list, rows: np.ndarray, cols: np.ndarray, dt: float) -> np.ndarray:
+def _boxes_clearly_apart(state: np.ndarray, rows: np.ndarray, cols: np.ndarray, dt: float) -> np.ndarray:
     """For each pair, whether one of the boxes' axes separates them by more than their relative
     displacement over ``dt`` (plus a margin): highway-env's separating-axis test would then find
-    them neither intersecting nor about to, and its collision handler would do nothing."""
-    heading = np.array([float(o.heading) for o in colliders])
-    half_length = np.array([o.LENGTH for o in colliders], dtype=float) / 2
-    half_width = np.array([o.WIDTH for o in colliders], dtype=float) / 2
-    speed = np.array([float(o.speed) for o in colliders])
-    position = np.array([o.position for o in colliders], dtype=float)
+    them neither intersecting nor about to, and its collision handler would do nothing.
+
+    :param state: per object: x, y, diagonal, speed, heading, length, width, ...
+    """
+    position, speed, heading = state[:, :2], state[:, 3], state[:, 4]
+    half_length, half_width = state[:, 5] / 2, state[:, 6] / 2
     cos, sin = np.cos(heading), np.sin(heading)
     velocity = speed[:, None] * np.stack([cos, sin], axis=1)
     centre = position[cols] - position[rows]
