@@ -120,8 +120,8 @@ def _parse_markings(text: object, path: Path, column: str) -> np.ndarray:
         markings = np.array([float(part) for part in str(text).split(";")], dtype=np.float64)
     except ValueError:
         raise ValueError(f"{path}: column {column} must be ';'-separated numbers, got {text!r}") from None
-    if len(markings) < 2 or np.any(np.diff(markings) <= 0):
-        raise ValueError(f"{path}: column {column} needs >= 2 increasing markings, got {text!r}")
+    if len(markings) < 2 or not np.isfinite(markings).all() or np.any(np.diff(markings) <= 0):
+        raise ValueError(f"{path}: column {column} needs >= 2 increasing finite markings, got {text!r}")
     return markings
 
 
