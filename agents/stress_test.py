@@ -52,17 +52,19 @@ from transfusor_env.labels import VEHICLE_TYPES
 CUT_IN_ENV = "transfusor_env:TransfusorCutIn-v0"
 PLAIN_ENV = "highway-fast-v0"
 SUITES = ("cut-in", "plain", "all")
-GAPS: tuple[float, ...] = (10.0, 20.0, 40.0, 60.0)  # m
-RELATIVE_SPEEDS: tuple[float, ...] = (-15.0, -10.0, -5.0, 0.0)  # m/s, cutter minus ego
-DEFAULT_EPISODES = 4  # per cell (and per plain run: N episodes)
+GAPS: tuple[float, ...] = (5.0, 10.0, 20.0, 40.0, 60.0)  # m
+RELATIVE_SPEEDS: tuple[float, ...] = (-20.0, -15.0, -10.0, -5.0, 0.0)  # m/s, cutter minus ego
+DEFAULT_EPISODES = 2  # per cell (and per plain run: N episodes)
 QUANTILES = ("0.1", "0.5", "0.9")
-NATURALISTIC_FILE = "naturalistic_cut_ins.json"  # in transfusor_env/envs, by scripts/measure_naturalistic_cut_ins.py
+NATURALISTIC_FILE = (
+    "naturalistic_cut_ins.json"  # in transfusor_env/envs, by scripts/measure_naturalistic_cut_ins.py
+)
 PLAIN_SEED_OFFSET = 1_000_000
 Z95 = float(norm.ppf(0.975))
 
 
 def benchmark_action_space() -> dict:
-    """The ego's action space and frequencies in the cut-in suite (the plain suite keeps highway-fast-v0's)."""
+    """The ego's action space and frequencies in the cut-in suite (plain keeps highway-fast-v0's)."""
     config = TransfusorCutInEnv.default_config()
     return {
         **config["action"],
@@ -233,7 +235,9 @@ def naturalistic_estimate(
     covered = [e for e in known if e["label"] in labels_run]
     if len(covered) < len(known):
         missing = sorted({e["label"] for e in known} - labels_run)
-        raise ValueError(f"the naturalistic estimate needs every label with naturalistic cut-ins; missing {missing}")
+        raise ValueError(
+            f"the naturalistic estimate needs every label with naturalistic cut-ins; missing {missing}"
+        )
     near_gap = _nearest([e["gap"] for e in covered], gaps)
     near_speed = _nearest([e["relative_speed"] for e in covered], speeds)
     counts: dict[tuple, int] = {}
@@ -266,7 +270,9 @@ def naturalistic_estimate(
         "crash_probability_per_cut_in": {
             "value": estimate, "low": max(0.0, estimate - half), "high": min(1.0, estimate + half)
         },
-        "crashes_per_km": {"value": per_km, "low": max(0.0, per_km - per_km_half), "high": per_km + per_km_half},
+        "crashes_per_km": {
+            "value": per_km, "low": max(0.0, per_km - per_km_half), "high": per_km + per_km_half
+        },
         "acceleration_factor": naturalistic_km / benchmark_km,
         "naturalistic_km_for_same_interval": naturalistic_km,
         "benchmark_km": benchmark_km,
@@ -289,7 +295,11 @@ def policy_document(
         for label in labels:
             for gap in gaps:
                 for speed in speeds:
-                    rows = [r for r in cut_in if (r["label"], r["gap"], r["relative_speed"]) == (label, gap, speed)]
+                    rows = [
+                        r
+                        for r in cut_in
+                        if (r["label"], r["gap"], r["relative_speed"]) == (label, gap, speed)
+                    ]
                     cells.append({"label": label, "gap": gap, "relative_speed": speed, **summarise(rows)})
         document["cells"] = cells
         document["by_aggressiveness"] = {
@@ -434,7 +444,13 @@ def plot_min_ttc(documents: dict[str, list[dict]], path: Path) -> None:
             ttc = np.sort([min(r["min_ttc"], 1e9) for r in results
                            if r["suite"] == "cut-in" and label_level(r["label"]) == level])  # fmt: skip
             if ttc.size:
-                axis.step(ttc, np.arange(1, ttc.size + 1) / ttc.size, where="post", color=colours[level], label=level)
+                axis.step(
+                    ttc,
+                    np.arange(1, ttc.size + 1) / ttc.size,
+                    where="post",
+                    color=colours[level],
+                    label=level,
+                )
         axis.set_xlim(0, 8)
         axis.set_ylim(0, 1)
         axis.set_xlabel("minimum 2D TTC (s)")
@@ -507,7 +523,9 @@ def stress_test(
         raise ValueError(f"episodes must be an int >= 1, got {episodes!r}")
     if not policies:
         raise ValueError("no policy given")
-    resolved = {str(p) if str(p) in REFERENCE_DRIVERS else Path(str(p)).name: resolve_policy_name(p) for p in policies}
+    resolved = {
+        str(p) if str(p) in REFERENCE_DRIVERS else Path(str(p)).name: resolve_policy_name(p) for p in policies
+    }
     gaps, relative_speeds = _check_grid(gaps, "gaps"), _check_grid(relative_speeds, "relative_speeds")
     unknown = sorted(set(labels) - set(CUT_IN_LABELS))
     if unknown or not labels:
@@ -524,7 +542,10 @@ def stress_test(
             tasks += [Task(policy, "cut-in", label, gap, speed, k, seed + 1000 * i + k)
                       for i, (label, gap, speed) in enumerate(cells) for k in range(episodes)]  # fmt: skip
         if suite in ("plain", "all"):
-            tasks += [Task(policy, "plain", None, None, None, k, seed + PLAIN_SEED_OFFSET + k) for k in range(episodes)]
+            tasks += [
+                Task(policy, "plain", None, None, None, k, seed + PLAIN_SEED_OFFSET + k)
+                for k in range(episodes)
+            ]
     workers = workers or os.cpu_count() or 1
     context = multiprocessing.get_context("forkserver")
     results: list[dict] = [{}] * len(tasks)
@@ -561,7 +582,9 @@ def _indexed(item: tuple[int, Task]) -> tuple[int, dict]:
     return index, run_episode(task)
 
 
-def _write_outputs(out: Path, document: dict, by_policy: dict, resolved: dict, video: bool, seed: int) -> None:
+def _write_outputs(
+    out: Path, document: dict, by_policy: dict, resolved: dict, video: bool, seed: int
+) -> None:
     out.mkdir(parents=True, exist_ok=True)
     grid = document["grid"]
     for name, policy_doc in document["policies"].items():
@@ -570,7 +593,9 @@ def _write_outputs(out: Path, document: dict, by_policy: dict, resolved: dict, v
         atomic_write_text(folder / "stress_test.json", json.dumps(policy_doc, indent=2))
         atomic_write_text(folder / "stress_test.md", markdown_tables(name, policy_doc))
         if "cells" in policy_doc:
-            plot_heat_maps(name, policy_doc, grid["gaps"], grid["relative_speeds"], folder / "crash_heat_map.png")
+            plot_heat_maps(
+                name, policy_doc, grid["gaps"], grid["relative_speeds"], folder / "crash_heat_map.png"
+            )
     if any("cells" in d for d in document["policies"].values()):
         plot_min_ttc(by_policy, out / "min_ttc.png")
         if video:
@@ -594,11 +619,15 @@ def _record_videos(out: Path, resolved: dict, grid: dict, seed: int) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m agents.stress_test", description=__doc__.splitlines()[0])
-    parser.add_argument("--policy", required=True, action="append",
-                        help=f"policy folder, shipped name or reference driver ({', '.join(REFERENCE_DRIVERS)}); "
-                        "repeat to compare")  # fmt: skip
+    drivers = ", ".join(REFERENCE_DRIVERS)
+    parser.add_argument(
+        "--policy", required=True, action="append",
+        help=f"policy folder, shipped name or reference driver ({drivers}); repeat to compare",
+    )  # fmt: skip
     parser.add_argument("--suite", default="cut-in", help=f"{' | '.join(SUITES)} (default cut-in)")
-    parser.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="episodes per cell and per plain run")
+    parser.add_argument(
+        "--episodes", type=int, default=DEFAULT_EPISODES, help="episodes per cell and per plain run"
+    )
     parser.add_argument("--out", default="stress_test", help="output folder (one sub-folder per policy)")
     parser.add_argument("--seed", type=int, default=0, help="base seed")
     parser.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")

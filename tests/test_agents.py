@@ -40,30 +40,18 @@ def test_ppo_with_two_subprocess_workers(tmp_path):
     assert json.loads((tmp_path / "policy.json").read_text())["algo"] == "ppo"
 
 
-def test_stress_test_of_three_episodes_writes_every_output(tiny_policy, tmp_path):
-    document = stress_test(
-        tiny_policy, episodes=3, out=tmp_path, workers=2, scenarios=["plain", "car-left-over"], video=True
-    )
-    for name in ("stress_test.json", "stress_test.md", "stress_test.csv", "crash_rate_by_label.png"):
-        assert (tmp_path / name).is_file()
-    assert list((tmp_path / "video").glob("*.mp4"))
-    row = document["scenarios"]["car-left-over"]
-    assert (
-        row["episodes"] == 3
-        and 0 <= row["crash_rate_ci95"][0] <= row["crash_rate"] <= row["crash_rate_ci95"][1]
-    )
-    again = stress_test(
-        tiny_policy, episodes=3, out=tmp_path / "again", workers=2, scenarios=["plain", "car-left-over"]
-    )
-    assert again["scenarios"] == document["scenarios"]  # seeded: the whole run reproduces
+def test_a_trained_policy_folder_runs_in_the_cut_in_benchmark(tiny_policy):
+    # Trained with the default DiscreteMetaAction: still Discrete(5) in the benchmark's action space.
+    document = stress_test([tiny_policy], "cut-in", 1, None, workers=1, gaps=[10.0], relative_speeds=[-5.0],
+                           labels=["highway-env"], progress=False)  # fmt: skip
+    cell = document["policies"][tiny_policy.name]["cells"][0]
+    assert cell["episodes"] == 1 and cell["label"] == "highway-env"
 
 
 def test_clear_errors(tiny_policy, tmp_path):
     assert train_main(["--env", "NoSuchHighway-v0", "--out", str(tmp_path)]) == 2
     with pytest.raises(ValueError, match="unknown env id 'NoSuchHighway-v0'"):
         train("NoSuchHighway-v0", "dqn", 10, 1, 0, tmp_path)
-    with pytest.raises(FileNotFoundError, match="neither a folder nor a shipped policy"):
-        stress_test(tmp_path / "missing", episodes=1, out=tmp_path / "out")
     other_observation = gym.make(FAST, config={"observation": {"type": "Kinematics", "vehicles_count": 7}})
     with pytest.raises(ValueError, match="observation_space"):
         load_policy(tiny_policy, other_observation)

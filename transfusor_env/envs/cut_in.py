@@ -78,7 +78,11 @@ def _range(value, name: str, low: float, high: float) -> tuple[float, float]:
     if len(values) != 2:
         raise ValueError(f"{where} must be a number or [min, max], got {value!r}")
     for v in values:
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or not low <= v <= high:
+        if (
+            isinstance(v, bool)
+            or not isinstance(v, (int, float))
+            or not (np.isfinite(v) and low <= v <= high)
+        ):
             raise ValueError(f"{where} must be numbers in [{low:g}, {high:g}], got {value!r}")
     if values[0] > values[1]:
         raise ValueError(f"{where} must be [min, max] with min <= max, got {value!r}")
@@ -98,7 +102,8 @@ def _canonical_label(label) -> str:
         return str(Label.parse(label))
     except ValueError:
         raise ValueError(
-            f'config["cut_in_scenario"]["label"] has unknown label {label!r}; valid: {", ".join(CUT_IN_LABELS)}'
+            f'config["cut_in_scenario"]["label"] has unknown label {label!r}; '
+            f"valid: {', '.join(CUT_IN_LABELS)}"
         ) from None
 
 
@@ -180,7 +185,8 @@ def merge_cut_in_scenario(base: Mapping, override: Mapping) -> dict:
     unknown = sorted(set(override) - set(CUT_IN_SCENARIO_DEFAULTS))
     if unknown:
         raise ValueError(
-            f'unknown key(s) {unknown} in config["cut_in_scenario"]; valid: {", ".join(CUT_IN_SCENARIO_DEFAULTS)}'
+            f'unknown key(s) {unknown} in config["cut_in_scenario"]; '
+            f"valid: {', '.join(CUT_IN_SCENARIO_DEFAULTS)}"
         )
     merged = {**copy.deepcopy(dict(base)), **copy.deepcopy(dict(override))}
     CutInScenario.from_config(merged)
@@ -351,9 +357,10 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
         # highway-env's lane 0 is the leftmost: a left change comes from the lane of index + 1.
         origin = (*ego.lane_index[:2], ego.lane_index[2] + (1 if direction == "left" else -1))
         if not 0 <= origin[2] < self.config["lanes_count"]:
+            side = "right" if direction == "left" else "left"
             raise ValueError(
-                f"the ego's lane {ego.lane_index[2]} has no lane to its {'right' if direction == 'left' else 'left'} "
-                f"for a {direction} cut-in: use lanes_count >= 3 and an inner initial_lane_id"
+                f"the ego's lane {ego.lane_index[2]} has no lane to its {side} for a {direction} cut-in: "
+                "use lanes_count >= 3 and an inner initial_lane_id"
             )
         length = self.scenario.truck_length if label_vehicle_type(label) == "truck" else ego.LENGTH
         lane = self.road.network.get_lane(origin)
@@ -372,7 +379,8 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
             cutter.make_truck(length)
             cutter.target_speed = speed
         event = CutInOutcome(len(self.road.vehicles), label, 0.0)
-        event.gap_at_start = float(lane.local_coordinates(cutter.position)[0] - ego_s - (ego.LENGTH + length) / 2)
+        cutter_front = lane.local_coordinates(cutter.position)[0] - (ego.LENGTH + length) / 2
+        event.gap_at_start = float(cutter_front - ego_s)
         event.relative_speed_at_start = float(cutter.speed - ego.speed)
         cutter.planner = self.planner
         if label == HIGHWAY_ENV_LABEL:
@@ -380,8 +388,9 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
             cutter.measured_cut_in = event
         else:
             cutter.transfusor_id = event.vehicle_id
+            trajectory = self._onset_trajectory(label, speed)
             manoeuvre = plan_manoeuvre(
-                cutter, self._onset_trajectory(label, speed), ego.lane_index, self.planner.dt, Label.parse(label)
+                cutter, trajectory, ego.lane_index, self.planner.dt, Label.parse(label)
             )
             manoeuvre.cut_in = event
             cutter.start_manoeuvre(manoeuvre)

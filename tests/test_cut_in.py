@@ -1,0 +1,125 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import transfusor_env  # noqa: F401  (registers the environments)
+from agents.reference_drivers import ConstantDriver, IDMDriver
+from transfusor_env.envs.cut_in import (
+    CUT_IN_LABELS,
+    LATERAL_ONSET,
+    TARGET_SPEEDS,
+    CutInScenario,
+    from_lateral_onset,
+)
+from transfusor_env.envs.vehicles import TransfusorVehicle
+
+ENV = "TransfusorCutIn-v0"
+
+
+def make(**scenario):
+    return gym.make(ENV, config={"cut_in_scenario": scenario})
+
+
+def run(env, driver, seed=0):
+    obs, info = env.reset(seed=seed)
+    core = env.unwrapped
+    lanes = {
+        id(v): v.lane_index for v in core.road.vehicles if v is not core.vehicle and v is not core.cutter
+    }
+    done, steps = False, 0
+    while not done:
+        obs, _, terminated, truncated, info = env.step(driver(obs))
+        done, steps = terminated or truncated, steps + 1
+        for vehicle in core.road.vehicles:
+            if id(vehicle) in lanes:  # nobody else changes lanes: the cut-in is the only one
+                assert vehicle.lane_index == lanes[id(vehicle)]
+    return info, terminated, steps
+
+
+def test_registered_with_the_benchmark_action_space_and_frequencies():
+    env = gym.make(ENV)
+    assert env.unwrapped.config["policy_frequency"] == 2.5
+    assert env.unwrapped.config["simulation_frequency"] == 10
+    assert tuple(env.unwrapped.action_type.target_speeds) == TARGET_SPEEDS and TARGET_SPEEDS[0] == 0
+    assert env.action_space == gym.spaces.Discrete(5)  # the shipped policies' space
+
+
+@pytest.mark.parametrize("label", ["truck-left-over", "car-right-less", "highway-env"])
+def test_gap_and_relative_speed_hold_at_the_start_of_the_lateral_movement(label):
+    env = make(label=label, gap=12.0, relative_speed=-4.0)
+    env.reset(seed=1)
+    core = env.unwrapped
+    ego, cutter = core.vehicle, core.cutter
+    lane = ego.lane
+    gap = lane.local_coordinates(cutter.position)[0] - lane.local_coordinates(ego.position)[0]
+    gap -= (ego.LENGTH + cutter.LENGTH) / 2
+    assert gap == pytest.approx(12.0, abs=1e-6) and cutter.speed - ego.speed == pytest.approx(-4.0)
+    assert abs(lane.local_coordinates(cutter.position)[1]) == pytest.approx(lane.width_at(0), abs=1e-6)
+    # A left change starts from the lane to the ego's right (highway-env's lane index + 1).
+    side = {"left": 1, "right": -1}.get(label.split("-")[1])
+    if side is not None:
+        assert cutter.lane_index[2] == ego.lane_index[2] + side
+        assert isinstance(cutter, TransfusorVehicle) and cutter.manoeuvre.target_lane_index == ego.lane_index
+    assert (cutter.LENGTH == 14.0) == label.startswith("truck")
+    first_step = env.step(1)[4]["cut_in"]
+    assert first_step["label"] == label and first_step["gap_at_start"] == pytest.approx(12.0)
+
+
+def test_from_lateral_onset_drops_the_straight_part():
+    t = np.arange(1, 16) * 0.4
+    lateral = np.clip((t - 2.0) * 0.5, 0, None)  # still for 2 s, then 0.5 m/s to the left
+    trajectory = np.stack([25 * t, lateral], axis=1)
+    trimmed = from_lateral_onset(trajectory, "left")
+    assert trimmed[0, 1] > 0 and trimmed[1, 1] > LATERAL_ONSET and trimmed[0, 1] <= LATERAL_ONSET + 0.2
+    assert len(trimmed) == 10 and trimmed[0, 0] == pytest.approx(10.0)
+    assert len(from_lateral_onset(trajectory * [1, -1], "right")) == 10
+
+
+def test_unavoidable_cut_in_crashes_into_the_cutter_and_a_clear_one_settles():
+    env = make(label="highway-env", gap=3.0, relative_speed=-12.0)
+    info, terminated, _ = run(env, ConstantDriver(env))
+    event = info["cut_in"]
+    assert terminated and event["collided_with_cutter"] and not event["collided_with_other"]
+    assert event["min_ttc"] == 0.0 and event["time_ttc_below_1_5"] > 0
+    env = make(label="highway-env", gap=40.0, relative_speed=0.0)
+    info, terminated, steps = run(env, ConstantDriver(env))
+    event = info["cut_in"]
+    assert not terminated and not event["collided_with_cutter"] and event["completed_at"] is not None
+    assert steps * 0.4 == pytest.approx(event["completed_at"] + 3.0, abs=0.41)  # settle_time after
+    # Its speed is along its heading: steering across, it falls back a few metres, no more.
+    assert 30.0 < event["min_gap"] <= 40.0 + 1e-6 and event["peak_deceleration"] == 0.0
+
+
+def test_idm_brakes_for_a_slow_transfusor_cutter():
+    env = make(label="car-left-over", gap=25.0, relative_speed=-8.0)
+    info, _, _ = run(env, IDMDriver(env), seed=3)
+    event = info["cut_in"]
+    assert event["finished"] and event["peak_deceleration"] > 3.0 and np.isfinite(event["min_ttc"])
+
+
+def test_scenario_mix_and_ranges_are_drawn_from_the_environments_generator():
+    scenario = CutInScenario.from_config(
+        {"label": {"car-left-over": 1.0, "highway-env": 3.0}, "gap": [5, 10], "relative_speed": -2.0,
+         "ego_speed": 25.0, "settle_time": 3.0, "truck_length": 14.0}
+    )  # fmt: skip
+    draws = [scenario.draw(np.random.default_rng(k)) for k in range(200)]
+    assert {d[0] for d in draws} == {"car-left-over", "highway-env"}
+    assert 0.6 < np.mean([d[0] == "highway-env" for d in draws]) < 0.9
+    assert all(5 <= d[1] <= 10 and d[2] == -2.0 for d in draws)
+    assert CutInScenario.from_config({**scenario.config, "label": None}).labels == CUT_IN_LABELS
+
+
+@pytest.mark.parametrize(
+    "scenario, message",
+    [
+        ({"gaps": 10}, r"unknown key\(s\) \['gaps'\].*valid: label, gap"),
+        ({"label": "bus-left-over"}, r"unknown label 'bus-left-over'.*highway-env"),
+        ({"gap": [30, 10]}, r"\['gap'\] must be \[min, max\] with min <= max"),
+        ({"gap": -1}, r"\['gap'\] must be numbers in \[0, 200\]"),
+        ({"relative_speed": -30}, r"cutter's speed .* must stay in \[1, 45\]"),
+        ({"label": {"car-left-over": 0}}, r"every label weight 0"),
+    ],
+)
+def test_bad_scenario_is_a_clear_error(scenario, message):
+    with pytest.raises(ValueError, match=message):
+        make(**scenario)

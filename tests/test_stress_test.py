@@ -1,0 +1,116 @@
+import json
+
+import gymnasium as gym
+import pytest
+
+import transfusor_env  # noqa: F401
+from agents.reference_drivers import ConstantDriver, IDMDriver, reference_driver
+from agents.stress_test import (
+    Task,
+    _init_worker,
+    main,
+    make_actor,
+    naturalistic_estimate,
+    resolve_policy_name,
+    run_episode,
+    stress_test,
+)
+
+TINY = {"gaps": [8.0], "relative_speeds": [-10.0, 0.0], "labels": ["highway-env", "car-left-over"]}
+CELL_KEYS = {"label", "gap", "relative_speed", "episodes", "crashes", "crash_probability", "min_ttc"}
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("stress")
+    document = stress_test(["idm", "constant"], "all", 2, out, workers=2, progress=False, **TINY)
+    return out, document
+
+
+def test_document_follows_the_schema_and_counts_per_event(run):
+    out, document = run
+    assert set(document) >= {"suite", "grid", "action_space", "policies"} and document["suite"] == "all"
+    assert document["action_space"]["cut-in"]["target_speeds"][0] == 0.0
+    for name in ("idm", "constant"):
+        policy = document["policies"][name]
+        assert len(policy["cells"]) == 4 and all(set(cell) >= CELL_KEYS for cell in policy["cells"])
+        for cell in policy["cells"]:
+            p = cell["crash_probability"]
+            assert cell["episodes"] == 2 and p["low"] <= p["value"] == cell["crashes"] / 2 <= p["high"]
+            assert set(cell["min_ttc"]) == {"0.1", "0.5", "0.9"}
+        assert set(policy["by_aggressiveness"]) == {"over", "highway-env"}
+        assert policy["by_aggressiveness"]["over"]["episodes"] == 4
+        assert set(policy["plain"]) >= {"episodes", "crashes", "crash_probability", "mean_speed"}
+        assert "naturalistic" not in policy  # a grid over a subset of labels has no naturalistic weights
+    # A 8 m gap closing at 10 m/s is a crash for a constant-speed ego whatever the label.
+    constant = {(c["label"], c["relative_speed"]): c for c in document["policies"]["constant"]["cells"]}
+    assert constant["highway-env", -10.0]["crashes"] == 2 and constant["highway-env", 0.0]["crashes"] == 0
+    for path in (
+        "stress_test.json",
+        "comparison.md",
+        "min_ttc.png",
+        "idm/crash_heat_map.png",
+        "idm/stress_test.md",
+    ):
+        assert (out / path).is_file()
+    assert json.loads((out / "stress_test.json").read_text()) == document
+
+
+def test_same_seeds_reproduce_an_episode_whatever_the_process(run):
+    _, document = run
+    _init_worker({})
+    cell = next(c for c in document["policies"]["idm"]["cells"] if c["label"] == "car-left-over")
+    tasks = [Task("idm", "cut-in", "car-left-over", cell["gap"], cell["relative_speed"], k, 0 + 1000 * 2 + k)
+             for k in range(2)]  # fmt: skip
+    first, second = [run_episode(task) for task in tasks], [run_episode(task) for task in tasks]
+    assert first == second
+    assert cell["crashes"] == sum(r["crashed"] for r in first)
+    lowest = cell["min_ttc"]["0.1"]  # null in JSON: never on a collision course
+    assert (float("inf") if lowest is None else lowest) == pytest.approx(min(r["min_ttc"] for r in first))
+
+
+def test_naturalistic_estimate_weights_cells_by_the_measured_cut_ins():
+    cells = [
+        {"label": "highway-env", "gap": 10.0, "relative_speed": -5.0, "episodes": 10, "crashes": 5},
+        {"label": "highway-env", "gap": 30.0, "relative_speed": -5.0, "episodes": 10, "crashes": 0},
+    ]
+    episodes = [{"distance_km": 0.1}] * 20
+    measurement = {
+        "distance_km": 100.0,
+        "cut_ins": [{"label": "highway-env", "gap": 12.0, "relative_speed": -5.0}]
+        + [{"label": "highway-env", "gap": 80.0, "relative_speed": 1.0}] * 3,  # beyond the grid: edge cell
+    }
+    estimate = naturalistic_estimate(cells, episodes, measurement, [10.0, 30.0], [-5.0])
+    p = estimate["crash_probability_per_cut_in"]
+    assert p["value"] == pytest.approx(0.25 * 0.5) and p["low"] < p["value"] < p["high"]
+    assert estimate["crashes_per_km"]["value"] == pytest.approx(0.04 * 0.125)
+    assert estimate["share_beyond_grid"] == pytest.approx(0.75) and estimate["acceleration_factor"] > 1
+
+
+def test_reference_drivers_and_shipped_policies_resolve_and_act():
+    env = gym.make("TransfusorCutIn-v0", config={"cut_in_scenario": {"label": "highway-env", "gap": 6.0}})
+    obs, _ = env.reset(seed=0)
+    assert resolve_policy_name("idm") == "idm" and isinstance(reference_driver("idm", env), IDMDriver)
+    assert isinstance(reference_driver("constant", env), ConstantDriver)
+    action = make_actor(resolve_policy_name("ego_dqn_transfusor"), env)(obs)
+    assert action in range(5)
+    # IDM ignores the cutter until highway-env's neighbour search puts it in the ego's lane, then
+    # (20 m ahead, closing at 5 m/s) asks to slow down.
+    env = gym.make("TransfusorCutIn-v0", config={"cut_in_scenario": {"label": "highway-env", "gap": 20.0,
+                                                                     "relative_speed": -5.0}})  # fmt: skip
+    obs, _ = env.reset(seed=0)
+    core, idm = env.unwrapped, IDMDriver(env)
+    while core.road.neighbour_vehicles(core.vehicle, core.vehicle.lane_index)[0] is not core.cutter:
+        assert idm(obs) == core.action_type.actions_indexes["IDLE"]
+        obs, *_ = env.step(idm(obs))
+    assert idm.acceleration() < -3 and idm(obs) == core.action_type.actions_indexes["SLOWER"]
+
+
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
+    with pytest.raises(FileNotFoundError, match=r"nor a reference driver \(idm, constant\)"):
+        resolve_policy_name(tmp_path / "missing")
+    assert main(["--policy", "idm", "--suite", "cut-ins", "--out", str(tmp_path)]) == 2
+    assert "unknown suite 'cut-ins'; valid: cut-in, plain, all" in capsys.readouterr().err
+    assert main(["--policy", "idm", "--labels", "car-left-wild", "--out", str(tmp_path)]) == 2
+    with pytest.raises(ValueError, match="episodes must be an int >= 1"):
+        stress_test(["idm"], episodes=0, out=None)
