@@ -85,7 +85,11 @@ def test_distil_writes_a_student_per_round_that_samples_in_its_steps(teacher, tm
     config = read_config(rounds[-1])
     assert config["sampling"] == {"sampler": "ddim", "steps": 2, "guidance": 1.0}
     distillation = config["training"]["distillation"]
-    assert distillation["guidance"] == 2.0 and distillation["teacher_steps"] == 4
+    assert distillation["guidance"] == 2.0
+    assert distillation["rounds"] == [
+        {"teacher_steps": 8, "steps": 4, "iterations": 3},
+        {"teacher_steps": 4, "steps": 2, "iterations": 3},
+    ]
     assert config["training"]["finished"] and config["training"]["command"] == "test"
     assert (rounds[-1] / "loss.csv").read_text().splitlines()[0] == "iteration,loss,learning_rate,wall_time_s"
     student = TrajectorySampler.from_checkpoint(rounds[-1])

@@ -306,11 +306,13 @@ def distil(
     for parameter in teacher_model.parameters():
         parameter.requires_grad_(False)
     folders, steps, started = [], options.start_steps // 2, time.perf_counter()
+    rounds: list[dict] = []  # the earlier rounds: teacher steps, steps, iterations
     while steps >= options.final_steps:
         folder = out / f"steps{steps}"
         teacher_steps = 2 * steps
 
         def save(student, log, finished, folder=folder, steps=steps, teacher_steps=teacher_steps) -> None:
+            this_round = {"teacher_steps": teacher_steps, "steps": steps, "iterations": log[-1]["iteration"]}
             training = {
                 "command": command,
                 "data": data_info,
@@ -318,9 +320,7 @@ def distil(
                 "distillation": {
                     "teacher": DEFAULT_CHECKPOINT if teacher is None else str(teacher),
                     "guidance": guidance,
-                    "teacher_steps": teacher_steps,
-                    "steps": steps,
-                    "round_iterations": log[-1]["iteration"],
+                    "rounds": [*rounds, this_round],
                 },
                 "seed": options.seed,
                 "finished": finished,
@@ -340,7 +340,7 @@ def distil(
             )
             atomic_write_text(folder / "loss.csv", _log_csv(log))
 
-        teacher_model, _ = distil_round(
+        teacher_model, log = distil_round(
             teacher_model,
             teacher_guidance,
             diffusion.alphas_cumprod,
@@ -352,6 +352,7 @@ def distil(
         for parameter in teacher_model.parameters():
             parameter.requires_grad_(False)
         teacher_guidance = 1.0  # the student has the guidance built in
+        rounds.append({"teacher_steps": teacher_steps, "steps": steps, "iterations": log[-1]["iteration"]})
         folders.append(folder)
         steps //= 2
     return folders
