@@ -134,6 +134,8 @@ def test_guidance_is_bounded(checkpoint, tmp_path, capsys):
     argv = ["sample", "--checkpoint", str(checkpoint), "--label", "car-left-over", "--n", "2", "--steps", "2"]
     assert main([*argv, "--guidance", "1e30", "--out", str(out)]) == 2
     assert "--guidance must be a number in 0..20" in capsys.readouterr().err and not out.exists()
+    assert main(["evaluate", "--checkpoint", str(checkpoint), "--guidance-weights", "1", "1e30"]) == 2
+    assert "--guidance-weights must be a number in 0..20" in capsys.readouterr().err
     with pytest.raises(ValueError, match="guidance must be a number in 0..20"):
         check_guidance(float("inf"))
 

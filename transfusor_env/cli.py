@@ -237,9 +237,12 @@ def _run_sample(args: argparse.Namespace) -> int:
     from transfusor_env.checkpoint import check_guidance
     from transfusor_env.files import atomic_savefig, staged
     from transfusor_env.labels import Label
+    from transfusor_env.limits import MAX_SAMPLES
     from transfusor_env.sampler import TrajectorySampler
 
     label = str(Label.parse(args.label))
+    if not 1 <= args.n <= MAX_SAMPLES:
+        raise ValueError(f"--n must be in 1..{MAX_SAMPLES:,}, got {args.n}")
     if args.guidance is not None:
         check_guidance(args.guidance, "--guidance")
     out = Path(args.out)
@@ -350,8 +353,7 @@ def _training_split_beside(data: str) -> str:
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
-
-    from transfusor_env.checkpoint import SHIPPED
+    from transfusor_env.checkpoint import SHIPPED, check_guidance
     from transfusor_env.data.corpus import build_default_corpus
     from transfusor_env.data.dataset import LaneChangeDataset
     from transfusor_env.evaluation.protocol import (
@@ -364,6 +366,11 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     from transfusor_env.files import atomic_write_text
 
     _set_threads(args.threads)
+    # Arguments first: a bad one must not wait for the default corpus to be built.
+    weights = DEFAULT_GUIDANCE_WEIGHTS if args.guidance_weights is None else tuple(args.guidance_weights)
+    for weight in weights:
+        check_guidance(weight, "--guidance-weights")
+    protocol = Protocol(seed=args.seed, min_per_class=args.min_per_class, guidance_weights=weights)
     if args.data is None:
         paths = build_default_corpus()
         data, train = str(paths["test"]), args.train or str(paths["train"])
@@ -372,8 +379,6 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         train = args.train or _training_split_beside(args.data)
         if args.train is None:
             print(f"transfusor evaluate: training split {train}", file=sys.stderr)
-    weights = DEFAULT_GUIDANCE_WEIGHTS if args.guidance_weights is None else tuple(args.guidance_weights)
-    protocol = Protocol(seed=args.seed, min_per_class=args.min_per_class, guidance_weights=weights)
     document = evaluate(
         args.checkpoint or list(SHIPPED),
         LaneChangeDataset.load(data),

@@ -35,5 +35,8 @@ MAX_MODEL_PARAMETERS = 100_000_000  # 400 MB of float32 weights; the shipped mod
 MAX_POLICY_LAYERS = 16
 MAX_POLICY_UNITS = 4096
 
+# Trajectories one `transfusor sample` call may ask for (120 bytes each, plus the model's activations).
+MAX_SAMPLES = 1_000_000
+
 # The environment's trajectory bank: trajectories sampled at once per (label, speed bin).
 MAX_PER_BIN = 1024
