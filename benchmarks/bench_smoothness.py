@@ -7,7 +7,8 @@ the median peak jerk split into its longitudinal and lateral parts, and how the 
 denoised estimate evolves over the sampler's steps (does it appear late?). Prints one JSON
 document.
 
-    python benchmarks/bench_smoothness.py [--checkpoint transfusor] [--extra CHECKPOINT ...] [--corpus data/default]
+    python benchmarks/bench_smoothness.py [--checkpoint transfusor] [--extra CHECKPOINT ...]
+        [--variants shipped ddim ...] [--no-steps] [--corpus data/default]
 """
 
 from __future__ import annotations
@@ -74,6 +75,18 @@ def denoised_jerk_by_step(sampler: TrajectorySampler, classes, speeds, steps: in
     return out
 
 
+VARIANTS = {
+    "shipped": ("shipped settings", {}),
+    "ddim": ("solver order: ddim (first order) 10 steps", {"sampler": "ddim", "steps": 10}),
+    "steps20": ("more steps: dpmsolver++ 20 steps", {"sampler": "dpmsolver++", "steps": 20}),
+    "steps5": ("fewer steps: dpmsolver++ 5 steps", {"sampler": "dpmsolver++", "steps": 5}),
+    "ddpm": ("ancestral: ddpm 100 steps", {"sampler": "ddpm"}),
+    "guidance1": ("guidance 1 (no guidance)", {"guidance": 1.0}),
+    "sde10": ("stochastic: sde-dpmsolver++ 10 steps", {"sampler": "sde-dpmsolver++", "steps": 10}),
+    "sde20": ("stochastic: sde-dpmsolver++ 20 steps", {"sampler": "sde-dpmsolver++", "steps": 20}),
+}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -81,6 +94,16 @@ def main() -> None:
     )
     parser.add_argument("--extra", nargs="*", default=[], help="more checkpoints, at their own settings")
     parser.add_argument("--corpus", default=None, help="default corpus folder (None: the cache)")
+    parser.add_argument(
+        "--variants",
+        nargs="*",
+        choices=list(VARIANTS),
+        default=list(VARIANTS),
+        help="sampler variants to run",
+    )
+    parser.add_argument(
+        "--no-steps", action="store_true", help="skip the denoised-estimate-by-step measurement"
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -94,24 +117,20 @@ def main() -> None:
         train.positions[chosen], train.labels[chosen], reference
     )
     sampler = TrajectorySampler.from_checkpoint(args.checkpoint)
-    variants = {
-        "shipped: dpmsolver++ 10 steps": {},
-        "solver order: ddim (first order) 10 steps": {"sampler": "ddim", "steps": 10},
-        "more steps: dpmsolver++ 20 steps": {"steps": 20},
-        "fewer steps: dpmsolver++ 5 steps": {"steps": 5},
-        "ancestral: ddpm 100 steps": {"sampler": "ddpm"},
-        "guidance 1 (no guidance)": {"guidance": 1.0},
-    }
     results = {}
-    for name, options in variants.items():
+    for name in args.variants:
+        label, options = VARIANTS[name]
         started = time.perf_counter()
         positions = sampler.sample(labels, initial_speed=speeds, seed=0, **options)
-        results[name] = {
+        results[label] = {
             **summary(positions, classes, reference),
             "seconds": round(time.perf_counter() - started, 1),
         }
     report[args.checkpoint] = results
-    report["denoised estimate by ddim step (10 steps)"] = denoised_jerk_by_step(sampler, classes, speeds, 10)
+    if not args.no_steps:
+        report["denoised estimate by ddim step (10 steps)"] = denoised_jerk_by_step(
+            sampler, classes, speeds, 10
+        )
     for extra in args.extra:
         other = TrajectorySampler.from_checkpoint(extra)
         positions = other.sample(labels, initial_speed=speeds if other.speed_conditioned else None, seed=0)

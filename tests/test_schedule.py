@@ -24,7 +24,7 @@ def diffusers_scheduler(sampler: str, config: DiffusionConfig):
         return DDPMScheduler(**common, variance_type="fixed_large", clip_sample=False)
     if sampler == "ddim":
         return DDIMScheduler(**common, clip_sample=False, set_alpha_to_one=True, timestep_spacing="trailing")
-    return DPMSolverMultistepScheduler(**common, algorithm_type="dpmsolver++", solver_order=2)
+    return DPMSolverMultistepScheduler(**common, algorithm_type=sampler, solver_order=2)
 
 
 def diffusers_sample(model, scheduler, steps, x, class_index, generator):
@@ -51,7 +51,15 @@ def test_schedule_matches_diffusers(schedule):
 
 @pytest.mark.parametrize(
     ("sampler", "steps"),
-    [("dpmsolver++", 10), ("dpmsolver++", 4), ("dpmsolver++", 20), ("ddim", 4), ("ddim", 10), ("ddpm", 100)],
+    [
+        ("dpmsolver++", 10),
+        ("dpmsolver++", 4),
+        ("dpmsolver++", 20),
+        ("sde-dpmsolver++", 10),
+        ("ddim", 4),
+        ("ddim", 10),
+        ("ddpm", 100),
+    ],
 )
 def test_samplers_match_diffusers_on_the_same_noise(tiny_denoiser, sampler, steps):
     config = DiffusionConfig()

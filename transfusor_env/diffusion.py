@@ -1,12 +1,12 @@
 """Training loss, classifier-free guidance and sampling of the Transfusor.
 
-The schedule (linear betas from 1e-4 to 0.05, the paper's, or cosine) and the three samplers'
+The schedule (linear betas from 1e-4 to 0.05, the paper's, or cosine) and the samplers'
 coefficients come from :mod:`transfusor_env.schedule`, computed once per (sampler, steps) and
 kept: ``"ddpm"`` (the paper's ancestral sampler over all K steps, Sigma = beta_k I), ``"ddim"``
-(deterministic, any number of steps) and ``"dpmsolver++"`` (the fast default, second-order
-multistep DPM-Solver++). The same ``alphas_cumprod`` drive the training loss, so there is one
-definition of the schedule. Sample clipping is off: normalised increments are not confined to
-[-1, 1].
+(deterministic, any number of steps), ``"dpmsolver++"`` (the fast default, second-order
+multistep DPM-Solver++) and ``"sde-dpmsolver++"`` (its stochastic variant). The same
+``alphas_cumprod`` drive the training loss, so there is one definition of the schedule. Sample
+clipping is off: normalised increments are not confined to [-1, 1].
 
 Step indexing: timestep t = 0..K-1 is the paper's step k = t + 1; the model sees t.
 The paper's x_K is the initial noise and x_0 the result.
@@ -74,8 +74,8 @@ class Diffusion:
     def plan(self, sampler: str, steps: int | None = None) -> SamplerPlan:
         """The coefficients of a sampler at a step count, computed on first use and kept.
 
-        :param sampler: ``"ddpm"``, ``"ddim"`` or ``"dpmsolver++"``
-        :param steps: model calls for ddim/dpmsolver++; ddpm always takes K
+        :param sampler: one of SAMPLERS
+        :param steps: model calls (all samplers but ddpm, which always takes K)
         """
         key = (sampler, None if sampler == "ddpm" else steps)
         if key not in self._plans:
@@ -155,8 +155,9 @@ class Diffusion:
         :param model: the denoiser (in eval mode)
         :param class_index: (batch,) class indices; ``model.null_class`` for "no class"
         :param speed: (batch,) normalised initial speed for a speed-conditioned model
-        :param sampler: ``"ddpm"`` (the paper's, all K steps), ``"ddim"`` or ``"dpmsolver++"``
-        :param steps: model calls for ddim/dpmsolver++ (default 10); ddpm always takes K
+        :param sampler: ``"ddpm"`` (the paper's, all K steps), ``"ddim"``, ``"dpmsolver++"`` or
+            ``"sde-dpmsolver++"``
+        :param steps: model calls (default 10); ddpm always takes K
         :param guidance: classifier-free guidance scale (1 = conditional only)
         :param generator: source of the initial and (ddpm) per-step noise
         :param record_steps: paper steps k (K = initial noise, 0 = result) whose x_k to return;

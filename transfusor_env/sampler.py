@@ -135,11 +135,13 @@ class TrajectorySampler:
         :param n: number of trajectories for a single class string (default 1)
         :param initial_speed: m/s, one value or one per trajectory; speed-conditioned
             checkpoints only (None draws it from the class's training distribution)
-        :param seed: same seed, same samples (the ddpm sampler also needs the same batch_size);
+        :param seed: same seed, same samples (the stochastic samplers, ddpm and sde-dpmsolver++,
+            also need the same batch_size);
             None is fresh randomness
         :param steps: model calls of the fast sampler (default from the checkpoint, 10)
         :param guidance: classifier-free guidance scale (1 = conditional model only)
-        :param sampler: ``"dpmsolver++"`` (default), ``"ddim"`` or ``"ddpm"`` (the paper's)
+        :param sampler: ``"dpmsolver++"``, ``"ddim"``, ``"sde-dpmsolver++"`` or ``"ddpm"`` (the
+            paper's); default: the checkpoint's
         :param batch_size: trajectories per model batch
         :param precision: ``"float32"`` or ``"bfloat16"`` (faster on CPUs with AMX/AVX512-BF16)
         """

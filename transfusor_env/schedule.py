@@ -12,11 +12,14 @@ loop runs them all:
   the clean sample; Lin et al. 2024, Table 2), so that the first step sees the noise level the
   initial noise has, whatever the number of steps;
 - ``"dpmsolver++"``: the second-order multistep DPM-Solver++ (Lu et al. 2022) on a "linspace"
-  grid, first order at the first and the last step, ending at sigma = 0.
+  grid, first order at the first and the last step, ending at sigma = 0;
+- ``"sde-dpmsolver++"``: its stochastic (SDE) variant on the same grid, which adds fresh noise at
+  every step but the last, as the ancestral sampler does, in 10-20 steps.
 
 The coefficients are a few dozen floats; they reproduce diffusers' DDPMScheduler,
 DDIMScheduler (``timestep_spacing="trailing"``) and DPMSolverMultistepScheduler on the same
-noise (tests/test_schedule.py compares them), without importing diffusers at run time.
+noise (tests/test_schedule.py compares them; ``"sde-dpmsolver++"`` is diffusers'
+``algorithm_type="sde-dpmsolver++"``), without importing diffusers at run time.
 
 Step indexing: timestep t = 0..K-1 is the paper's step k = t + 1; the model sees t.
 """
@@ -30,7 +33,7 @@ import numpy as np
 import torch
 
 SCHEDULES = ("linear", "cosine")
-SAMPLERS = ("ddpm", "ddim", "dpmsolver++")
+SAMPLERS = ("ddpm", "ddim", "dpmsolver++", "sde-dpmsolver++")
 
 
 def alphas_cumprod(num_steps: int, schedule: str, beta_start: float, beta_end: float) -> torch.Tensor:
@@ -65,7 +68,7 @@ def alphas_cumprod(num_steps: int, schedule: str, beta_start: float, beta_end: f
 class SamplerPlan:
     """The model's timesteps and the update coefficients of one sampler at one step count.
 
-    :param sampler: ``"ddpm"``, ``"ddim"`` or ``"dpmsolver++"``
+    :param sampler: one of SAMPLERS
     :param timesteps: the model's step index at each call, from noisy to clean
     :param signal: sqrt(alpha_bar) at each call's timestep
     :param noise: sqrt(1 - alpha_bar) at each call's timestep
@@ -97,8 +100,9 @@ def make_plan(alpha_bar: torch.Tensor, sampler: str, steps: int | None = None) -
     """Coefficients of a sampler over a schedule (float64 arithmetic, float32 schedule).
 
     :param alpha_bar: (K,) cumulative products of 1 - beta
-    :param sampler: ``"ddpm"`` (always all K steps), ``"ddim"`` or ``"dpmsolver++"``
-    :param steps: model calls of ddim / dpmsolver++ (1..K)
+    :param sampler: ``"ddpm"`` (always all K steps), ``"ddim"``, ``"dpmsolver++"`` or
+        ``"sde-dpmsolver++"``
+    :param steps: model calls of the samplers but ddpm (1..K)
     """
     ab = alpha_bar.double().numpy()
     num_steps = len(ab)
@@ -133,21 +137,27 @@ def make_plan(alpha_bar: torch.Tensor, sampler: str, steps: int | None = None) -
     alphas = np.append(np.sqrt(ab_t), 1.0)
     sigmas = np.append(np.sqrt(1 - ab_t), 0.0)
     lambdas = np.log(alphas[:-1]) - np.log(sigmas[:-1])
-    keep, denoised, previous = np.zeros(steps), np.zeros(steps), np.zeros(steps)
+    keep, denoised, previous, fresh = np.zeros(steps), np.zeros(steps), np.zeros(steps), np.zeros(steps)
+    stochastic = sampler == "sde-dpmsolver++"
     for i in range(steps):
         if i == steps - 1:  # to sigma = 0: the update is the denoised estimate itself
             denoised[i] = 1.0
             continue
         h = lambdas[i + 1] - lambdas[i]
-        phi = -alphas[i + 1] * np.expm1(-h)
-        keep[i] = sigmas[i + 1] / sigmas[i]
+        if stochastic:  # x' = (s'/s) e^-h x + a' (1 - e^-2h) D + s' sqrt(1 - e^-2h) z
+            phi = -alphas[i + 1] * np.expm1(-2 * h)
+            keep[i] = sigmas[i + 1] / sigmas[i] * np.exp(-h)
+            fresh[i] = sigmas[i + 1] * np.sqrt(-np.expm1(-2 * h))
+        else:
+            phi = -alphas[i + 1] * np.expm1(-h)
+            keep[i] = sigmas[i + 1] / sigmas[i]
         if i == 0:  # no previous estimate yet
             denoised[i] = phi
         else:  # midpoint second-order multistep update, D1 = (x0 - x0_prev) / r
             half_over_r = 0.5 * h / (lambdas[i] - lambdas[i - 1])
             denoised[i] = phi * (1 + half_over_r)
             previous[i] = -phi * half_over_r
-    return _plan(sampler, timesteps, ab_t, keep, denoised, previous, zeros)
+    return _plan(sampler, timesteps, ab_t, keep, denoised, previous, fresh)
 
 
 def _plan(sampler, timesteps, ab_t, keep, denoised, previous, fresh) -> SamplerPlan:
