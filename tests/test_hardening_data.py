@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import contextlib
+import os
 import shutil
+import stat
 import threading
 import warnings
 from pathlib import Path
@@ -176,3 +178,10 @@ def test_synth_refuses_a_folder_that_holds_recordings(recording, capsys):
     assert main(["synth", "--out", str(recording), "--recordings", "1"]) == 2
     assert "already holds 3 highD file(s)" in capsys.readouterr().err
     assert sorted(recording.iterdir()) == before
+
+
+def test_atomically_written_files_get_ordinary_permissions(pristine, tmp_path):
+    path = extract_lane_changes(pristine).save(tmp_path / "lane_changes.npz")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask  # not tempfile's private 0600

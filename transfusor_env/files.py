@@ -10,7 +10,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
-import tempfile
+import secrets
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -30,11 +30,19 @@ def _fsync_folder(folder: Path) -> None:
 
 
 def temporary_path(path: str | os.PathLike) -> Path:
-    """A new, empty, private file next to ``path``, keeping its suffix (savefig reads the format there)."""
+    """A new, empty file next to ``path``, keeping its suffix (savefig reads the format there).
+
+    Created with the permissions of an ordinary new file (0666 less the umask), unlike
+    ``tempfile.mkstemp``'s 0600, since it becomes the file the user asked for.
+    """
     path = Path(path)
-    descriptor, name = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=f".tmp{path.suffix}", dir=path.parent)
-    os.close(descriptor)
-    return Path(name)
+    while True:
+        temporary = path.with_name(f".{path.stem}-{secrets.token_hex(6)}.tmp{path.suffix}")
+        try:
+            os.close(os.open(temporary, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
+        except FileExistsError:
+            continue
+        return temporary
 
 
 @contextlib.contextmanager
