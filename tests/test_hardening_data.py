@@ -185,3 +185,9 @@ def test_atomically_written_files_get_ordinary_permissions(pristine, tmp_path):
     umask = os.umask(0)
     os.umask(umask)
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask  # not tempfile's private 0600
+
+
+def test_extract_writes_nothing_when_its_split_fails(recording, tmp_path, capsys):
+    out = tmp_path / "out" / "lane_changes.npz"
+    assert main(["extract", "--highd", str(recording), "--out", str(out), "--test-fraction", "0.2"]) == 2
+    assert "needs at least 2 recordings" in capsys.readouterr().err and not out.exists()

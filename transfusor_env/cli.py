@@ -77,12 +77,15 @@ def _run_extract(args: argparse.Namespace) -> int:
         if output.is_dir():
             raise ValueError(f"--out {output} is a folder; give an npz file name")
     dataset = extract_lane_changes(args.highd, window=args.window, half_width=args.half_width)
-    out = dataset.save(args.out)
-    summary = {"out": str(out), "lane_changes": len(dataset), **dataset.extraction}
+    # Split before anything is written: a split that fails leaves no half-done output.
+    splits = {}
     if args.test_fraction is not None:
         train, test = dataset.split_by_recording(args.test_fraction, seed=args.split_seed)
-        summary["train"] = {"out": str(train.save(outputs[1])), "lane_changes": len(train)}
-        summary["test"] = {"out": str(test.save(outputs[2])), "lane_changes": len(test)}
+        splits = {"train": train, "test": test}
+    out = dataset.save(args.out)
+    summary = {"out": str(out), "lane_changes": len(dataset), **dataset.extraction}
+    for (split, part), path in zip(splits.items(), outputs[1:], strict=True):
+        summary[split] = {"out": str(part.save(path)), "lane_changes": len(part)}
     if args.json:
         _print_json(summary)
     else:

@@ -184,6 +184,8 @@ class LaneChangeDataset:
             raise ValueError(f"{path} is a folder, not a lane-change dataset npz")
         if not path.is_file():
             raise FileNotFoundError(f"lane-change dataset {path} does not exist")
+        if not zipfile.is_zipfile(path):
+            raise ValueError(f"{path} is not a (complete) lane-change dataset npz: not a zip archive")
         try:
             with np.load(path, allow_pickle=False) as archive:
                 arrays = {name: archive[name] for name in archive.files}
