@@ -377,6 +377,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--minutes", type=float, default=None, help="time budget per round")
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size, help="trajectories per step")
     parser.add_argument("--lr", type=float, default=defaults.learning_rate, help="peak learning rate")
+    parser.add_argument(
+        "--class-balance", type=float, default=defaults.class_balance, help="weight count(class)^-x"
+    )
     parser.add_argument("--seed", type=int, default=defaults.seed, help="seed")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     args = parser.parse_args(argv)
@@ -390,6 +393,7 @@ def main(argv: list[str] | None = None) -> None:
             minutes=args.minutes,
             batch_size=args.batch_size,
             learning_rate=args.lr,
+            class_balance=args.class_balance,
             seed=args.seed,
         )
         folders = distil(
