@@ -25,7 +25,14 @@ def test_shipped_configs_record_how_they_were_trained():
     for name in SHIPPED:
         training = read_config(name)["training"]
         assert training["finished"] and training["wall_time_s"] < 30 * 60
-        for key in ("command", "data", "seed", "epochs", "machine"):
+        # A distilled student records its distillation rounds where a trained model has epochs.
+        for key in (
+            "command",
+            "data",
+            "seed",
+            "distillation" if "distillation" in training else "epochs",
+            "machine",
+        ):
             assert key in training, (name, key)
 
 

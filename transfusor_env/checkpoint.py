@@ -38,7 +38,9 @@ FORMAT_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 MODEL_KINDS = {"transfusor": (Transfusor, TransfusorConfig), "cvae": (CVAE, CVAEConfig)}
-SHIPPED = ("transfusor", "transfusor_paper", "cvae")
+# transfusor_distilled: the transfusor distilled to 4 DDIM steps of one pass each (distill.py);
+# not the default: it falls short of the teacher's coverage on the rare "less" and "over" classes.
+SHIPPED = ("transfusor", "transfusor_paper", "cvae", "transfusor_distilled")
 DEFAULT_CHECKPOINT = "transfusor"
 # Written into both files of a checkpoint; a config and weights that do not carry the same id
 # were not saved together.
@@ -118,7 +120,7 @@ class Checkpoint:
 def shipped_path(name: str = DEFAULT_CHECKPOINT) -> Path:
     """Folder of a shipped checkpoint, found through the installed package's resources.
 
-    :param name: one of ``transfusor``, ``transfusor_paper``, ``cvae``
+    :param name: one of SHIPPED (``transfusor``, ``transfusor_paper``, ``cvae``, ``transfusor_distilled``)
     """
     if name not in SHIPPED:
         raise ValueError(

@@ -100,7 +100,7 @@ class TrajectorySampler:
     ) -> TrajectorySampler:
         """Load a checkpoint folder or a shipped name; None loads the shipped ``transfusor``.
 
-        :param path: checkpoint folder, shipped name (transfusor, transfusor_paper, cvae) or None
+        :param path: checkpoint folder, shipped name (see checkpoint.SHIPPED) or None
         :param num_threads: torch CPU threads; None leaves torch's setting alone
         """
         return cls(load_checkpoint(path), num_threads=num_threads)
