@@ -1,7 +1,7 @@
 """The cut-in benchmark: ego policies against controlled cut-ins of every label, counted per event.
 
     python -m agents.stress_test --policy P [--policy Q ...] [--suite cut-in|plain|all]
-        [--episodes N] [--json] [--out DIR] [--video]
+        [--episodes N] [--json] [--out DIR] [--video] [--backend local|ray]
 
 ``cut-in`` (the default) runs TransfusorCutIn-v0 over a grid of bumper gaps x relative speeds
 (cutter minus ego, at the start of the cutter's lateral movement) x the 12 labels and
@@ -15,9 +15,10 @@ benchmark's action space: crash probability and mean speed.
 
 A policy is a policy folder, a shipped policy name, or a reference driver (``idm``, ``constant``).
 Every policy meets the same episodes: episode k of cell i has seed + 1000 i + k. Episodes run in
-parallel (a process pool, one per core) with a progress bar on stderr. Writes per policy a JSON
-document, a markdown table, a heat map of crash probability over gap x relative speed per
-aggressiveness level and a plot of minimum TTC, and a comparison table, into --out.
+parallel (a process pool, one per core; Ray actors with --backend ray) with a progress bar on
+stderr. Writes per policy a JSON document, a markdown table, a heat map of crash probability over
+gap x relative speed per aggressiveness level and a plot of minimum TTC, and a comparison table,
+into --out.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import math
 import multiprocessing
 import os
 import sys
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from importlib.resources import files
@@ -52,6 +54,7 @@ from transfusor_env.labels import VEHICLE_TYPES
 CUT_IN_ENV = "transfusor_env:TransfusorCutIn-v0"
 PLAIN_ENV = "highway-fast-v0"
 SUITES = ("cut-in", "plain", "all")
+BACKENDS = ("local", "ray")
 GAPS: tuple[float, ...] = (5.0, 10.0, 20.0, 40.0, 60.0)  # m
 RELATIVE_SPEEDS: tuple[float, ...] = (-20.0, -15.0, -10.0, -5.0, 0.0)  # m/s, cutter minus ego
 DEFAULT_EPISODES = 2  # per cell (and per plain run: N episodes)
@@ -121,8 +124,13 @@ def make_actor(policy: str, env) -> Callable[[np.ndarray], int]:
     return lambda observation: predict(model, observation)
 
 
-def run_episode(task: Task, record_to: str | None = None) -> dict:
-    """One seeded episode of a task with the worker's policy; its outcome as a flat dict."""
+def run_episode(task: Task, record_to: Path | None = None) -> dict:
+    """One seeded episode of a task with the worker's policy; its outcome as a flat dict.
+
+    :param task: what to run
+    :param record_to: also write the episode as an animated GIF there (a frame per decision)
+    """
+    started = time.process_time()
     env = _env(task.suite, "rgb_array" if record_to else None)
     key = (task.policy, task.suite, record_to is not None)
     if key not in _worker["actors"]:
@@ -132,24 +140,24 @@ def run_episode(task: Task, record_to: str | None = None) -> dict:
     if task.suite == "cut-in":
         scenario = {"label": task.label, "gap": task.gap, "relative_speed": task.relative_speed}
         options = {"config": {"cut_in_scenario": scenario}}
-    if record_to:
-        from gymnasium.wrappers import RecordVideo
-
-        env = RecordVideo(env, record_to, episode_trigger=lambda _: True, name_prefix=f"cut-in-{task.label}")
     obs, info = env.reset(seed=task.seed, options=options)
     ego = env.unwrapped.vehicle
     start_x, speeds, done = float(ego.position[0]), [], False
+    frames = [env.render()] if record_to else []
     while not done:
         obs, _, terminated, truncated, info = env.step(actor(obs))
         speeds.append(float(ego.speed))
         done = terminated or truncated
+        if record_to:
+            frames.append(env.render())
     if record_to:
-        env.close()
+        _write_gif(record_to, frames, 1000.0 / env.unwrapped.config["policy_frequency"])
     result = {
         **asdict(task),
         "crashed": bool(ego.crashed),
         "distance_km": (float(ego.position[0]) - start_x) / 1000.0,
         "mean_speed": float(np.mean(speeds)),
+        "cpu_s": time.process_time() - started,
     }
     if task.suite == "cut-in":
         event = info["cut_in"]
@@ -158,6 +166,18 @@ def run_episode(task: Task, record_to: str | None = None) -> dict:
                                          "collided_with_cutter", "collided_with_other")}
         )  # fmt: skip
     return result
+
+
+def _write_gif(path: Path, frames: list[np.ndarray], milliseconds: float) -> None:
+    # Pillow writes GIFs without a video codec (RecordVideo needs moviepy and ffmpeg).
+    from PIL import Image
+
+    from transfusor_env.files import atomic_write
+
+    images = [Image.fromarray(frame) for frame in frames]
+    atomic_write(path, lambda temporary: images[0].save(
+        temporary, format="GIF", save_all=True, append_images=images[1:], duration=milliseconds, loop=0
+    ))  # fmt: skip
 
 
 def wilson(successes: int, trials: int) -> dict:
@@ -224,7 +244,8 @@ def naturalistic_estimate(
     (smoothed, so that cells without a crash still carry uncertainty) plus that of the weights
     (multinomial over the measured cut-ins). Per km it is multiplied by the measured cut-in rate
     (Poisson). The acceleration factor is the naturalistic distance a crash count would need for
-    an interval of the same half-width, divided by the distance the benchmark drove.
+    an interval as wide as the benchmark's own sampling error gives (the weights are measured once
+    for every policy), divided by the distance the benchmark drove.
     """
     events = measurement["cut_ins"]
     known = [e for e in events if e["label"] in CUT_IN_LABELS]
@@ -251,17 +272,20 @@ def naturalistic_estimate(
     p = x / n
     estimate = float(w @ p)
     smoothed = (x + 0.5) / (n + 1.0)
-    variance = float(np.sum(w**2 * smoothed * (1 - smoothed) / n)) + float(w @ p**2 - estimate**2) / total
-    half = Z95 * math.sqrt(max(variance, 0.0))
+    sampling = float(np.sum(w**2 * smoothed * (1 - smoothed) / n))  # the benchmark's proportions
+    weighting = max(float(w @ p**2 - estimate**2), 0.0) / total  # the measured weights
+    variance = sampling + weighting
+    half = Z95 * math.sqrt(variance)
     km = float(measurement["distance_km"])
     rate, rate_var = len(events) / km, len(events) / km**2  # cut-ins per km, Poisson
     per_km = rate * estimate
     per_km_half = Z95 * math.sqrt(rate**2 * variance + estimate**2 * rate_var)
     benchmark_km = float(sum(e["distance_km"] for e in episodes))
-    # A naturalistic crash count over K km gives per_km +- z sqrt(per_km / K): solve for the same
-    # half-width. With no crash at all, the smoothed probability stands in for the rate.
-    floor = rate * float(w @ smoothed)
-    naturalistic_km = Z95**2 * max(per_km, floor) / per_km_half**2
+    # A naturalistic crash count over K km gives per_km +- z sqrt(per_km / K): solve for the
+    # benchmark's sampling half-width. With no crash at all, the smoothed rate stands in.
+    sampling_half = Z95 * rate * math.sqrt(sampling)
+    naturalistic_rate = per_km if per_km > 0 else rate * float(w @ smoothed)
+    naturalistic_km = Z95**2 * naturalistic_rate / sampling_half**2
     beyond = np.mean(
         [not (min(gaps) <= e["gap"] <= max(gaps) and min(speeds) <= e["relative_speed"] <= max(speeds))
          for e in covered]
@@ -276,6 +300,7 @@ def naturalistic_estimate(
         "acceleration_factor": naturalistic_km / benchmark_km,
         "naturalistic_km_for_same_interval": naturalistic_km,
         "benchmark_km": benchmark_km,
+        "share_of_variance_from_weights": weighting / variance,
         "cut_ins_per_km": rate,
         "cut_ins_measured": len(events),
         "share_beyond_grid": float(beyond),
@@ -347,14 +372,15 @@ def markdown_tables(name: str, document: dict) -> str:
     pools += [(f"vehicle type: {k}", v) for k, v in document.get("by_vehicle_type", {}).items()]
     if pools:
         lines += [
-            "| cut-ins | episodes | crash probability [95% CI] | min TTC q10 / q50 / q90 (s) "
-            "| peak deceleration mean (m/s^2) | time TTC < 1.5 s (s) |",
-            "|---|---|---|---|---|---|",
+            "| cut-ins | episodes | crash probability [95% CI] | of them with the cutter "
+            "| min TTC q10 / q50 / q90 (s) | peak deceleration mean (m/s^2) | time TTC < 1.5 s (s) |",
+            "|---|---|---|---|---|---|---|",
         ]
         for title, row in pools:
             ttc = " / ".join(_ttc(row["min_ttc"][q]) for q in QUANTILES)
             lines.append(
-                f"| {title} | {row['episodes']} | {_interval(row['crash_probability'])} | {ttc} "
+                f"| {title} | {row['episodes']} | {_interval(row['crash_probability'])} "
+                f"| {row['crashes_with_cutter']} of {row['crashes']} | {ttc} "
                 f"| {row['peak_deceleration']['mean']:.1f} | {row['time_ttc_below_1_5']:.2f} |"
             )
         lines.append("")
@@ -407,7 +433,9 @@ def plot_heat_maps(name: str, document: dict, gaps, speeds, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     levels = [level for level in LEVELS if level in document["by_aggressiveness"]]
-    figure, axes = plt.subplots(1, len(levels), figsize=(3.2 * len(levels) + 1, 3.2), squeeze=False)
+    figure, axes = plt.subplots(
+        1, len(levels), figsize=(3.2 * len(levels) + 1, 3.6), squeeze=False, layout="constrained"
+    )
     for axis, level in zip(axes[0], levels, strict=True):
         grid = np.zeros((len(gaps), len(speeds)))
         for i, gap in enumerate(gaps):
@@ -497,6 +525,7 @@ def stress_test(
     progress: bool = True,
     env_overrides: dict | None = None,
     naturalistic: str | Path | None = None,
+    backend: str = "local",
 ) -> dict:
     """Run the benchmark for every policy; write the outputs into ``out``; return the JSON document.
 
@@ -514,11 +543,14 @@ def stress_test(
     :param env_overrides: config for TransfusorCutIn-v0 on top of its defaults (e.g. the simulation frequency)
     :param naturalistic: the naturalistic measurement JSON (default: the one shipped in the package);
         used when the grid holds every label
+    :param backend: 'local' (a process pool) or 'ray' (Ray actors, on a cluster too)
     """
     from tqdm import tqdm
 
     if suite not in SUITES:
         raise ValueError(f"unknown suite {suite!r}; valid: {', '.join(SUITES)}")
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be an int >= 1, got {episodes!r}")
     if not policies:
@@ -531,7 +563,8 @@ def stress_test(
     if unknown or not labels:
         raise ValueError(f"unknown cut-in label(s) {unknown or labels!r}; valid: {', '.join(CUT_IN_LABELS)}")
     env_overrides = dict(env_overrides or {})
-    TransfusorCutInEnv(config=env_overrides) if env_overrides else None  # bad overrides fail here
+    if env_overrides:  # bad overrides fail here, before any worker starts
+        TransfusorCutInEnv(config=env_overrides).close()
     # The naturalistic estimate weighs every label: a grid over a subset of labels has none.
     full_grid = set(labels) == set(CUT_IN_LABELS)
     measurement = load_naturalistic(naturalistic) if suite != "plain" and full_grid else None
@@ -547,12 +580,12 @@ def stress_test(
                 for k in range(episodes)
             ]
     workers = workers or os.cpu_count() or 1
-    context = multiprocessing.get_context("forkserver")
+    started = time.perf_counter()
     results: list[dict] = [{}] * len(tasks)
-    with context.Pool(workers, initializer=_init_worker, initargs=(env_overrides,)) as pool, tqdm(
+    with _pool(backend, workers, env_overrides) as pool, tqdm(
         total=len(tasks), desc="stress test episodes", file=sys.stderr, disable=not progress, unit="ep"
     ) as bar:  # fmt: skip
-        for index, result in pool.imap_unordered(_indexed, list(enumerate(tasks)), chunksize=2):
+        for index, result in pool.imap(_indexed, list(enumerate(tasks))):
             results[index] = result
             bar.update()
     by_policy = {name: [r for r in results if r["policy"] == folder] for name, folder in resolved.items()}
@@ -570,11 +603,24 @@ def stress_test(
             name: policy_document(rows, gaps, relative_speeds, labels, measurement)
             for name, rows in by_policy.items()
         },
+        # CPU seconds the episodes took, to size runs on a machine that others share.
+        "timing": {"workers": workers, "wall_s": round(time.perf_counter() - started, 1),
+                   "episode_cpu_s": round(sum(r["cpu_s"] for r in results), 1)},
     }  # fmt: skip
     document = _finite(document)
     if out is not None:
         _write_outputs(Path(out), document, by_policy, resolved, video, seed)
     return document
+
+
+def _pool(backend: str, workers: int, env_overrides: dict):
+    """A pool whose ``imap`` runs episodes: processes on this machine, or Ray actors."""
+    if backend == "ray":
+        from agents.ray_pool import RayPool
+
+        return RayPool(workers, _init_worker, (env_overrides,))
+    context = multiprocessing.get_context("forkserver")
+    return context.Pool(workers, initializer=_init_worker, initargs=(env_overrides,))
 
 
 def _indexed(item: tuple[int, Task]) -> tuple[int, dict]:
@@ -614,7 +660,7 @@ def _record_videos(out: Path, resolved: dict, grid: dict, seed: int) -> None:
             label = next((lab for lab in grid["labels"] if label_level(lab) == level), None)
             if label is not None:
                 task = Task(policy, "cut-in", label, gap, speed, 0, seed)
-                run_episode(task, record_to=str(out / name / "video"))
+                run_episode(task, record_to=out / name / "video" / f"{label}.gif")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -636,15 +682,16 @@ def main(argv: list[str] | None = None) -> int:
                         help="grid relative speeds (cutter minus ego), m/s")  # fmt: skip
     parser.add_argument("--labels", nargs="+", default=list(CUT_IN_LABELS), help="grid labels")
     parser.add_argument("--video", action="store_true", help="record one cut-in per aggressiveness level")
+    parser.add_argument("--backend", default="local", help=f"{' | '.join(BACKENDS)} (default local)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     parser.add_argument("--json", action="store_true", help="print the JSON document on stdout")
     args = parser.parse_args(argv)
     try:
         document = stress_test(
             args.policy, args.suite, args.episodes, args.out, args.seed, args.workers, args.gaps,
-            args.relative_speeds, args.labels, args.video, not args.no_progress,
+            args.relative_speeds, args.labels, args.video, not args.no_progress, backend=args.backend,
         )  # fmt: skip
-    except (ValueError, FileNotFoundError) as error:
+    except (ValueError, FileNotFoundError, ImportError) as error:
         print(f"agents.stress_test: error: {error}", file=sys.stderr)
         return 2
     if args.json:

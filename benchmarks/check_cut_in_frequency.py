@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
         started = time.perf_counter()
         document = stress_test([args.policy], "cut-in", args.episodes, None, workers=args.workers,
                                env_overrides={"simulation_frequency": frequency})  # fmt: skip
-        seconds[frequency] = round(time.perf_counter() - started, 1)
+        seconds[frequency] = {"wall": round(time.perf_counter() - started, 1), **document["timing"]}
         runs[frequency] = next(iter(document["policies"].values()))
     fast, reference = runs[chosen], runs[REFERENCE_FREQUENCY]
     hz, ref = f"{chosen} Hz", f"{REFERENCE_FREQUENCY} Hz"

@@ -62,7 +62,8 @@ def test_same_seeds_reproduce_an_episode_whatever_the_process(run):
     cell = next(c for c in document["policies"]["idm"]["cells"] if c["label"] == "car-left-over")
     tasks = [Task("idm", "cut-in", "car-left-over", cell["gap"], cell["relative_speed"], k, 0 + 1000 * 2 + k)
              for k in range(2)]  # fmt: skip
-    first, second = [run_episode(task) for task in tasks], [run_episode(task) for task in tasks]
+    first, second = ([{k: v for k, v in run_episode(task).items() if k != "cpu_s"} for task in tasks]
+                     for _ in range(2))  # fmt: skip
     assert first == second
     assert cell["crashes"] == sum(r["crashed"] for r in first)
     lowest = cell["min_ttc"]["0.1"]  # null in JSON: never on a collision course
