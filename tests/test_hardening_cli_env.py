@@ -133,6 +133,10 @@ def test_interrupted_figure_keeps_the_previous_image(dataset_file, tmp_path, mon
         ({"transfusor": {"label_mix": {"aggressiveness": {"over": 1e306}}}}, r"sum to inf"),
         ({"transfusor": {"sampler": {"per_bin": 10**7}}}, r"\['per_bin'\] must be an int in 1..1024"),
         ({"transfusor": {"sampler": {"guidance": 1e30}}}, r"\['guidance'\] must be a number in 0..20"),
+        (
+            {"transfusor": {"checkpoint": "transfusor_distilled", "sampler": {"guidance": 2.0}}},
+            r"\['guidance'\] must be None .* distilled student with guidance 2 built in",
+        ),
         ({"lanes_count": 0}, r"config\['lanes_count'\] must be an integer >= 1"),
         ({"simulation_frequency": 0}, r"config\['simulation_frequency'\] must be a finite number >= 1"),
         ({"policy_frequency": 30}, r"policy_frequency.*must not exceed"),

@@ -266,6 +266,12 @@ def check_sampling(config: dict, steps: object = None, guidance: object = None, 
         )
     if guidance is not None:
         check_guidance(guidance, key.format("guidance"))
+        built_in = (config.get("training", {}).get("distillation") or {}).get("guidance")
+        if built_in is not None and guidance != 1.0:
+            raise ValueError(
+                f"{key.format('guidance')} must be None (or 1): the checkpoint is a distilled student "
+                f"with guidance {built_in:g} built in; sample its teacher for another guidance weight"
+            )
 
 
 def _check_normalisation(values: object, speed_conditioned: bool, where: str) -> Normalisation:
