@@ -31,9 +31,14 @@ USED = {
 }
 CELL_VALUES = ("", "nan", "NaN", "inf", "-inf", "abc", "1e39", "-1e39", "0", "-1", "2", "3.5", "1e6",
                "Car", "Truck", "8.5;12.5", "1;1", "nan;nan")  # fmt: skip
-# derandomize: CI explores the same 200 cases every run, so a failure reproduces.
+# derandomize: CI explores the same 200 cases every run, so a failure reproduces (and needs no
+# example database in the checkout).
 FUZZ = settings(
-    max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True
+    max_examples=200,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow],
+    derandomize=True,
+    database=None,
 )
 
 
