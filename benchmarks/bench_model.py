@@ -61,11 +61,13 @@ def sampling_throughput(sampler: TrajectorySampler, n: int) -> float:
 
 
 def call_ms(sampler: TrajectorySampler, n: int, repeats: int) -> float:
-    """Median milliseconds of a call for n trajectories of one class at 30 m/s (n=4: a bank refill)."""
+    """Median milliseconds of a call for n trajectories of one class (at 30 m/s where the
+    checkpoint follows a speed; n=4: the environment's bank refill)."""
+    speed = 30.0 if sampler.speed_conditioned else None
     times = []
     for repeat in range(repeats):
         started = time.perf_counter()
-        sampler.sample("car-left-normal", n=n, initial_speed=30.0, seed=repeat)
+        sampler.sample("car-left-normal", n=n, initial_speed=speed, seed=repeat)
         times.append(time.perf_counter() - started)
     return 1000 * float(np.median(times))
 
@@ -75,7 +77,7 @@ def sampler_speeds(names: list[str], rounds: int, repeats: int, threads: int) ->
     alternating rounds so that a busy machine slows every checkpoint alike; medians of rounds."""
     samplers = {name: TrajectorySampler.from_checkpoint(name) for name in names}
     for sampler in samplers.values():  # warm-up
-        sampler.sample("car-left-normal", n=64, initial_speed=30.0, seed=0)
+        sampler.sample("car-left-normal", n=64, seed=0)
     measured = {name: {"throughput": [], "latency": [], "refill": []} for name in names}
     for _ in range(rounds):
         for name, sampler in samplers.items():

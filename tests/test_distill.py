@@ -123,11 +123,11 @@ def test_bad_options_and_cli_errors(teacher, tmp_path, capsys):
     assert "only a transfusor checkpoint" in capsys.readouterr().err
 
 
-def test_the_shipped_student_takes_four_single_passes_and_follows_the_speed():
+def test_the_shipped_student_takes_two_single_passes_and_follows_the_speed():
     student = TrajectorySampler.from_checkpoint("transfusor_distilled")
     batches = []
     student.model.register_forward_hook(lambda module, inputs, output: batches.append(len(inputs[0])))
     samples = student.sample("car-right-normal", n=3, initial_speed=[15.0, 25.0, 35.0], seed=0)
-    assert batches == [3, 3, 3, 3]  # 4 DDIM steps, no unconditional pass
+    assert batches == [3, 3]  # 2 DDIM steps, no unconditional pass
     np.testing.assert_allclose(samples[:, 0, 0] / 0.4, [15.0, 25.0, 35.0], rtol=0.1)
     assert np.all(samples[:, -1, 1] < -1.0)  # right lane changes move right

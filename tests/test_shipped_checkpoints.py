@@ -24,7 +24,9 @@ def test_default_is_the_speed_conditioned_transfusor():
 def test_shipped_configs_record_how_they_were_trained():
     for name in SHIPPED:
         training = read_config(name)["training"]
-        assert training["finished"] and training["wall_time_s"] < 30 * 60
+        # Training within 30 minutes; a distilled student's rounds within 45 (on top of its teacher's).
+        budget = 45 * 60 if "distillation" in training else 30 * 60
+        assert training["finished"] and training["wall_time_s"] < budget
         # A distilled student records its distillation rounds where a trained model has epochs.
         for key in (
             "command",

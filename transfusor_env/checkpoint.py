@@ -38,7 +38,7 @@ FORMAT_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 MODEL_KINDS = {"transfusor": (Transfusor, TransfusorConfig), "cvae": (CVAE, CVAEConfig)}
-# transfusor_distilled: the transfusor distilled to 4 DDIM steps of one pass each (distill.py);
+# transfusor_distilled: the transfusor distilled to 2 DDIM steps of one pass each (distill.py);
 # not the default: it falls short of the teacher's coverage on the rare "less" and "over" classes.
 SHIPPED = ("transfusor", "transfusor_paper", "cvae", "transfusor_distilled")
 DEFAULT_CHECKPOINT = "transfusor"
