@@ -15,13 +15,12 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 
-from transfusor_env.checkpoint import WEIGHTS_ID, resolve_name
+from transfusor_env.checkpoint import WEIGHTS_ID, non_finite_tensors, resolve_name
 from transfusor_env.files import replace_together
 from transfusor_env.limits import MAX_POLICY_LAYERS, MAX_POLICY_UNITS
 
@@ -205,7 +204,7 @@ def load_policy(folder: str | Path, env: gym.Env) -> BaseAlgorithm:
         raise ValueError(
             f"policy {folder}: weights do not fit a {config['algo']} policy {config['policy_kwargs']}"
         )
-    bad = sorted(k for k, v in state.items() if not v.is_floating_point() or not torch.isfinite(v).all())
+    bad = sorted({k for k, v in state.items() if not v.is_floating_point()} | set(non_finite_tensors(state)))
     if bad:
         raise ValueError(f"{weights}: tensor(s) {bad[:5]} are not finite floating-point values")
     model.policy.load_state_dict(state)

@@ -63,7 +63,8 @@ def tampered(checkpoint: Path, folder: Path, config=None, weights=None) -> Path:
     return folder
 
 
-HUGE = {"width": 2048, "feedforward": 16_384, "layers": 8, "heads": 8}
+# Every size at its cap: about 13e9 weights (52 GB) that must be refused without being allocated.
+HUGE = {"width": 4096, "feedforward": 16_384, "layers": 64, "heads": 64}
 
 
 @pytest.mark.parametrize(
@@ -72,7 +73,7 @@ HUGE = {"width": 2048, "feedforward": 16_384, "layers": 8, "heads": 8}
         ("hyperparameters", {"width": "128"}, r"hyperparameters.width must be an integer, got '128'"),
         ("hyperparameters", {"layers": [4]}, r"hyperparameters.layers must be an integer"),
         ("hyperparameters", {"layers": 100_000}, r"hyperparameters.layers must be in 0..64"),
-        ("hyperparameters", HUGE, r"asks for 6\d\d,\d{3},\d{3} weights, more than 100,000,000"),
+        ("hyperparameters", HUGE, r"asks for 12,9\d\d,\d{3},\d{3} weights, more than 100,000,000"),
         ("normalisation", {"increment_std": [0.0, 1.0]}, r"increment_std and speed_std must be > 0"),
         ("normalisation", {"speed_mean": "fast"}, r"normalisation.speed_mean must be a finite number"),
         ("diffusion", {"num_steps": 10**9}, r"diffusion.num_steps must be in 2..10000"),

@@ -26,6 +26,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch import nn
+from torch.overrides import TorchFunctionMode
 
 from transfusor_env.diffusion import SAMPLERS, DiffusionConfig
 from transfusor_env.files import replace_together
@@ -463,12 +464,45 @@ def _check_weights_header(weights_path: Path, expected: dict[str, torch.Tensor],
         )
 
 
+def non_finite_tensors(state: dict[str, torch.Tensor]) -> list[str]:
+    """Names of the floating-point tensors that hold a NaN or an infinity, sorted.
+
+    Checked with numpy: one torch op per tensor costs a thread hand-off each, which on a busy
+    machine adds up to most of a checkpoint's load time.
+    """
+    return sorted(
+        name
+        for name, tensor in state.items()
+        if tensor.is_floating_point()
+        and not np.isfinite((tensor.float() if tensor.dtype == torch.bfloat16 else tensor).numpy()).all()
+    )
+
+
+class _ShapesOnly(TorchFunctionMode):
+    """Build a model whose parameters live on the meta device, uninitialised: only their names and
+    shapes are wanted (to compare with a weights file's header), so nothing is allocated whatever
+    the config asks for. Parameters are made by ``torch.empty``; other tensors (small buffers such
+    as positional encodings) stay on the CPU, and ``normal_`` is skipped, because torch's meta
+    kernels for those are Python code whose first use imports torch._dynamo (about 2 s a process).
+    """
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if func is torch.empty:
+            kwargs = {**kwargs, "device": "meta"}
+        elif getattr(func, "__name__", None) == "normal_":  # torch.nn.init.normal_ or Tensor.normal_
+            tensor = args[0] if args else kwargs.get("tensor")
+            if isinstance(tensor, torch.Tensor) and tensor.is_meta:
+                return tensor
+        return func(*args, **kwargs)
+
+
 def load_checkpoint(folder: str | os.PathLike | None = None) -> Checkpoint:
     """Load a checkpoint folder, a shipped name or (None) the shipped default.
 
     The config is validated, the weights file's header compared with the configured shapes
-    (on a model built on the meta device, which allocates nothing), and only then is the model
-    built and the weights loaded and checked for finiteness.
+    (of a model whose parameters are built on the meta device, which allocates nothing), and only
+    then is the model built and the weights loaded and checked for finiteness.
 
     :param folder: checkpoint folder, its config.json, a shipped name or None
     """
@@ -478,7 +512,7 @@ def load_checkpoint(folder: str | os.PathLike | None = None) -> Checkpoint:
     if not weights_path.is_file():
         raise FileNotFoundError(f"checkpoint {folder} has no weights file {WEIGHTS_FILE}")
     where = f"{folder / CONFIG_FILE}: hyperparameters"
-    with torch.device("meta"):
+    with _ShapesOnly():
         skeleton = build_model(config["kind"], config["hyperparameters"], where)
     expected = skeleton.state_dict()
     parameters = sum(tensor.numel() for tensor in expected.values())
@@ -486,7 +520,7 @@ def load_checkpoint(folder: str | os.PathLike | None = None) -> Checkpoint:
         raise ValueError(f"{where} asks for {parameters:,} weights, more than {MAX_MODEL_PARAMETERS:,}")
     _check_weights_header(weights_path, expected, config)
     state = load_file(str(weights_path))
-    not_finite = sorted(name for name, tensor in state.items() if not torch.isfinite(tensor).all())
+    not_finite = non_finite_tensors(state)
     if not_finite:
         raise ValueError(f"{weights_path}: tensor(s) {not_finite[:5]} hold NaN or infinite values")
     model = build_model(config["kind"], config["hyperparameters"], where)
