@@ -86,24 +86,29 @@ def _read_csv(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
         raise ValueError(f"{path} lacks column(s) {', '.join(missing)}")
     if frame.empty:
         raise ValueError(f"{path} has a header but no data rows")
-    for column in columns:
-        if column not in TEXT_COLUMNS:
-            frame[column] = _finite_column(frame[column], path, column)
+    _require_finite(frame, [column for column in columns if column not in TEXT_COLUMNS], path)
     return frame
 
 
-def _finite_column(values: pd.Series, path: Path, column: str) -> pd.Series:
-    """A numeric column whose every value is finite and fits a float32 (positions are float32)."""
-    numbers = pd.to_numeric(values, errors="coerce")
-    as_float = numbers.to_numpy(dtype=np.float64, na_value=np.nan)
-    bad = ~np.isfinite(as_float) | (np.abs(as_float) > np.finfo(np.float32).max)
-    if bad.any():
-        row = int(np.flatnonzero(bad)[0])
+def _require_finite(frame: pd.DataFrame, columns: list[str], path: Path) -> None:
+    """Every cell of the numeric columns is a finite number that fits a float32 (positions are
+    float32); a column pyarrow read as text becomes numbers, or its first bad cell is named."""
+    largest = np.finfo(np.float32).max
+    for column in columns:
+        values = frame[column]
+        if pd.api.types.is_integer_dtype(values) and not pd.api.types.is_bool_dtype(values):
+            continue  # integers are finite, and highD's fit a float32
+        numbers = values if pd.api.types.is_float_dtype(values) else pd.to_numeric(values, errors="coerce")
+        array = numbers.to_numpy(dtype=np.float64, na_value=np.nan)
+        if np.isfinite(array).all() and np.abs(array).max() <= largest:
+            if numbers is not values:
+                frame[column] = numbers
+            continue
+        row = int(np.flatnonzero(~np.isfinite(array) | (np.abs(array) > largest))[0])
         raise ValueError(
             f"{path}: column {column} has a missing, non-numeric, infinite or too large value "
             f"{_show(values.iloc[row])} (first at data row {row + 1})"
         )
-    return numbers
 
 
 def _show(value: object) -> str:
