@@ -88,6 +88,7 @@ model = DQN("MlpPolicy", env, seed=0, device="cpu", verbose=0, **kwargs)
 start = time.perf_counter()
 model.learn(total_timesteps={steps})
 print({steps} / (time.perf_counter() - start))
+print(transfusor_env.__file__, file=sys.stderr)
 """
 
 
@@ -217,8 +218,9 @@ def dqn_section(args) -> dict:
         rates: dict[str, list[float]] = {"before": [], "after": []}
         for round_ in range(2):
             for name in ("before", "after") if round_ == 0 else ("after", "before"):
+                # Run outside the repository: `python -c` puts the working directory first on sys.path.
                 env = {**os.environ, "PYTHONPATH": str(trees[name])}
-                rates[name].append(run_python(code, kwargs, env=env)[0])
+                rates[name].append(run_python(code, kwargs, env=env, cwd=tmp)[0])
     return {
         "env": "TransfusorHighwayFast-v0 (agents/hyperparams/dqn.yml)",
         "steps": args.dqn_steps,
@@ -228,9 +230,9 @@ def dqn_section(args) -> dict:
     }
 
 
-def run_python(code: str, *argv: str, env: dict | None = None) -> list[float]:
+def run_python(code: str, *argv: str, env: dict | None = None, cwd: str | None = None) -> list[float]:
     output = subprocess.run(
-        [sys.executable, "-c", code, *argv], check=True, capture_output=True, text=True, env=env
+        [sys.executable, "-c", code, *argv], check=True, capture_output=True, text=True, env=env, cwd=cwd
     ).stdout
     return [float(value) for value in output.split()]
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from highway_env.envs.common.observation import KinematicObservation, observation_factory
 from highway_env.envs.highway_env import HighwayEnv
+from highway_env.road.lane import SineLane, StraightLane
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.objects import Obstacle
@@ -128,14 +129,29 @@ def _scene(network, count: int, rng: np.random.Generator, ties: bool) -> Road:
     return road
 
 
-@pytest.mark.parametrize("angle", [0.0, 0.3])
+class _WideLane(StraightLane):
+    """A lane with its own on_lane (twice highway-env's margin)."""
+
+    def on_lane(self, position, longitudinal=None, lateral=None, margin=0):
+        return super().on_lane(position, longitudinal, lateral, 2 * margin)
+
+
+def _network(kind: str) -> RoadNetwork:
+    if kind == "rotated":
+        return RoadNetwork.straight_road_network(4, angle=0.3)
+    network = accelerate_network(RoadNetwork.straight_road_network(3))
+    assert all(isinstance(lane, AxisStraightLane) for lane in network.lanes_list())
+    if kind == "mixed":  # lanes the index cannot vectorise, beside the axis-aligned ones
+        network.add_lane("0", "1", SineLane([0, 12], [200, 12], amplitude=1.0, pulsation=0.1, phase=0.0))
+        network.add_lane("a", "b", _WideLane([0, 2], [200, 9]))
+    return network
+
+
+@pytest.mark.parametrize("kind", ["axis", "rotated", "mixed"])
 @pytest.mark.parametrize("ties", [False, True])
-def test_lane_index_neighbours_equal_highway_envs_scan(angle, ties):
-    rng = np.random.default_rng(int(angle * 10) + ties)
-    network = RoadNetwork.straight_road_network(4, angle=angle)
-    if angle == 0.0:
-        network = accelerate_network(network)
-        assert all(isinstance(lane, AxisStraightLane) for lane in network.lanes_list())
+def test_lane_index_neighbours_equal_highway_envs_scan(kind, ties):
+    rng = np.random.default_rng(ties)
+    network = _network(kind)
     road = _scene(network, 40, rng, ties)
     road._buckets = road._index_lanes()
     for vehicle in road.vehicles:
@@ -179,3 +195,8 @@ def test_batched_collision_checks_match_highway_envs_pairwise_loop():
             if ours.impact is not None:
                 assert np.array_equal(ours.impact, theirs.impact)
     assert 0 < crashed < 20 * 26  # some pairs collide, most do not
+
+
+def test_enabled_must_be_a_bool():
+    with pytest.raises(ValueError, match=r'\["enabled"\] must be True or False'):
+        gym.make("TransfusorHighwayFast-v0", config={"transfusor": {"enabled": "no"}})

@@ -123,10 +123,10 @@ def accelerate_network(network: RoadNetwork) -> AxisRoadNetwork:
 class _LaneBucket:
     """The objects on one lane (on_lane with a 1 m margin), sorted by longitudinal coordinate."""
 
-    __slots__ = ("keys", "objects", "orders")
+    __slots__ = ("keys", "objects")
 
-    def __init__(self, keys: list[float], objects: list, orders: list[int]) -> None:
-        self.keys, self.objects, self.orders = keys, objects, orders
+    def __init__(self, keys: list[float], objects: list) -> None:
+        self.keys, self.objects = keys, objects
 
     def neighbours(self, vehicle, s: float) -> tuple[RoadObject | None, RoadObject | None]:
         """highway-env's front (s_v >= s, nearest, the last in list order on a tie) and rear
@@ -201,20 +201,25 @@ class LaneIndexedRoad(Road):
         buckets = {}
         for lane_index, lane in self.network.lanes_dict().items():
             s, lateral = lane_coordinates(lane, positions)
-            if isinstance(lane, StraightLane) and type(lane).width_at is StraightLane.width_at:
-                half_width = lane.width / 2
+            if type(lane).on_lane is not AbstractLane.on_lane:
+                on_lane = np.array(
+                    [lane.on_lane(p, a, b, margin=1) for p, a, b in zip(positions, s, lateral, strict=True)],
+                    dtype=bool,
+                )
             else:
-                half_width = np.array([lane.width_at(float(v)) for v in s]) / 2
-            on_lane = (
-                (np.abs(lateral) <= half_width + 1)
-                & (s >= -lane.VEHICLE_LENGTH)
-                & (s < lane.length + lane.VEHICLE_LENGTH)
-            )
+                # AbstractLane.on_lane(margin=1), for every object at once.
+                if isinstance(lane, StraightLane) and type(lane).width_at is StraightLane.width_at:
+                    half_width = lane.width / 2
+                else:
+                    half_width = np.array([lane.width_at(float(v)) for v in s]) / 2
+                on_lane = (
+                    (np.abs(lateral) <= half_width + 1)
+                    & (s >= -lane.VEHICLE_LENGTH)
+                    & (s < lane.length + lane.VEHICLE_LENGTH)
+                )
             rows = np.flatnonzero(on_lane)
             order = rows[np.argsort(s[rows], kind="stable")]
-            buckets[lane_index] = _LaneBucket(
-                s[order].tolist(), [others[i] for i in order], order.tolist()
-            )
+            buckets[lane_index] = _LaneBucket(s[order].tolist(), [others[i] for i in order])
         return buckets
 
     def neighbour_vehicles(
