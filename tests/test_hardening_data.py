@@ -16,7 +16,7 @@ import pytest
 from highd_builders import write_tiny_recording
 
 from transfusor_env.cli import main
-from transfusor_env.data import corpus
+from transfusor_env.data import corpus, synthetic
 from transfusor_env.data.dataset import LaneChangeDataset
 from transfusor_env.data.extract import extract_lane_changes
 from transfusor_env.data.highd import read_recording
@@ -191,3 +191,16 @@ def test_extract_writes_nothing_when_its_split_fails(recording, tmp_path, capsys
     out = tmp_path / "out" / "lane_changes.npz"
     assert main(["extract", "--highd", str(recording), "--out", str(out), "--test-fraction", "0.2"]) == 2
     assert "needs at least 2 recordings" in capsys.readouterr().err and not out.exists()
+
+
+def test_synth_overwrite_replaces_the_old_recordings_only(recording, pristine, monkeypatch):
+    kinds = ("tracks", "tracksMeta", "recordingMeta")
+    frames = tuple(pd.read_csv(pristine / f"01_{kind}.csv") for kind in kinds)
+    monkeypatch.setattr(synthetic, "generate_recording", lambda *args: frames)  # the slow part, stubbed
+    for path in recording.glob("01_*.csv"):
+        path.rename(recording / path.name.replace("01_", "07_"))  # an old recording 07
+    (recording / "notes.txt").write_text("mine")
+    assert main(["synth", "--out", str(recording), "--recordings", "1", "--overwrite"]) == 0
+    assert sorted(p.name for p in recording.iterdir()) == [
+        "01_recordingMeta.csv", "01_tracks.csv", "01_tracksMeta.csv", "notes.txt"
+    ]  # fmt: skip
