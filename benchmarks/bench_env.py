@@ -19,6 +19,8 @@ Prints one JSON document (and writes it with --out):
 Usage: python benchmarks/bench_env.py [--steps 40] [--fast-steps 300] [--rounds 4]
        [--scaling-steps 60] [--parity-seeds 10] [--parity-steps 200] [--dqn-steps 2000]
        [--before REV] [--skip dqn,parity,...] [--out FILE]
+       python benchmarks/bench_env.py --profile ENV_ID [--profile-steps 200]
+         (cProfile of random steps, and the cost of one sampler refill by size, instead)
 """
 
 from __future__ import annotations
@@ -237,6 +239,31 @@ def run_python(code: str, *argv: str, env: dict | None = None, cwd: str | None =
     return [float(value) for value in output.split()]
 
 
+def profile(env_id: str, steps: int) -> None:
+    """Print where the time of ``steps`` random steps goes, and what one sampler refill costs."""
+    import cProfile
+    import pstats
+
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    actions = np.random.default_rng(0).integers(env.action_space.n, size=steps)
+    profiler = cProfile.Profile()
+    profiler.enable()
+    for action in actions:
+        _, _, terminated, truncated, _ = env.step(int(action))
+        if terminated or truncated:
+            env.reset()
+    profiler.disable()
+    pstats.Stats(profiler).sort_stats("cumulative").print_stats(40)
+    sampler = getattr(env.unwrapped, "_bank", None)
+    if sampler is not None:
+        sampler = sampler.sampler
+        for n in (4, 16, 48):
+            start = time.perf_counter()
+            sampler.sample(transfusor_env.LABELS[0], n=n, initial_speed=np.full(n, 25.0), seed=0, steps=10)
+            print(f"sampler refill of {n} trajectories: {time.perf_counter() - start:.3f} s")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=40, help="steps per round of highway-v0 and its twin")
@@ -249,7 +276,12 @@ def main() -> int:
     parser.add_argument("--before", default=BEFORE_CORE, help="commit whose tree is 'before' for DQN")
     parser.add_argument("--skip", default="", help=f"comma-separated sections to skip: {', '.join(SECTIONS)}")
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON report here")
+    parser.add_argument("--profile", metavar="ENV_ID", help="profile this environment instead")
+    parser.add_argument("--profile-steps", type=int, default=200, help="random steps to profile")
     args = parser.parse_args()
+    if args.profile:
+        profile(args.profile, args.profile_steps)
+        return 0
     skip = {s for s in args.skip.split(",") if s}
     if skip - set(SECTIONS):
         parser.error(f"unknown section(s) {sorted(skip - set(SECTIONS))}; valid: {', '.join(SECTIONS)}")
