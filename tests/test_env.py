@@ -245,17 +245,34 @@ def test_random_actions_keep_everything_on_the_road_and_finite():
                 break
 
 
-def test_record_video_with_rgb_array(tmp_path):
-    from gymnasium.wrappers import RecordVideo
-
+def test_rgb_array_frames_are_drawn_and_follow_the_episode():
     env = gym.make(FAST, render_mode="rgb_array", config={"duration": 3})
-    frame = env.reset(seed=0) and env.render()
-    assert frame.ndim == 3 and frame.shape[2] == 3 and frame.std() > 0  # not an all-black frame
-    env = RecordVideo(env, str(tmp_path), episode_trigger=lambda episode: True, disable_logger=True)
     env.reset(seed=0)
-    done = False
-    while not done:
-        _, _, terminated, truncated, _ = env.step(1)
-        done = terminated or truncated
-    env.close()
-    assert list(tmp_path.glob("*.mp4"))
+    first = env.render()
+    assert first.ndim == 3 and first.shape[2] == 3 and first.std() > 0  # not an all-black frame
+    frames = [first]
+    for _ in range(3):
+        env.step(1)
+        frames.append(env.render())
+    assert {frame.shape for frame in frames} == {first.shape}
+    assert any(np.abs(frame.astype(int) - first.astype(int)).sum() > 0 for frame in frames[1:])
+
+
+def test_sampler_steps_default_to_the_checkpoints_own(monkeypatch):
+    from transfusor_env.sampler import TrajectorySampler
+
+    assert TRANSFUSOR_DEFAULTS["sampler"]["steps"] is None
+    calls = []
+    original = TrajectorySampler.sample
+
+    def record(self, *args, **kwargs):
+        calls.append((self.default_steps, kwargs.get("steps")))
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(TrajectorySampler, "sample", record)
+    env = gym.make(FAST, config={"transfusor": {"checkpoint": "transfusor_distilled"}})
+    env.reset(seed=0)
+    trajectory = env.unwrapped._trajectory_bank().draw("car-left-normal", 25.0)
+    assert trajectory.shape == (15, 2) and trajectory[-1, 1] > 1.0  # a left change moves to +y
+    assert calls and all(steps is None for _, steps in calls)  # the student's own 2 steps, not 10
+    assert {default for default, _ in calls} == {2}

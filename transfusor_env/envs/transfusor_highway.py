@@ -53,7 +53,7 @@ TRANSFUSOR_DEFAULTS: dict = {
         "measure_after": 2.0,  # s, TTC and gap are measured during the manoeuvre and this long after
     },
     "sampler": {
-        "steps": 10,  # fast-sampler (DPM-Solver++) steps
+        "steps": None,  # sampler steps; None: the checkpoint's own (10 for transfusor, 2 for its student)
         "guidance": None,  # classifier-free guidance weight; None: the checkpoint's default
         "per_bin": 4,  # trajectories sampled at once per (label, speed bin) of the bank
         "speed_bin_width": 2.0,  # m/s
@@ -133,6 +133,8 @@ def validate_transfusor_config(section: Mapping) -> None:
     sampler = section["sampler"]
     for key, high in (("steps", None), ("per_bin", MAX_PER_BIN), ("threads", None)):
         value = sampler[key]
+        if key == "steps" and value is None:
+            continue
         if isinstance(value, bool) or not isinstance(value, int) or value < 1 or (high and value > high):
             raise ValueError(
                 f'config["transfusor"]["sampler"][{key!r}] must be an int in 1..{high or "inf"}, '
@@ -426,9 +428,8 @@ class TransfusorHighwayEnv(HighwayEnv):
         key = (settings["checkpoint"], tuple(sorted(sampler_settings.items())))
         if self._reseeded or key != self._bank_key:
             sampler = _load_sampler(settings["checkpoint"], sampler_settings["threads"])
-            options = {"steps": sampler_settings["steps"]}
-            if sampler_settings["guidance"] is not None:
-                options["guidance"] = sampler_settings["guidance"]
+            chosen = ("steps", "guidance")
+            options = {name: sampler_settings[name] for name in chosen if sampler_settings[name] is not None}
             self._bank = sampler.bank(
                 self.np_random,
                 per_bin=sampler_settings["per_bin"],
