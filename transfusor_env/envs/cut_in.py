@@ -239,7 +239,6 @@ class CutInPlanner(LaneChangePlanner):
         super().__init__(env, bank)
         # The event is measured until the episode ends, not for a while after the manoeuvre.
         self.cut_in = {**self.cut_in, "enabled": False, "measure_after": float("inf")}
-        self.lane_change_rate = 0.0
         self.elapsed = 0.0
         self._ego_speed: float | None = None
 
