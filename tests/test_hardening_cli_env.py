@@ -127,7 +127,7 @@ def test_interrupted_figure_keeps_the_previous_image(dataset_file, tmp_path, mon
 @pytest.mark.parametrize(
     "config, message",
     [
-        ({"transfusor": {"sampler": {"steps": 500}}}, r"\['steps'\] must be an integer in 1..100 \(the"),
+        ({"transfusor": {"sampler": {"steps": 500}}}, r"\['steps'\] must be an integer in 1..99 \(the"),
         ({"transfusor": {"checkpoint": "cvae"}}, r"'cvae' is a cvae checkpoint.*use a transfusor checkpoint"),
         ({"transfusor": {"label_mix": {"car-left-over": 1e308, "car-right-over": 1e308}}}, r"sum to inf"),
         ({"transfusor": {"label_mix": {"aggressiveness": {"over": 1e306}}}}, r"sum to inf"),

@@ -29,6 +29,7 @@ from transfusor_env.checkpoint import (
 from transfusor_env.cli import main
 from transfusor_env.diffusion import DiffusionConfig
 from transfusor_env.labels import LABELS
+from transfusor_env.sampler import TrajectorySampler
 from transfusor_env.train import TrainOptions, fit
 
 
@@ -78,7 +79,7 @@ HUGE = {"width": 4096, "feedforward": 16_384, "layers": 64, "heads": 64}
         ("normalisation", {"speed_mean": "fast"}, r"normalisation.speed_mean must be a finite number"),
         ("diffusion", {"num_steps": 10**9}, r"diffusion.num_steps must be in 2..10000"),
         ("sampling", {"guidance": 1e30}, r"sampling.guidance must be a number in 0..20"),
-        ("sampling", {"steps": 500}, r"sampling.steps must be an integer in 1..100"),
+        ("sampling", {"steps": 500}, r"sampling.steps must be an integer in 1..99"),
         (None, {"weights_id": "other"}, r"were not saved together"),
     ],
 )
@@ -139,6 +140,9 @@ def test_guidance_is_bounded(checkpoint, tmp_path, capsys):
     assert "--guidance-weights must be a number in 0..20" in capsys.readouterr().err
     with pytest.raises(ValueError, match="guidance must be a number in 0..20"):
         check_guidance(float("inf"))
+    sampler = TrajectorySampler.from_checkpoint(checkpoint)
+    with pytest.raises(ValueError, match="guidance must be a number in 0..20"):
+        sampler.sample("car-left-over", n=1, steps=2, guidance=1e30)
 
 
 def test_shipped_name_is_not_shadowed_by_a_local_folder(checkpoint, tmp_path, monkeypatch):

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import re
+
+import numpy as np
 import pytest
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler, DPMSolverMultistepScheduler
@@ -94,7 +97,12 @@ def test_plans_are_computed_once_and_validated():
     assert diffusion.plan("ddim", 4).timesteps == (99, 74, 49, 24)
     with pytest.raises(ValueError, match="valid choices"):
         make_plan(diffusion.alphas_cumprod, "euler", 4)
-    with pytest.raises(ValueError, match="steps must be in 1..100"):
+    with pytest.raises(ValueError, match="steps of the ddim sampler must be in 1..100"):
         make_plan(diffusion.alphas_cumprod, "ddim", 0)
+    for sampler in ("dpmsolver++", "sde-dpmsolver++"):  # K steps would repeat a timestep: NaN
+        with pytest.raises(ValueError, match=re.escape(f"steps of the {sampler} sampler must be in 1..99")):
+            make_plan(diffusion.alphas_cumprod, sampler, 100)
+        plan = make_plan(diffusion.alphas_cumprod, sampler, 99)
+        assert len(set(plan.timesteps)) == 99 and all(np.isfinite(plan.denoised + plan.previous))
     with pytest.raises(ValueError, match="all 100 steps"):
         make_plan(diffusion.alphas_cumprod, "ddpm", 10)

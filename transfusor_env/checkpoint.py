@@ -34,6 +34,7 @@ from transfusor_env.labels import LABELS
 from transfusor_env.limits import MAX_DIFFUSION_STEPS, MAX_GUIDANCE, MAX_MODEL_PARAMETERS, MODEL_SIZE_LIMITS
 from transfusor_env.model.cvae import CVAE, CVAEConfig
 from transfusor_env.model.transfusor import Transfusor, TransfusorConfig
+from transfusor_env.schedule import max_steps
 
 FORMAT_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
@@ -260,10 +261,12 @@ def check_sampling(config: dict, steps: object = None, guidance: object = None, 
             )
         return
     num_steps = config["diffusion"].get("num_steps", DiffusionConfig.num_steps)
-    if steps is not None and (not _is_int(steps) or not 1 <= steps <= num_steps):
+    sampler = config.get("sampling", {}).get("sampler", "dpmsolver++")
+    highest = max_steps(sampler, num_steps)
+    if steps is not None and (not _is_int(steps) or not 1 <= steps <= highest):
         raise ValueError(
-            f"{key.format('steps')} must be an integer in 1..{num_steps} (the checkpoint's diffusion "
-            f"steps), got {steps!r}"
+            f"{key.format('steps')} must be an integer in 1..{highest} (the checkpoint's {sampler} "
+            f"sampler over {num_steps} diffusion steps), got {steps!r}"
         )
     if guidance is not None:
         check_guidance(guidance, key.format("guidance"))

@@ -19,7 +19,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from transfusor_env.checkpoint import Checkpoint, load_checkpoint
+from transfusor_env.checkpoint import Checkpoint, check_guidance, load_checkpoint
 from transfusor_env.diffusion import SAMPLERS, Diffusion
 from transfusor_env.labels import LABELS, Label
 
@@ -240,9 +240,7 @@ class TrajectorySampler:
                     f"{self.built_in_guidance:g} built in: leave guidance None, or sample its "
                     "teacher for another guidance weight"
                 )
-            guidance = self.default_guidance if guidance is None else float(guidance)
-            if not np.isfinite(guidance) or guidance < 0:
-                raise ValueError(f"guidance must be a finite scale >= 0, got {guidance}")
+            guidance = self.default_guidance if guidance is None else check_guidance(guidance)
         class_tensor = torch.from_numpy(classes)
         speed_tensor = None
         if speed is not None:

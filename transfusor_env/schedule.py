@@ -91,6 +91,15 @@ class SamplerPlan:
         return len(self.timesteps)
 
 
+def max_steps(sampler: str, num_steps: int) -> int:
+    """The most model calls a sampler can take over a K-step schedule.
+
+    DPM-Solver++'s grid holds steps + 1 distinct integer timesteps in 0..K-1, so at most K - 1
+    steps (one more repeats a timestep and its multistep update divides by zero).
+    """
+    return num_steps - 1 if sampler.endswith("dpmsolver++") else num_steps
+
+
 def trailing_timesteps(num_steps: int, steps: int) -> np.ndarray:
     """DDIM's "trailing" grid: K-1 first, evenly spaced, the last call one spacing above clean."""
     return np.round(np.arange(num_steps, 0, -num_steps / steps)).astype(np.int64) - 1
@@ -119,8 +128,9 @@ def make_plan(alpha_bar: torch.Tensor, sampler: str, steps: int | None = None) -
         return _plan(sampler, timesteps, ab_t, keep, denoised, np.zeros(num_steps), fresh)
     if sampler not in SAMPLERS:
         raise ValueError(f"unknown sampler {sampler!r}; valid choices: {', '.join(SAMPLERS)}")
-    if steps is None or not 1 <= int(steps) <= num_steps:
-        raise ValueError(f"steps must be in 1..{num_steps}, got {steps}")
+    highest = max_steps(sampler, num_steps)
+    if steps is None or not 1 <= int(steps) <= highest:
+        raise ValueError(f"steps of the {sampler} sampler must be in 1..{highest}, got {steps}")
     steps = int(steps)
     zeros = np.zeros(steps)
     if sampler == "ddim":
