@@ -526,6 +526,7 @@ def stress_test(
     env_overrides: dict | None = None,
     naturalistic: str | Path | None = None,
     backend: str = "local",
+    address: str | None = None,
 ) -> dict:
     """Run the benchmark for every policy; write the outputs into ``out``; return the JSON document.
 
@@ -544,6 +545,8 @@ def stress_test(
     :param naturalistic: the naturalistic measurement JSON (default: the one shipped in the package);
         used when the grid holds every label
     :param backend: 'local' (a process pool) or 'ray' (Ray actors, on a cluster too)
+    :param address: with backend 'ray', the cluster to join ('auto', 'ray://head:10001'); None starts
+        a local Ray with ``workers`` CPUs
     """
     from tqdm import tqdm
 
@@ -551,6 +554,8 @@ def stress_test(
         raise ValueError(f"unknown suite {suite!r}; valid: {', '.join(SUITES)}")
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
+    if address is not None and backend != "ray":
+        raise ValueError(f"address {address!r} needs backend 'ray', got backend {backend!r}")
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be an int >= 1, got {episodes!r}")
     if not policies:
@@ -582,7 +587,7 @@ def stress_test(
     workers = workers or os.cpu_count() or 1
     started = time.perf_counter()
     results: list[dict] = [{}] * len(tasks)
-    with _pool(backend, workers, env_overrides) as pool, tqdm(
+    with _pool(backend, workers, env_overrides, address) as pool, tqdm(
         total=len(tasks), desc="stress test episodes", file=sys.stderr, disable=not progress, unit="ep"
     ) as bar:  # fmt: skip
         for index, result in pool.imap(_indexed, list(enumerate(tasks))):
@@ -613,12 +618,12 @@ def stress_test(
     return document
 
 
-def _pool(backend: str, workers: int, env_overrides: dict):
+def _pool(backend: str, workers: int, env_overrides: dict, address: str | None):
     """A pool whose ``imap`` runs episodes: processes on this machine, or Ray actors."""
     if backend == "ray":
         from agents.ray_pool import RayPool
 
-        return RayPool(workers, _init_worker, (env_overrides,))
+        return RayPool(workers, _init_worker, (env_overrides,), address=address)
     context = multiprocessing.get_context("forkserver")
     return context.Pool(workers, initializer=_init_worker, initargs=(env_overrides,))
 
@@ -683,6 +688,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--labels", nargs="+", default=list(CUT_IN_LABELS), help="grid labels")
     parser.add_argument("--video", action="store_true", help="record one cut-in per aggressiveness level")
     parser.add_argument("--backend", default="local", help=f"{' | '.join(BACKENDS)} (default local)")
+    parser.add_argument("--address", default=None, help="with --backend ray: the Ray cluster to join")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     parser.add_argument("--json", action="store_true", help="print the JSON document on stdout")
     args = parser.parse_args(argv)
@@ -690,6 +696,7 @@ def main(argv: list[str] | None = None) -> int:
         document = stress_test(
             args.policy, args.suite, args.episodes, args.out, args.seed, args.workers, args.gaps,
             args.relative_speeds, args.labels, args.video, not args.no_progress, backend=args.backend,
+            address=args.address,
         )  # fmt: skip
     except (ValueError, FileNotFoundError, ImportError) as error:
         print(f"agents.stress_test: error: {error}", file=sys.stderr)

@@ -15,6 +15,7 @@ ray = pytest.importorskip("ray", reason="the ray extra is not installed")
 
 from agents.policy_io import load_policy  # noqa: E402
 from agents.ray_pool import RayPool  # noqa: E402
+from agents.stress_test import stress_test  # noqa: E402
 from agents.train_rllib import hidden_layers, main, sb3_state_dict, train_rllib  # noqa: E402
 
 INIT_COUNT = "TRANSFUSOR_TEST_POOL_INITIALISED"
@@ -102,6 +103,23 @@ def test_tiny_rllib_training_exports_a_policy_that_load_policy_runs(local_ray, t
     observation, _ = env.reset(seed=0)
     action, _ = policy.predict(observation, deterministic=True)
     assert env.action_space.contains(int(action))
+    cell = {"gaps": [20.0], "relative_speeds": [-5.0], "labels": ["car-left-over"]}
+    document = stress_test([folder], "cut-in", 1, None, workers=1, progress=False, **cell)
+    (row,) = document["policies"][folder.name]["cells"]
+    assert row["episodes"] == 1 and row["crashes"] in (0, 1)
+
+
+def test_ray_backend_gives_the_local_backends_document(local_ray):
+    grid = {"gaps": [8.0, 30.0], "relative_speeds": [-10.0], "labels": ["highway-env", "car-left-over"]}
+    options = {"workers": 2, "progress": False, **grid}
+    documents = [
+        stress_test(["idm", "constant"], "cut-in", 2, None, backend=backend, **options)
+        for backend in ("local", "ray")
+    ]
+    for document in documents:
+        document.pop("timing")
+    assert documents[0] == documents[1]
+    assert sum(cell["episodes"] for cell in documents[1]["policies"]["idm"]["cells"]) == 8
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):
