@@ -301,7 +301,7 @@ def _add_evaluate(commands: argparse._SubParsersAction) -> None:
         "--checkpoint",
         action="append",
         default=None,
-        help="checkpoint folder or shipped name, repeatable (default: transfusor, transfusor_paper, cvae)",
+        help="checkpoint folder or shipped name, repeatable (default: every shipped checkpoint)",
     )
     parser.add_argument(
         "--data", default=None, help="reference lane changes npz (default: the default corpus's test split)"
