@@ -29,7 +29,9 @@ def rllib_steps_per_second(timesteps: int, env_runners: int, out: str) -> float:
     return record["timesteps"] / record["wall_time_s"]
 
 
-def stress_test_episodes_per_second(backend: str, workers: int, episodes: int, out: str) -> tuple[float, dict]:
+def stress_test_episodes_per_second(
+    backend: str, workers: int, episodes: int, out: str
+) -> tuple[float, list[dict]]:
     """Episodes per second of a small cut-in grid, and its per-cell results without timing fields."""
     from agents.stress_test import stress_test
 
@@ -56,7 +58,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             one = rllib_steps_per_second(args.timesteps, 1, f"{scratch}/rllib1")
             two = rllib_steps_per_second(args.timesteps, 2, f"{scratch}/rllib2")
-            results["rllib_env_steps_per_s"] = {"1": round(one, 1), "2": round(two, 1), "ratio": round(two / one, 2)}
+            ratio = round(two / one, 2)
+            results["rllib_env_steps_per_s"] = {"1": round(one, 1), "2": round(two, 1), "ratio": ratio}
             ray_one, cells_one = stress_test_episodes_per_second("ray", 1, args.episodes, f"{scratch}/r1")
             ray_two, cells_two = stress_test_episodes_per_second("ray", 2, args.episodes, f"{scratch}/r2")
         finally:

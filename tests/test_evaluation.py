@@ -296,7 +296,8 @@ def test_speed_bands_split_both_sides_by_their_own_initial_speed(splits):
     assert bands["<15"]["direction_accuracy"] is None
     # Generated trajectories 2 m to the side cover nothing, in every band.
     shifted = test.positions + np.array([0.0, 2.0])
-    assert all(band["c1"]["1.0"] in (0.0, None) for band in speed_bands(shifted, test.labels, test, Protocol()))
+    bands = speed_bands(shifted, test.labels, test, Protocol())
+    assert all(band["c1"]["1.0"] in (0.0, None) for band in bands)
     # Generated trajectories all at 30 m/s: only the 25-35 band has generated ones.
     slow = test.positions.copy()
     slow[..., 0] = 30.0 * TIME
