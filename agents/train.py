@@ -114,6 +114,19 @@ def parse_policy_kwargs(text: str | dict | None) -> dict:
     return value
 
 
+def parse_env_config(text: str | None) -> dict | None:
+    """The ``--env-config`` JSON object, or a ValueError that names the option."""
+    if not text:
+        return None
+    try:
+        config = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ValueError(f"--env-config is not valid JSON ({error}): {text!r}") from None
+    if not isinstance(config, dict):
+        raise ValueError(f"--env-config must be a JSON object of env config keys, got {text!r}")
+    return config
+
+
 def machine_record() -> dict:
     """Where a training ran, for the policy's record."""
     return {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()}
@@ -240,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     try:
-        env_config = json.loads(args.env_config) if args.env_config else None
+        env_config = parse_env_config(args.env_config)
         folder = train(
             args.env, args.algo, args.timesteps, args.n_envs, args.seed, args.out, env_config,
             args.eval_freq, args.eval_episodes, not args.no_progress,

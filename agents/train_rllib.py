@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import shlex
 import sys
 import time
@@ -28,7 +27,13 @@ import torch
 
 from agents.policy_io import save_policy
 from agents.ray_pool import require_ray
-from agents.train import load_hyperparams, machine_record, parse_policy_kwargs, qualified_env_id
+from agents.train import (
+    load_hyperparams,
+    machine_record,
+    parse_env_config,
+    parse_policy_kwargs,
+    qualified_env_id,
+)
 
 RLLIB_ENV_NAME = "transfusor_rllib_env"
 LOG = "progress.csv"
@@ -231,12 +236,12 @@ def main(argv: list[str] | None = None) -> int:
     arguments = argv if argv is not None else sys.argv[1:]
     command = shlex.join(["python", "-m", "agents.train_rllib", *arguments])
     try:
-        env_config = json.loads(args.env_config) if args.env_config else None
+        env_config = parse_env_config(args.env_config)
         folder = train_rllib(
             args.env, args.timesteps, args.env_runners, args.seed, args.out, env_config, args.address,
             command=command,
         )  # fmt: skip
-    except (ValueError, FileNotFoundError, ImportError, json.JSONDecodeError) as error:
+    except (ValueError, FileNotFoundError, ImportError) as error:
         print(f"agents.train_rllib: error: {error}", file=sys.stderr)
         return 2
     print(f"policy written to {folder}")

@@ -35,3 +35,12 @@ def test_asking_for_missing_tensorboard_is_a_one_line_error(monkeypatch, tmp_pat
     assert agents_train.main(argv) == 2
     assert "tensorboard is not installed" in capsys.readouterr().err
     assert not (tmp_path / "p").exists()
+
+
+@pytest.mark.parametrize("text", ["{not json", "[1, 2]"])
+def test_bad_env_config_is_one_line_naming_the_option(text, tmp_path, capsys):
+    argv = ["--env", "highway-fast-v0", "--timesteps", "10", "--out", str(tmp_path / "p")]
+    argv += ["--env-config", text]
+    assert agents_train.main(argv) == 2
+    assert "--env-config" in capsys.readouterr().err
+    assert not (tmp_path / "p").exists()
