@@ -11,7 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-ray = pytest.importorskip("ray", reason="the ray extra is not installed")
+# CI sets TRANSFUSOR_REQUIRE_RAY=1, so a missing extra fails there instead of skipping.
+if os.environ.get("TRANSFUSOR_REQUIRE_RAY") == "1":
+    import ray
+else:
+    ray = pytest.importorskip("ray", reason="the ray extra is not installed")
 
 from agents.policy_io import load_policy  # noqa: E402
 from agents.ray_pool import RayPool  # noqa: E402
