@@ -30,9 +30,9 @@ from scipy.interpolate import CubicSpline
 from transfusor_env.data.corpus import build_default_corpus
 from transfusor_env.data.dataset import LaneChangeDataset
 from transfusor_env.data.synthetic import DEFAULT_SETTINGS, PROFILES, changer_lateral, sample_changers
-from transfusor_env.envs.vehicles import TRAJECTORY_TIME_STEP, complete_lane_change, follow_path
+from transfusor_env.envs.vehicles import complete_lane_change, follow_path
 from transfusor_env.files import atomic_write
-from transfusor_env.labels import LABELS, Label
+from transfusor_env.labels import LABELS, TIME_STEP, Label
 from transfusor_env.sampler import TrajectorySampler
 
 DT = 1 / 15  # s, highway-env's default simulation frequency
@@ -62,7 +62,7 @@ def corpus_lateral(n_per_profile: int, seed: int) -> np.ndarray:
 def interpolated_lateral(trajectory: np.ndarray, needed_left: float, speed: float) -> np.ndarray:
     """The environment's former path: an interpolating cubic spline through the knots."""
     times, forward, left = complete_lane_change(trajectory, needed_left)
-    end_rate = [(forward[-1] - forward[-2]) / TRAJECTORY_TIME_STEP, 0.0]
+    end_rate = [(forward[-1] - forward[-2]) / TIME_STEP, 0.0]
     spline = CubicSpline(times, np.stack([forward, left], axis=1), bc_type=((1, [speed, 0.0]), (1, end_rate)))
     return spline(np.arange(0.0, times[-1] + 1e-9, DT))[:, 1]
 
@@ -93,7 +93,7 @@ def main() -> None:
         direction = Label.from_index(int(label_index)).direction
         needed = LANE_WIDTH if direction == "left" else -LANE_WIDTH
         speed = (
-            float(trajectory[0, 0] / TRAJECTORY_TIME_STEP) if not sampler.speed_conditioned else float(speed)
+            float(trajectory[0, 0] / TIME_STEP) if not sampler.speed_conditioned else float(speed)
         )
         grid, path, _ = follow_path(trajectory, needed, np.array([speed, 0.0]), 0.0, DT)
         knots_t, _, knots_left = complete_lane_change(trajectory, needed)

@@ -30,7 +30,7 @@ from torch.overrides import TorchFunctionMode
 
 from transfusor_env.diffusion import SAMPLERS, DiffusionConfig
 from transfusor_env.files import replace_together
-from transfusor_env.labels import LABELS
+from transfusor_env.labels import LABELS, TIME_STEP
 from transfusor_env.limits import MAX_DIFFUSION_STEPS, MAX_GUIDANCE, MAX_MODEL_PARAMETERS, MODEL_SIZE_LIMITS
 from transfusor_env.model.cvae import CVAE, CVAEConfig
 from transfusor_env.model.transfusor import Transfusor, TransfusorConfig
@@ -68,11 +68,11 @@ class Normalisation:
     speed_mean: float
     speed_std: float
     speed_quantiles: list[list[float]] = field(default_factory=list)
-    time_step: float = 0.4
+    time_step: float = TIME_STEP
 
     @classmethod
     def fit(
-        cls, increments: np.ndarray, labels: np.ndarray, time_step: float = 0.4
+        cls, increments: np.ndarray, labels: np.ndarray, time_step: float = TIME_STEP
     ) -> Normalisation:
         """Statistics of (N, 15, 2) increments in metres and their (N,) class indices."""
         increments = np.asarray(increments, dtype=np.float64)

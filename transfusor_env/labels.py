@@ -13,6 +13,9 @@ VEHICLE_TYPES: tuple[str, ...] = ("car", "truck")
 DIRECTIONS: tuple[str, ...] = ("left", "right")
 AGGRESSIVENESS: tuple[str, ...] = ("less", "normal", "over")
 
+# s between the points of a lane-change sample: highD's 25 Hz, every 10th frame.
+TIME_STEP = 0.4
+
 # The paper also calls the levels low/normal/high.
 AGGRESSIVENESS_ALIASES: dict[str, str] = {"low": "less", "high": "over"}
 
@@ -70,8 +73,3 @@ class Label:
 LABELS: tuple[str, ...] = tuple(
     "-".join(parts) for parts in itertools.product(VEHICLE_TYPES, DIRECTIONS, AGGRESSIVENESS)
 )
-
-
-def label_index(label: str | Label) -> int:
-    """Class index of a label string such as ``"truck-right-less"``."""
-    return Label.parse(label).index

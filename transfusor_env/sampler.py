@@ -21,7 +21,7 @@ import torch
 
 from transfusor_env.checkpoint import Checkpoint, check_guidance, load_checkpoint
 from transfusor_env.diffusion import SAMPLERS, Diffusion
-from transfusor_env.labels import LABELS, Label
+from transfusor_env.labels import LABELS, TIME_STEP, Label
 
 MAX_SPEED = 70.0  # m/s; 252 km/h, beyond any highway lane change
 
@@ -59,7 +59,7 @@ def _speeds(initial_speed: float | Sequence[float] | np.ndarray | None, n: int) 
     bad = speed[~np.isfinite(speed) | (speed < 0) | (speed > MAX_SPEED)]
     if bad.size:
         raise ValueError(
-            f"initial_speed must be in 0..{MAX_SPEED:g} m/s (the first increment / 0.4 s), "
+            f"initial_speed must be in 0..{MAX_SPEED:g} m/s (the first increment / {TIME_STEP} s), "
             f"got {bad[:5].tolist()}"
         )
     return speed

@@ -42,7 +42,7 @@ from transfusor_env.checkpoint import (
 )
 from transfusor_env.diffusion import Diffusion, DiffusionConfig
 from transfusor_env.files import atomic_write_text
-from transfusor_env.labels import LABELS
+from transfusor_env.labels import LABELS, TIME_STEP
 
 STATE_WEIGHTS = "training_state.safetensors"
 STATE_JSON = "training_state.json"
@@ -252,7 +252,7 @@ def fit(
     resume: bool = False,
     command: str | None = None,
     data_info: dict | None = None,
-    time_step: float = 0.4,
+    time_step: float = TIME_STEP,
     progress: bool = True,
     overwrite: bool = False,
 ) -> Path:

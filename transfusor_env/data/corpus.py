@@ -100,10 +100,3 @@ def build_default_corpus(folder: str | Path | None = None, keep_recordings: bool
                 )
         _build(folder, keep_recordings)
     return paths
-
-
-def default_dataset(split: str = "train", folder: str | Path | None = None) -> LaneChangeDataset:
-    """A split ('all', 'train' or 'test') of the default corpus, built on first use."""
-    if split not in SPLITS:
-        raise ValueError(f"unknown split {split!r}; valid: {', '.join(SPLITS)}")
-    return LaneChangeDataset.load(build_default_corpus(folder)[split])

@@ -17,7 +17,7 @@ import numpy as np
 
 from transfusor_env.data.labelling import AggressivenessThresholds, table1_rows
 from transfusor_env.files import staged
-from transfusor_env.labels import DIRECTIONS, LABELS, VEHICLE_TYPES, Label
+from transfusor_env.labels import DIRECTIONS, LABELS, VEHICLE_TYPES
 
 FORMAT_VERSION = 1
 WINDOW_KINDS = ("fixed", "dynamic")
@@ -130,9 +130,6 @@ class LaneChangeDataset:
     def relabelled(self, thresholds: AggressivenessThresholds) -> LaneChangeDataset:
         """The same lane changes labelled with other thresholds (e.g. a training split's)."""
         return replace(self, thresholds=thresholds)
-
-    def of_label(self, label: str | Label) -> LaneChangeDataset:
-        return self.subset(self.labels == Label.parse(label).index)
 
     def split_by_recording(
         self, test_fraction: float = 0.2, seed: int = 0

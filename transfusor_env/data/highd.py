@@ -19,8 +19,6 @@ import pyarrow.csv as pa_csv
 
 from transfusor_env.files import staged
 
-FRAME_RATE = 25.0
-
 RECORDING_META_COLUMNS = (
     "id", "frameRate", "locationId", "speedLimit", "month", "weekDay", "startTime", "duration",
     "totalDrivenDistance", "totalDrivenTime", "numVehicles", "numCars", "numTrucks",

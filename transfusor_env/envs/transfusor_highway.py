@@ -30,7 +30,7 @@ from transfusor_env.envs.vehicles import (
     keep_crashed_on_road,
     plan_manoeuvre,
 )
-from transfusor_env.labels import Label
+from transfusor_env.labels import TIME_STEP, Label
 from transfusor_env.limits import MAX_PER_BIN
 
 TRAFFIC_VEHICLE_PATH = f"{TrafficVehicle.__module__}.{TrafficVehicle.__qualname__}"
@@ -359,7 +359,7 @@ class LaneChangePlanner:
         checkpoint's trajectory keeps its shape and takes the vehicle's speed. Degenerate samples
         (not moving forward, or not moving 0.3 m toward the label's side) are refused.
         """
-        sampled_speed = trajectory[0, 0] / 0.4
+        sampled_speed = trajectory[0, 0] / TIME_STEP
         toward = trajectory[-1, 1] * (1 if direction == "left" else -1)
         if sampled_speed <= 0.5 or toward < 0.3 or speed <= 0.5:
             return None

@@ -26,9 +26,8 @@ from scipy.interpolate import BSpline
 
 from transfusor_env.envs.idm import FastIDMVehicle
 from transfusor_env.envs.road import SPHERICAL_PRECHECKS
-from transfusor_env.labels import Label
+from transfusor_env.labels import TIME_STEP, Label
 
-TRAJECTORY_TIME_STEP = 0.4  # s between the points of a sampled trajectory
 TRUCK_LENGTH = (11.5, 16.5)  # m, rigid and articulated
 TRUCK_WIDTH = 2.5  # m
 JAM_GAP = 4.0  # m bumper to bumper
@@ -143,7 +142,7 @@ def complete_lane_change(
     :param trajectory: (15, 2) sampled positions, +x forward, +y to the driver's left
     :param needed_left: lateral distance to the target lane's centre, + to the left
     """
-    times = np.arange(len(trajectory) + 1) * TRAJECTORY_TIME_STEP
+    times = np.arange(len(trajectory) + 1) * TIME_STEP
     forward = np.concatenate([[0.0], trajectory[:, 0]])
     left = np.concatenate([[0.0], trajectory[:, 1]])
     if abs(left[-1]) > abs(needed_left):
@@ -152,11 +151,11 @@ def complete_lane_change(
     if abs(remaining) < 0.05:
         left += remaining * times / times[-1]
         return times, forward, left
-    lateral_speed = (left[-1] - left[-2]) / TRAJECTORY_TIME_STEP
+    lateral_speed = (left[-1] - left[-2]) / TIME_STEP
     toward = max(lateral_speed * np.sign(remaining), 0.2)
     # 1.5 x the time at the current lateral speed keeps the Hermite tail monotone (< 3 x).
     tail_time = float(np.clip(1.5 * abs(remaining) / toward, 1.0, 8.0))
-    tail = np.arange(1, int(np.ceil(tail_time / TRAJECTORY_TIME_STEP)) + 1) * TRAJECTORY_TIME_STEP
+    tail = np.arange(1, int(np.ceil(tail_time / TIME_STEP)) + 1) * TIME_STEP
     u = tail / tail[-1]
     duration = tail[-1]
     # Hermite basis from (left[-1], slope toward*sign) to (needed_left, 0).
@@ -166,7 +165,7 @@ def complete_lane_change(
         + (u**3 - 2 * u**2 + u) * slope
         + (-2 * u**3 + 3 * u**2) * needed_left
     )
-    forward_speed = (forward[-1] - forward[-2]) / TRAJECTORY_TIME_STEP
+    forward_speed = (forward[-1] - forward[-2]) / TIME_STEP
     return (
         np.concatenate([times, times[-1] + tail]),
         np.concatenate([forward, forward[-1] + forward_speed * tail]),
@@ -229,7 +228,7 @@ def follow_path(
     :returns: times (k,), (k, 2) positions and (k, 2) velocities (forward, left) from 0 by dt
     """
     times, forward, left = complete_lane_change(trajectory, needed_left)
-    end_speed = (forward[-1] - forward[-2]) / TRAJECTORY_TIME_STEP
+    end_speed = (forward[-1] - forward[-2]) / TIME_STEP
     start = np.array([[0.0, 0.0], start_rate, [start_acceleration, 0.0]])
     end = np.array([[forward[-1], needed_left], [end_speed, 0.0], [0.0, 0.0]])
     spline = fit_path(times, np.stack([forward, left], axis=1), start, end)

@@ -42,7 +42,7 @@ from transfusor_env.evaluation.realism import (
     memorisation,
     wasserstein_by_class,
 )
-from transfusor_env.labels import LABELS, Label
+from transfusor_env.labels import LABELS, TIME_STEP, Label
 
 DEFAULT_GUIDANCE_WEIGHTS: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
 
@@ -123,8 +123,8 @@ def _check_dataset(dataset: LaneChangeDataset, what: str) -> None:
         raise ValueError(f"{what} must be a LaneChangeDataset, got {type(dataset).__name__}")
     if not len(dataset):
         raise ValueError(f"{what} has no lane changes")
-    if not np.allclose(dataset.time_step, 0.4):
-        raise ValueError(f"{what} must have 0.4 s between points (the fixed 6 s window)")
+    if not np.allclose(dataset.time_step, TIME_STEP):
+        raise ValueError(f"{what} must have {TIME_STEP} s between points (the fixed 6 s window)")
 
 
 def _protocol_speeds(reference: LaneChangeDataset, protocol: Protocol) -> tuple[np.ndarray, np.ndarray]:
@@ -192,7 +192,7 @@ def speed_bands(
     :param reference: the reference lane changes
     :param protocol: the protocol (thresholds, chunk)
     """
-    generated_speed = positions[:, 0, 0] / 0.4
+    generated_speed = positions[:, 0, 0] / TIME_STEP
     bands = []
     for name, low, high in SPEED_BANDS:
         in_reference = (reference.initial_speed >= low) & (reference.initial_speed < high)

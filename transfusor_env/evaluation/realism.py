@@ -23,9 +23,8 @@ from scipy.stats import wasserstein_distance
 from transfusor_env.data.dataset import LaneChangeDataset
 from transfusor_env.data.labelling import AggressivenessThresholds
 from transfusor_env.evaluation.coverage import class_indices, nearest_ade
-from transfusor_env.labels import AGGRESSIVENESS, DIRECTIONS, LABELS, Label
+from transfusor_env.labels import AGGRESSIVENESS, DIRECTIONS, LABELS, TIME_STEP, Label
 
-TIME_STEP = 0.4
 MAX_LATERAL_ACCELERATION = 4.0  # m/s^2
 MAX_LONGITUDINAL_ACCELERATION = 8.0  # m/s^2
 FEATURES: tuple[str, ...] = (
