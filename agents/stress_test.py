@@ -49,7 +49,7 @@ from transfusor_env.envs.cut_in import (
     label_vehicle_type,
 )
 from transfusor_env.files import atomic_savefig, atomic_write_text
-from transfusor_env.labels import VEHICLE_TYPES
+from transfusor_env.labels import AGGRESSIVENESS, VEHICLE_TYPES, level_colour
 
 CUT_IN_ENV = "transfusor_env:TransfusorCutIn-v0"
 PLAIN_ENV = "highway-fast-v0"
@@ -465,7 +465,7 @@ def plot_min_ttc(documents: dict[str, list[dict]], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    colours = {"less": "tab:green", "normal": "tab:blue", "over": "tab:red", HIGHWAY_ENV_LABEL: "tab:gray"}
+    colours = {**{level: level_colour(level) for level in AGGRESSIVENESS}, HIGHWAY_ENV_LABEL: "tab:gray"}
     figure, axes = plt.subplots(1, len(documents), figsize=(4 * len(documents), 3.2), squeeze=False)
     for axis, (name, results) in zip(axes[0], documents.items(), strict=True):
         for level in LEVELS:

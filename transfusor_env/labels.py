@@ -16,6 +16,13 @@ AGGRESSIVENESS: tuple[str, ...] = ("less", "normal", "over")
 # s between the points of a lane-change sample: highD's 25 Hz, every 10th frame.
 TIME_STEP = 0.4
 
+# One colour per aggressiveness level everywhere (renders, figures, stress-test plots), RGB 0-255.
+AGGRESSIVENESS_COLOURS: dict[str, tuple[int, int, int]] = {
+    "less": (60, 180, 75),
+    "normal": (70, 130, 230),
+    "over": (230, 60, 40),
+}
+
 # The paper also calls the levels low/normal/high.
 AGGRESSIVENESS_ALIASES: dict[str, str] = {"low": "less", "high": "over"}
 
@@ -73,3 +80,9 @@ class Label:
 LABELS: tuple[str, ...] = tuple(
     "-".join(parts) for parts in itertools.product(VEHICLE_TYPES, DIRECTIONS, AGGRESSIVENESS)
 )
+
+
+def level_colour(level: str) -> str:
+    """Matplotlib colour (hex) of an aggressiveness level."""
+    red, green, blue = AGGRESSIVENESS_COLOURS[level]
+    return f"#{red:02x}{green:02x}{blue:02x}"

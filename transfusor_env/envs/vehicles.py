@@ -26,12 +26,11 @@ from scipy.interpolate import BSpline
 
 from transfusor_env.envs.idm import FastIDMVehicle
 from transfusor_env.envs.road import SPHERICAL_PRECHECKS
-from transfusor_env.labels import TIME_STEP, Label
+from transfusor_env.labels import AGGRESSIVENESS_COLOURS, TIME_STEP, Label
 
 TRUCK_LENGTH = (11.5, 16.5)  # m, rigid and articulated
 TRUCK_WIDTH = 2.5  # m
 JAM_GAP = 4.0  # m bumper to bumper
-AGGRESSIVENESS_COLORS = {"less": (60, 180, 75), "normal": (70, 130, 230), "over": (230, 60, 40)}
 TRANSFUSOR_IDLE_COLOR = (170, 140, 210)
 # The followed path: a quintic spline with a knot every PATH_KNOT_SPACING s, penalised for jerk
 # (benchmarks/bench_lane_change_path.py measures the choice against the corpus's lane changes).
@@ -307,7 +306,7 @@ class TransfusorVehicle(TrafficVehicle):
             self.measured_cut_in = manoeuvre.cut_in
             self.measure_remaining = float("inf")
         self.target_lane_index = manoeuvre.target_lane_index
-        self.color = AGGRESSIVENESS_COLORS[manoeuvre.label.aggressiveness]
+        self.color = AGGRESSIVENESS_COLOURS[manoeuvre.label.aggressiveness]
         self.lane_changes += 1
 
     def act(self, action: dict | str = None) -> None:

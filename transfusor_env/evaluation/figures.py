@@ -19,9 +19,9 @@ from scipy.stats import gaussian_kde
 
 from transfusor_env.data.dataset import LaneChangeDataset
 from transfusor_env.files import atomic_savefig
-from transfusor_env.labels import AGGRESSIVENESS, DIRECTIONS, LABELS, VEHICLE_TYPES, Label
+from transfusor_env.labels import AGGRESSIVENESS, DIRECTIONS, LABELS, VEHICLE_TYPES, Label, level_colour
 
-LEVEL_COLOURS = {"less": "tab:blue", "normal": "tab:gray", "over": "tab:red"}
+LEVEL_COLOURS = {level: level_colour(level) for level in AGGRESSIVENESS}
 GROUP_COLOURS = {
     ("car", "left"): "tab:blue",
     ("car", "right"): "tab:orange",
