@@ -50,13 +50,17 @@ def plot(results: list[dict], ceiling: dict, references: list[dict], path: Path)
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    samplers = sorted({r["sampler"] for r in results + references})
+    colours = {sampler: f"C{i}" for i, sampler in enumerate(samplers)}
     figure, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
     for axis, key in zip(axes, ("c1", "c2"), strict=True):
-        for sampler in sorted({r["sampler"] for r in results}):
+        for sampler in samplers:
             rows = sorted((r for r in results if r["sampler"] == sampler), key=lambda r: r["epochs"])
-            axis.plot([r["epochs"] for r in rows], [r[key] for r in rows], marker="o", label=sampler)
+            axis.plot([r["epochs"] for r in rows], [r[key] for r in rows], marker="o", label=sampler,
+                      color=colours[sampler])  # fmt: skip
         for reference in references:
-            axis.scatter([reference["epochs"]], [reference[key]], marker="*", s=120, zorder=3,
+            axis.scatter([reference["epochs"]], [reference[key]], marker="*", s=140, zorder=3,
+                         color=colours[reference["sampler"]],
                          label=f"shipped ({reference['sampler']}, 15-min budget)")  # fmt: skip
         axis.axhline(ceiling[key], color="gray", linestyle="--", label="data ceiling")
         axis.set(xlabel="epochs", title=f"mean {key} at ADE {THRESHOLD} m", ylim=(0, 1))
