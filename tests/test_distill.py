@@ -121,6 +121,10 @@ def test_bad_options_and_cli_errors(teacher, tmp_path, capsys):
         )
     assert exit_info.value.code == 2
     assert "only a transfusor checkpoint" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--data", str(teacher[1]), "--out", str(tmp_path / "y"), "--threads", "0"])
+    assert exit_info.value.code == 2
+    assert "--threads must be >= 1, got 0" in capsys.readouterr().err
 
 
 def test_the_shipped_student_takes_two_single_passes_and_follows_the_speed():
