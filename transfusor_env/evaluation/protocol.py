@@ -458,6 +458,28 @@ def _default_model(models: dict) -> str:
     return marked[0] if marked else "transfusor"
 
 
+def _coverage_targets(pairs: list[tuple[str, dict, dict]], against: str, floor) -> list[dict]:
+    """c1 and c2 at the target threshold of each (name, ours, bound) pair held to ``floor(bound)``.
+
+    A value or bound of None (no generated or no training trajectories of the class) is no target.
+    """
+    results = []
+    for name, row, bound_row in pairs:
+        for key in ("c1", "c2"):
+            value, bound = row[key][TARGET_THRESHOLD], bound_row[key][TARGET_THRESHOLD]
+            if value is None or bound is None:
+                continue
+            required = floor(bound)
+            results.append(
+                {
+                    "target": f"{name} {key}@{TARGET_THRESHOLD} m >= {against} ({required:.3f})",
+                    "value": value,
+                    "met": bool(value >= required),
+                }
+            )
+    return results
+
+
 def targets(
     document: dict, model: str | None = None, baseline: str = "cvae", teacher: str | None = None
 ) -> list[dict]:
@@ -480,57 +502,28 @@ def targets(
     ceilings = {"ceiling": ceiling["rows"]}
     if ours["speed_conditioned"] and ceiling.get("speed_matched"):
         ceilings["speed-matched ceiling"] = ceiling["speed_matched"]["rows"]
+    labelled = [row for row in ours["rows"] if row["n_reference"] >= TARGET_MIN_REFERENCE]
     for ceiling_name, rows in ceilings.items():
-        ceiling_rows = {row["label"]: row for row in rows}
-        for row in ours["rows"]:
-            if row["n_reference"] < TARGET_MIN_REFERENCE:
-                continue
-            for key in ("c1", "c2"):
-                value, bound = row[key][TARGET_THRESHOLD], ceiling_rows[row["label"]][key][TARGET_THRESHOLD]
-                if value is None or bound is None:
-                    continue  # n/a: no generated or no training trajectories of the class
-                results.append(
-                    {
-                        "target": f"{row['label']} {key}@{TARGET_THRESHOLD} m >= 0.9 x {ceiling_name} "
-                        f"({0.9 * bound:.3f})",
-                        "value": value,
-                        "met": bool(value >= 0.9 * bound),
-                    }
-                )
+        bounds = {row["label"]: row for row in rows}
+        results += _coverage_targets(
+            [(row["label"], row, bounds[row["label"]]) for row in labelled],
+            f"0.9 x {ceiling_name}", lambda bound: 0.9 * bound,
+        )  # fmt: skip
     ceiling_bands = {band["band"]: band for band in ceiling.get("speed_bands", [])}
-    for band in ours.get("speed_bands", []):
-        bound_band = ceiling_bands.get(band["band"])
-        if band["n_reference"] < TARGET_MIN_BAND_REFERENCE or bound_band is None:
-            continue
-        for key in ("c1", "c2"):
-            value, bound = band[key][TARGET_THRESHOLD], bound_band[key][TARGET_THRESHOLD]
-            if value is None or bound is None:
-                continue
-            results.append(
-                {
-                    "target": f"speed band {band['band']} m/s {key}@{TARGET_THRESHOLD} m >= 0.9 x ceiling "
-                    f"({0.9 * bound:.3f})",
-                    "value": value,
-                    "met": bool(value >= 0.9 * bound),
-                }
-            )
+    results += _coverage_targets(
+        [
+            (f"speed band {band['band']} m/s", band, ceiling_bands[band["band"]])
+            for band in ours.get("speed_bands", [])
+            if band["n_reference"] >= TARGET_MIN_BAND_REFERENCE and band["band"] in ceiling_bands
+        ],
+        "0.9 x ceiling", lambda bound: 0.9 * bound,
+    )  # fmt: skip
     if teacher in models:
         theirs = {row["label"]: row for row in models[teacher]["rows"]}
-        for row in ours["rows"]:
-            if row["n_reference"] < TARGET_MIN_REFERENCE:
-                continue
-            for key in ("c1", "c2"):
-                value, bound = row[key][TARGET_THRESHOLD], theirs[row["label"]][key][TARGET_THRESHOLD]
-                if value is None or bound is None:
-                    continue
-                results.append(
-                    {
-                        "target": f"{row['label']} {key}@{TARGET_THRESHOLD} m >= teacher {teacher}'s "
-                        f"- {TARGET_TEACHER_GAP} ({bound - TARGET_TEACHER_GAP:.3f})",
-                        "value": value,
-                        "met": bool(value >= bound - TARGET_TEACHER_GAP),
-                    }
-                )
+        results += _coverage_targets(
+            [(row["label"], row, theirs[row["label"]]) for row in labelled],
+            f"teacher {teacher}'s - {TARGET_TEACHER_GAP}", lambda bound: bound - TARGET_TEACHER_GAP,
+        )  # fmt: skip
     if baseline in models and baseline != model:
         mine = ours["mean"][TARGET_THRESHOLD]["c1"]
         theirs = models[baseline]["mean"][TARGET_THRESHOLD]["c1"]
