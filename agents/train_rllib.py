@@ -160,6 +160,7 @@ def train_rllib(
     hyper = {**load_hyperparams("ppo", qualified), **(hyperparameters or {})}
     config = {**(hyper.get("env_kwargs") or {}).get("config", {}), **(env_config or {})}
     hidden = hidden_layers(parse_policy_kwargs(hyper.get("policy_kwargs")))
+    settings = rllib_training_settings(hyper)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -174,7 +175,7 @@ def train_rllib(
             .environment(RLLIB_ENV_NAME, env_config={"env_id": qualified, "config": config})
             .env_runners(num_env_runners=env_runners, num_envs_per_env_runner=1, num_cpus_per_env_runner=1)
             .learners(num_learners=0)
-            .training(**rllib_training_settings(hyper))
+            .training(**settings)
             .rl_module(model_config=DefaultModelConfig(fcnet_hiddens=hidden, fcnet_activation="tanh",
                                                        vf_share_layers=False))
             .debugging(seed=seed)
@@ -213,7 +214,7 @@ def train_rllib(
         "timesteps": sampled,
         "env_runners": env_runners,
         "address": address,
-        "hyperparameters": {**rllib_training_settings(hyper), "fcnet_hiddens": hidden},
+        "hyperparameters": {**settings, "fcnet_hiddens": hidden},
         "wall_time_s": round(wall_time, 1),
         "env_steps_per_s": round(sampled / wall_time, 1),
         "machine": machine_record(),
