@@ -1,7 +1,7 @@
 """The cut-in benchmark: ego policies against controlled cut-ins of every label, counted per event.
 
     python -m agents.stress_test --policy P [--policy Q ...] [--suite cut-in|plain|all]
-        [--episodes N] [--json] [--out DIR] [--video] [--backend local|ray]
+        [--episodes N] [--plain-episodes M] [--json] [--out DIR] [--video] [--backend local|ray]
 
 ``cut-in`` (the default) runs TransfusorCutIn-v0 over a grid of bumper gaps x relative speeds
 (cutter minus ego, at the start of the cutter's lateral movement) x the 12 labels and
@@ -10,8 +10,9 @@ exactly one cut-in. Per cell: crash probability with a 95 % Wilson interval, min
 quantiles, peak deceleration; pooled per aggressiveness level and per vehicle type; a naturalistic
 estimate that weights the cells by how often each kind of cut-in happens in TransfusorHighway-v0's
 default traffic (importance sampling), per cut-in and per driven kilometre, with NADE's
-acceleration factor. ``plain`` runs highway-fast-v0's traffic and settings, N episodes, with the
-benchmark's action space: crash probability and mean speed.
+acceleration factor. ``plain`` runs highway-fast-v0's traffic (its scenes, on the accelerated
+core), N episodes, with the benchmark's action space and frequencies: crash probability and mean
+speed.
 
 A policy is a policy folder, a shipped policy name, or a reference driver (``idm``, ``constant``).
 Every policy meets the same episodes: episode k of cell i has seed + 1000 i + k. Episodes run in
@@ -24,6 +25,7 @@ into --out.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import multiprocessing
@@ -40,10 +42,12 @@ from scipy.stats import binomtest, norm
 
 from agents.reference_drivers import REFERENCE_DRIVERS
 from transfusor_env.envs.cut_in import (
+    BENCHMARK_EGO,
+    BENCHMARK_GAPS,
+    BENCHMARK_RELATIVE_SPEEDS,
     CUT_IN_LABELS,
     HIGHWAY_ENV_LABEL,
     LEVELS,
-    TARGET_SPEEDS,
     TransfusorCutInEnv,
     label_level,
     label_vehicle_type,
@@ -52,11 +56,12 @@ from transfusor_env.files import atomic_savefig, atomic_write_text
 from transfusor_env.labels import AGGRESSIVENESS, VEHICLE_TYPES, level_colour
 
 CUT_IN_ENV = "transfusor_env:TransfusorCutIn-v0"
-PLAIN_ENV = "highway-fast-v0"
+# highway-fast-v0's scenes, exactly, on the accelerated core (config["transfusor"]["enabled"] False).
+PLAIN_ENV = "transfusor_env:TransfusorHighwayFast-v0"
+PLAIN_CONFIG: dict = {"transfusor": {"enabled": False}, **BENCHMARK_EGO}
 SUITES = ("cut-in", "plain", "all")
 BACKENDS = ("local", "ray")
-GAPS: tuple[float, ...] = (5.0, 10.0, 20.0, 40.0, 60.0)  # m
-RELATIVE_SPEEDS: tuple[float, ...] = (-20.0, -15.0, -10.0, -5.0, 0.0)  # m/s, cutter minus ego
+GAPS, RELATIVE_SPEEDS = BENCHMARK_GAPS, BENCHMARK_RELATIVE_SPEEDS
 DEFAULT_EPISODES = 2  # per cell (and per plain run: N episodes)
 QUANTILES = ("0.1", "0.5", "0.9")
 NATURALISTIC_FILE = (
@@ -67,12 +72,11 @@ Z95 = float(norm.ppf(0.975))
 
 
 def benchmark_action_space() -> dict:
-    """The ego's action space and frequencies in the cut-in suite (plain keeps highway-fast-v0's)."""
-    config = TransfusorCutInEnv.default_config()
+    """The ego's action space and frequencies, in both suites."""
     return {
-        **config["action"],
-        "policy_frequency": config["policy_frequency"],
-        "simulation_frequency": config["simulation_frequency"],
+        **BENCHMARK_EGO["action"],
+        "policy_frequency": BENCHMARK_EGO["policy_frequency"],
+        "simulation_frequency": BENCHMARK_EGO["simulation_frequency"],
     }
 
 
@@ -107,8 +111,7 @@ def _env(suite: str, render_mode: str | None = None):
         if suite == "cut-in":
             env = gym.make(CUT_IN_ENV, config=dict(_worker["overrides"]), render_mode=render_mode)
         else:
-            action = {"type": "DiscreteMetaAction", "target_speeds": list(TARGET_SPEEDS)}
-            env = gym.make(PLAIN_ENV, config={"action": action}, render_mode=render_mode)
+            env = gym.make(PLAIN_ENV, config=copy.deepcopy(PLAIN_CONFIG), render_mode=render_mode)
         _worker["envs"][key] = env
     return _worker["envs"][key]
 
@@ -527,12 +530,13 @@ def stress_test(
     naturalistic: str | Path | None = None,
     backend: str = "local",
     address: str | None = None,
+    plain_episodes: int | None = None,
 ) -> dict:
     """Run the benchmark for every policy; write the outputs into ``out``; return the JSON document.
 
     :param policies: policy folders, shipped policy names or reference drivers ('idm', 'constant')
     :param suite: 'cut-in', 'plain' or 'all'
-    :param episodes: episodes per cell (cut-in) and per plain run
+    :param episodes: episodes per cell (cut-in), and of the plain suite unless plain_episodes says
     :param out: output folder (one sub-folder per policy); None writes nothing
     :param seed: base seed; episode k of cell i has seed + 1000 i + k, whatever the policy
     :param workers: parallel processes (default: all cores)
@@ -547,6 +551,7 @@ def stress_test(
     :param backend: 'local' (a process pool) or 'ray' (Ray actors, on a cluster too)
     :param address: with backend 'ray', the cluster to join ('auto', 'ray://head:10001'); None starts
         a local Ray with ``workers`` CPUs
+    :param plain_episodes: episodes of the plain suite (default: ``episodes``)
     """
     from tqdm import tqdm
 
@@ -556,8 +561,10 @@ def stress_test(
         raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
     if address is not None and backend != "ray":
         raise ValueError(f"address {address!r} needs backend 'ray', got backend {backend!r}")
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes must be an int >= 1, got {episodes!r}")
+    plain_episodes = episodes if plain_episodes is None else plain_episodes
+    for name, count in (("episodes", episodes), ("plain_episodes", plain_episodes)):
+        if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+            raise ValueError(f"{name} must be an int >= 1, got {count!r}")
     if not policies:
         raise ValueError("no policy given")
     resolved = {
@@ -582,7 +589,7 @@ def stress_test(
         if suite in ("plain", "all"):
             tasks += [
                 Task(policy, "plain", None, None, None, k, seed + PLAIN_SEED_OFFSET + k)
-                for k in range(episodes)
+                for k in range(plain_episodes)
             ]
     workers = workers or os.cpu_count() or 1
     started = time.perf_counter()
@@ -598,12 +605,12 @@ def stress_test(
         "suite": suite,
         "grid": {
             "gaps": list(gaps), "relative_speeds": list(relative_speeds), "labels": list(labels),
-            "episodes_per_cell": episodes, "seed": seed, "env_overrides": env_overrides,
+            "episodes_per_cell": episodes, "plain_episodes": plain_episodes, "seed": seed,
+            "env_overrides": env_overrides,
         },
         "action_space": {"cut-in": {**benchmark_action_space(), **{k: env_overrides[k] for k in (
             "simulation_frequency", "policy_frequency") if k in env_overrides}},
-            "plain": {"type": "DiscreteMetaAction", "target_speeds": list(TARGET_SPEEDS),
-                      "policy_frequency": 1, "simulation_frequency": 5}},
+            "plain": benchmark_action_space()},
         "policies": {
             name: policy_document(rows, gaps, relative_speeds, labels, measurement)
             for name, rows in by_policy.items()
@@ -679,6 +686,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--episodes", type=int, default=DEFAULT_EPISODES, help="episodes per cell and per plain run"
     )
+    parser.add_argument("--plain-episodes", type=int, default=None,
+                        help="episodes of the plain suite (default: --episodes)")  # fmt: skip
     parser.add_argument("--out", default="stress_test", help="output folder (one sub-folder per policy)")
     parser.add_argument("--seed", type=int, default=0, help="base seed")
     parser.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
@@ -696,7 +705,7 @@ def main(argv: list[str] | None = None) -> int:
         document = stress_test(
             args.policy, args.suite, args.episodes, args.out, args.seed, args.workers, args.gaps,
             args.relative_speeds, args.labels, args.video, not args.no_progress, backend=args.backend,
-            address=args.address,
+            address=args.address, plain_episodes=args.plain_episodes,
         )  # fmt: skip
     except (ValueError, FileNotFoundError, ImportError) as error:
         print(f"agents.stress_test: error: {error}", file=sys.stderr)

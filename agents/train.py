@@ -1,41 +1,65 @@
 """Train an SB3 ego policy on any registered environment.
 
     python -m agents.train --env TransfusorHighwayFast-v0 --algo dqn --timesteps 20000 \
-        --n-envs 1 --seed 0 --out DIR
+        --n-envs 1 --seed 0 --out DIR [--resume | --overwrite]
 
 Hyper-parameters come from ``agents/hyperparams/{algo}.yml`` (rl-zoo3's format; values from
 highway-env's own SB3 examples); an env id that file does not list uses its highway-fast-v0
-entry. K > 1 environments run in a SubprocVecEnv; every environment is wrapped in Monitor; an
-evaluation callback and a progress bar come along, and TensorBoard logs when tensorboard is installed
-(``--tensorboard`` insists on it, ``--no-tensorboard`` turns it off). The policy is saved as
-safetensors + JSON (``agents.policy_io``) with how it was trained.
+entry. K > 1 environments run in a SubprocVecEnv; every environment is wrapped in Monitor. The
+learning curves go to ``training_episodes.csv`` (every training episode: reward, length, crash,
+mean speed) and ``evaluations.csv`` (greedy episodes every --eval-freq steps); a progress bar comes
+along, and TensorBoard logs when tensorboard is installed (``--tensorboard`` insists on it,
+``--no-tensorboard`` turns it off). Every --checkpoint-freq steps the run writes a resume state
+(weights, optimizer, counters, DQN's replay buffer: safetensors, npz and JSON, never a pickle) to
+``out/resume``; ``--resume`` continues from it, to a larger --timesteps if asked. The resumed run
+meets new episodes (its environments are seeded past the steps already taken), so it is not
+bit-identical to an uninterrupted one. The policy is saved as safetensors + JSON
+(``agents.policy_io``) with how it was trained.
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
+import csv
+import functools
 import importlib.util
 import json
 import os
 import platform
 import shlex
+import shutil
 import sys
 import time
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
+import torch
 import yaml
-from stable_baselines3.common.callbacks import EvalCallback
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 from agents.policy_io import ALGORITHMS, save_policy
+from transfusor_env.files import atomic_write_text, replace_together
 
 HYPERPARAMS = Path(__file__).resolve().parent / "hyperparams"
 FALLBACK_ENV = "highway-fast-v0"
 # Keys of an rl-zoo3 entry that are not arguments of the algorithm.
 ZOO_KEYS = ("n_timesteps", "policy", "n_envs", "env_kwargs", "policy_kwargs", "normalize")
+TRAINING_EPISODES, EVALUATIONS = "training_episodes.csv", "evaluations.csv"
+TRAINING_EPISODES_HEADER = ("timesteps", "reward", "length", "crashed", "mean_speed")
+EVALUATIONS_HEADER = ("timesteps", "mean_reward", "crash_rate", "mean_speed", "episodes")
+# The resume state: weights and optimizer, counters and the run's record, the replay buffer (DQN).
+RESUME, STATE_WEIGHTS, STATE_JSON = "resume", "state.safetensors", "state.json"
+REPLAY_BUFFER = "replay_buffer.npz"
+REPLAY_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
+RESUME_MUST_AGREE = ("algo", "env_id", "env_config", "seed", "n_envs", "hyperparameters")
 
 
 def qualified_env_id(env_id: str) -> str:
@@ -144,6 +168,195 @@ def tensorboard_folder(out: Path, tensorboard: bool | None) -> str | None:
     return str(out / "tensorboard") if (installed if tensorboard is None else tensorboard) else None
 
 
+class EpisodeSpeed(gym.Wrapper):
+    """Adds ``info["mean_speed"]``: the ego's mean ``info["speed"]`` so far in the episode, m/s."""
+
+    def reset(self, **kwargs):
+        self._speeds = 0.0, 0
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        total, count = self._speeds
+        self._speeds = total + float(info.get("speed", float("nan"))), count + 1
+        return obs, reward, terminated, truncated, {**info, "mean_speed": self._speeds[0] / self._speeds[1]}
+
+
+def make_speed_logged_env(env_id: str, **kwargs) -> gym.Env:
+    """``gym.make(env_id, **kwargs)`` in :class:`EpisodeSpeed` (Monitor then logs its mean speed)."""
+    return EpisodeSpeed(gym.make(env_id, **kwargs))
+
+
+class LearningCurve(BaseCallback):
+    """Logs every training episode and, every ``eval_freq`` steps, a greedy evaluation, as CSV.
+
+    ``training_episodes.csv``: timesteps, reward, length, crashed, mean_speed of each finished
+    training episode. ``evaluations.csv``: timesteps, mean reward, crash rate and mean speed over
+    ``eval_episodes`` deterministic episodes of ``eval_env``.
+    """
+
+    def __init__(self, out: Path, eval_env, eval_freq: int, eval_episodes: int) -> None:
+        super().__init__()
+        self.out, self.eval_env = out, eval_env
+        self.eval_freq, self.eval_episodes = eval_freq, eval_episodes
+        self.last_mean_reward: float | None = None
+        self.last_evaluated_at: int | None = None
+        self._next_eval = 0
+
+    def _init_callback(self) -> None:
+        self._next_eval = (self.model.num_timesteps // self.eval_freq + 1) * self.eval_freq
+
+    def _on_step(self) -> bool:
+        for info in self.locals["infos"]:
+            if "episode" in info:
+                episode = info["episode"]
+                row = (self.num_timesteps, episode["r"], episode["l"], int(episode["crashed"]),
+                       episode["mean_speed"])  # fmt: skip
+                _append_csv(self.out / TRAINING_EPISODES, TRAINING_EPISODES_HEADER, row)
+        if self.num_timesteps >= self._next_eval:
+            self.evaluate()
+            self._next_eval += self.eval_freq
+        return True
+
+    def evaluate(self) -> None:
+        outcomes: list[dict] = []
+
+        def record(local_vars: dict, _globals: dict) -> None:
+            info = local_vars["info"]
+            if local_vars["done"] and "episode" in info:
+                outcomes.append(info["episode"])
+
+        evaluate_policy(self.model, self.eval_env, self.eval_episodes, deterministic=True, callback=record)
+        self.last_mean_reward = float(np.mean([o["r"] for o in outcomes]))
+        row = (
+            self.num_timesteps, self.last_mean_reward, float(np.mean([o["crashed"] for o in outcomes])),
+            float(np.mean([o["mean_speed"] for o in outcomes])), len(outcomes),
+        )  # fmt: skip
+        _append_csv(self.out / EVALUATIONS, EVALUATIONS_HEADER, row)
+        self.last_evaluated_at = self.num_timesteps
+
+
+class ResumePoint(BaseCallback):
+    """Writes the resumable training state every ``every`` steps (:func:`save_training_state`)."""
+
+    def __init__(self, out: Path, every: int, record: dict) -> None:
+        super().__init__()
+        self.out, self.every, self.record = out, every, record
+        self._next = 0
+
+    def _init_callback(self) -> None:
+        self._next = (self.model.num_timesteps // self.every + 1) * self.every
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self._next:
+            save_training_state(self.model, self.out / RESUME, self.record)
+            self._next += self.every
+        return True
+
+
+def _append_csv(path: Path, header: tuple[str, ...], row: tuple) -> None:
+    new = not path.is_file()
+    with path.open("a", newline="") as handle:
+        writer = csv.writer(handle)
+        if new:
+            writer.writerow(header)
+        writer.writerow(row)
+
+
+def _trim_csv(path: Path, timesteps: int) -> None:
+    """Drop the rows logged after ``timesteps``: a resumed run logs them again."""
+    if not path.is_file():
+        return
+    with path.open(newline="") as handle:
+        rows = list(csv.reader(handle))
+    kept = rows[:1] + [row for row in rows[1:] if int(row[0]) <= timesteps]
+    atomic_write_text(path, "".join(",".join(row) + "\n" for row in kept))
+
+
+def _as_json(value: object) -> object:
+    return json.loads(json.dumps(value, default=str))
+
+
+def _optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict, list]:
+    state = optimizer.state_dict()
+    tensors = {
+        f"optimizer.{index}.{key}": torch.as_tensor(value).detach().cpu().contiguous()
+        for index, entry in state["state"].items()
+        for key, value in entry.items()
+    }
+    return tensors, state["param_groups"]
+
+
+def save_training_state(model: BaseAlgorithm, folder: Path, record: dict) -> None:
+    """The state a run resumes from, as safetensors, npz and JSON (no pickle).
+
+    :param model: the SB3 model being trained
+    :param folder: where to write it (replaced as a whole)
+    :param record: what the run is (algo, env, seed, target timesteps, cumulative wall time...)
+    """
+    weights = {f"policy.{k}": v.detach().cpu().contiguous() for k, v in model.policy.state_dict().items()}
+    optimizer, param_groups = _optimizer_tensors(model.policy.optimizer)
+    counters = {
+        "num_timesteps": int(model.num_timesteps), "n_updates": int(model._n_updates),
+        "episode_num": int(model._episode_num), "n_calls": int(getattr(model, "_n_calls", 0)),
+    }  # fmt: skip
+    meta = {**record, **counters, "param_groups": param_groups,
+            "wall_time_s": record["wall_time_s"] + time.perf_counter() - record["_started"]}  # fmt: skip
+    meta.pop("_started")
+    files: dict = {
+        folder / STATE_WEIGHTS: lambda p: save_file({**weights, **optimizer}, p),
+        folder / STATE_JSON: lambda p: p.write_text(json.dumps(meta, indent=2, default=str)),
+    }
+    buffer = getattr(model, "replay_buffer", None)
+    if buffer is not None:
+        arrays = {name: getattr(buffer, name) for name in REPLAY_ARRAYS}
+        arrays["position"] = np.array([buffer.pos, int(buffer.full)])
+        files[folder / REPLAY_BUFFER] = lambda p: np.savez(p, **arrays)
+    folder.mkdir(parents=True, exist_ok=True)
+    replace_together(files)
+
+
+def load_training_state(model: BaseAlgorithm, folder: Path, record: dict) -> dict:
+    """Restore what :func:`save_training_state` wrote into a freshly built ``model``; its JSON record.
+
+    :param model: built with the same algorithm, hyper-parameters and spaces
+    :param folder: the resume folder
+    :param record: the new run's record: algo, env, config, seed and hyper-parameters must agree
+    """
+    try:
+        meta = json.loads((folder / STATE_JSON).read_text())
+        tensors = load_file(folder / STATE_WEIGHTS)
+    except (OSError, json.JSONDecodeError, SafetensorError) as error:
+        raise ValueError(f"cannot resume from {folder}: {error}") from None
+    for key in RESUME_MUST_AGREE:
+        if _as_json(meta.get(key)) != _as_json(record[key]):
+            raise ValueError(
+                f"cannot resume from {folder}: it was trained with {key} {meta.get(key)!r}, "
+                f"this run asks for {record[key]!r}"
+            )
+    policy = {k.removeprefix("policy."): v for k, v in tensors.items() if k.startswith("policy.")}
+    model.policy.load_state_dict(policy)
+    optimizer_state: dict = {}
+    for name, value in tensors.items():
+        if name.startswith("optimizer."):
+            _, index, key = name.split(".", 2)
+            optimizer_state.setdefault(int(index), {})[key] = value
+    model.policy.optimizer.load_state_dict({"state": optimizer_state, "param_groups": meta["param_groups"]})
+    model.num_timesteps, model._n_updates = meta["num_timesteps"], meta["n_updates"]
+    model._episode_num = meta["episode_num"]
+    if hasattr(model, "_n_calls"):
+        model._n_calls = meta["n_calls"]
+    buffer = getattr(model, "replay_buffer", None)
+    if buffer is not None:
+        with np.load(folder / REPLAY_BUFFER, allow_pickle=False) as saved:
+            for name in REPLAY_ARRAYS:
+                if saved[name].shape != getattr(buffer, name).shape:
+                    raise ValueError(f"cannot resume from {folder}: replay buffer {name} has another shape")
+                setattr(buffer, name, saved[name].copy())
+            buffer.pos, buffer.full = int(saved["position"][0]), bool(saved["position"][1])
+    return meta
+
+
 def train(
     env_id: str,
     algo: str,
@@ -158,22 +371,29 @@ def train(
     command: str | None = None,
     hyperparameters: dict | None = None,
     tensorboard: bool | None = None,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    checkpoint_freq: int = 10_000,
 ) -> Path:
     """Train, evaluate periodically and save a policy folder; returns it.
 
     :param env_id: registered environment id
     :param algo: 'dqn' or 'ppo'
-    :param timesteps: environment steps; None takes the hyper-parameter file's n_timesteps
+    :param timesteps: environment steps in all (a resumed run's included); None takes the file's n_timesteps
     :param n_envs: parallel environments (SubprocVecEnv when > 1)
     :param seed: random seed of the algorithm and the environments
-    :param out: output folder (policy, logs, TensorBoard)
+    :param out: output folder (policy, learning curves, resume state, logs)
     :param env_config: environment config overrides, merged over the file's env_kwargs config
-    :param eval_freq: environment steps between evaluations
+    :param eval_freq: environment steps between greedy evaluations (evaluations.csv)
     :param eval_episodes: episodes per evaluation
     :param progress_bar: show SB3's progress bar
     :param command: the command line to record
     :param hyperparameters: overrides of the hyper-parameter file's entry (e.g. n_steps)
     :param tensorboard: True requires TensorBoard logs, False turns them off, None logs when installed
+    :param resume: continue the run whose resume state is in ``out/resume`` up to ``timesteps``
+    :param overwrite: start afresh in an ``out`` that holds a policy or a resume state
+    :param checkpoint_freq: environment steps between resume states
     """
     if algo not in ALGORITHMS:
         raise ValueError(f"unknown algo {algo!r}; valid: {', '.join(ALGORITHMS)}")
@@ -181,40 +401,73 @@ def train(
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     if timesteps is not None and timesteps < 1:
         raise ValueError(f"timesteps must be >= 1, got {timesteps}")
+    if min(eval_freq, eval_episodes, checkpoint_freq) < 1:
+        raise ValueError(
+            f"eval_freq, eval_episodes and checkpoint_freq must be >= 1, got {eval_freq}, {eval_episodes}, "
+            f"{checkpoint_freq}"
+        )
+    if resume and overwrite:
+        raise ValueError("resume and overwrite exclude each other")
+    out = Path(out)
+    has_state = (out / RESUME / STATE_JSON).is_file()
+    if resume and not has_state:
+        raise FileNotFoundError(f"nothing to resume: {out / RESUME} holds no training state")
+    if not (resume or overwrite) and (has_state or (out / "policy.json").is_file()):
+        raise ValueError(f"{out} already holds a policy or a training state: pass resume or overwrite")
     qualified = qualified_env_id(env_id)
     hyper = {**load_hyperparams(algo, qualified), **(hyperparameters or {})}
     timesteps = int(timesteps if timesteps is not None else hyper["n_timesteps"])
     config = {**(hyper.get("env_kwargs") or {}).get("config", {}), **(env_config or {})}
     policy_kwargs = parse_policy_kwargs(hyper.get("policy_kwargs"))
     algo_kwargs = {k: v for k, v in hyper.items() if k not in ZOO_KEYS}
+    record = {
+        "algo": algo, "env_id": env_id, "env_config": config, "seed": seed, "n_envs": n_envs,
+        "hyperparameters": {**algo_kwargs, "policy_kwargs": policy_kwargs}, "timesteps": timesteps,
+        "wall_time_s": 0.0, "_started": time.perf_counter(),
+    }  # fmt: skip
 
-    out = Path(out)
     tensorboard_log = tensorboard_folder(out, tensorboard)
+    if overwrite:
+        shutil.rmtree(out / RESUME, ignore_errors=True)
+        for name in (TRAINING_EPISODES, EVALUATIONS):
+            (out / name).unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
+    # A resumed run meets new episodes: its environments are seeded past the steps already taken.
+    done = json.loads((out / RESUME / STATE_JSON).read_text())["num_timesteps"] if resume else 0
+    if done >= timesteps:
+        raise ValueError(f"{out} has trained {done} steps already: ask for more than that to resume")
     env_kwargs = {"config": config}
     vec_cls = SubprocVecEnv if n_envs > 1 else DummyVecEnv
     vec_kwargs = {"start_method": "forkserver"} if n_envs > 1 else None
+    monitor = {"info_keywords": ("crashed", "mean_speed"), "override_existing": not resume}
+    make_env = functools.partial(make_speed_logged_env, qualified)
     env = make_vec_env(
-        qualified, n_envs=n_envs, seed=seed, env_kwargs=env_kwargs, monitor_dir=str(out / "monitor"),
-        vec_env_cls=vec_cls, vec_env_kwargs=vec_kwargs,
+        make_env, n_envs=n_envs, seed=seed + done, env_kwargs=env_kwargs, monitor_dir=str(out / "monitor"),
+        vec_env_cls=vec_cls, vec_env_kwargs=vec_kwargs, monitor_kwargs=monitor,
     )  # fmt: skip
-    eval_env = make_vec_env(qualified, n_envs=1, seed=seed + 10_000, env_kwargs=env_kwargs)
-    callback = EvalCallback(
-        eval_env,
-        eval_freq=max(eval_freq // n_envs, 1),
-        n_eval_episodes=eval_episodes,
-        log_path=str(out / "eval"),
-        deterministic=True,
-        verbose=0,
-    )
+    eval_env = make_vec_env(
+        make_env, n_envs=1, seed=seed + 10_000, env_kwargs=env_kwargs,
+        monitor_kwargs={"info_keywords": ("crashed", "mean_speed")},
+    )  # fmt: skip
     model = ALGORITHMS[algo](
         hyper.get("policy", "MlpPolicy"), env, policy_kwargs=policy_kwargs, seed=seed,
         tensorboard_log=tensorboard_log, device="cpu", verbose=0, **algo_kwargs,
     )  # fmt: skip
-    start = time.perf_counter()
-    model.learn(total_timesteps=timesteps, callback=callback, progress_bar=progress_bar)
-    wall_time = time.perf_counter() - start
+    if resume:
+        record["wall_time_s"] = load_training_state(model, out / RESUME, record)["wall_time_s"]
+    for name in (TRAINING_EPISODES, EVALUATIONS):
+        _trim_csv(out / name, done)
+    curve = LearningCurve(out, eval_env, eval_freq, eval_episodes)
+    callbacks = CallbackList([curve, ResumePoint(out, checkpoint_freq, record)])
+    model.learn(
+        total_timesteps=timesteps - done, callback=callbacks, progress_bar=progress_bar,
+        reset_num_timesteps=not resume,
+    )  # fmt: skip
+    if curve.last_evaluated_at != model.num_timesteps:
+        curve.evaluate()
+    save_training_state(model, out / RESUME, record)
     env.close()
+    wall_time = record["wall_time_s"] + time.perf_counter() - record["_started"]
     unwrapped = gym.make(qualified, config=config).unwrapped
     training = {
         "command": command,
@@ -226,7 +479,8 @@ def train(
         "n_envs": n_envs,
         "hyperparameters": {**algo_kwargs, "policy_kwargs": policy_kwargs},
         "wall_time_s": round(wall_time, 1),
-        "last_eval_mean_reward": float(callback.last_mean_reward) if callback.n_calls else None,
+        "resumed": resume,
+        "last_eval_mean_reward": curve.last_mean_reward,
         "machine": machine_record(),
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
@@ -245,6 +499,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-freq", type=int, default=5000, help="environment steps between evaluations")
     parser.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluation")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument("--checkpoint-freq", type=int, default=10_000,
+                        help="environment steps between resume states (out/resume)")
+    start = parser.add_mutually_exclusive_group()
+    start.add_argument("--resume", action="store_true",
+                       help="continue the run in --out up to --timesteps (the steps already taken included)")
+    start.add_argument("--overwrite", action="store_true",
+                       help="start afresh in an --out that holds a policy or a resume state")
     logging = parser.add_mutually_exclusive_group()
     logging.add_argument("--tensorboard", dest="tensorboard", action="store_true", default=None,
                          help="require TensorBoard logs (default: log when tensorboard is installed)")
@@ -258,7 +519,8 @@ def main(argv: list[str] | None = None) -> int:
             args.env, args.algo, args.timesteps, args.n_envs, args.seed, args.out, env_config,
             args.eval_freq, args.eval_episodes, not args.no_progress,
             command=shlex.join(["python", "-m", "agents.train", *(sys.argv[1:] if argv is None else argv)]),
-            tensorboard=args.tensorboard,
+            tensorboard=args.tensorboard, resume=args.resume, overwrite=args.overwrite,
+            checkpoint_freq=args.checkpoint_freq,
         )  # fmt: skip
     except (ValueError, FileNotFoundError) as error:
         print(f"agents.train: error: {error}", file=sys.stderr)

@@ -55,3 +55,33 @@ def test_clear_errors(tiny_policy, tmp_path):
     other_observation = gym.make(FAST, config={"observation": {"type": "Kinematics", "vehicles_count": 7}})
     with pytest.raises(ValueError, match="observation_space"):
         load_policy(tiny_policy, other_observation)
+
+
+def test_resume_continues_the_counters_buffer_and_curves_of_a_run(tmp_path):
+    from agents.train import EVALUATIONS, RESUME, STATE_JSON, TRAINING_EPISODES
+
+    small = {"learning_starts": 20, "buffer_size": 500}
+    kwargs = dict(
+        eval_freq=60, eval_episodes=1, progress_bar=False, hyperparameters=small, checkpoint_freq=50
+    )
+    train(FAST, "dqn", 120, 1, 0, tmp_path, env_config={"duration": 5}, **kwargs)
+    first = json.loads((tmp_path / RESUME / STATE_JSON).read_text())
+    assert first["num_timesteps"] == 120
+    with pytest.raises(ValueError, match="already holds a policy or a training state"):
+        train(FAST, "dqn", 240, 1, 0, tmp_path, env_config={"duration": 5}, **kwargs)
+    with pytest.raises(ValueError, match="it was trained with seed 0, this run asks for 1"):
+        train(FAST, "dqn", 240, 1, 1, tmp_path, env_config={"duration": 5}, resume=True, **kwargs)
+    train(FAST, "dqn", 240, 1, 0, tmp_path, env_config={"duration": 5}, resume=True, **kwargs)
+    state = json.loads((tmp_path / RESUME / STATE_JSON).read_text())
+    assert state["num_timesteps"] == 240 and state["n_updates"] > first["n_updates"]
+    assert state["wall_time_s"] > first["wall_time_s"]
+    evaluated = [int(line.split(",")[0]) for line in (tmp_path / EVALUATIONS).read_text().splitlines()[1:]]
+    assert evaluated == [60, 120, 180, 240]  # each once, the resumed run's after the first's
+    episodes = (tmp_path / TRAINING_EPISODES).read_text().splitlines()
+    assert episodes[0] == "timesteps,reward,length,crashed,mean_speed" and len(episodes) > 2
+    steps = [int(line.split(",")[0]) for line in episodes[1:]]
+    assert steps == sorted(steps) and steps[-1] <= 240
+    config = json.loads((tmp_path / "policy.json").read_text())["training"]
+    assert config["timesteps"] == 240 and config["resumed"]
+    with pytest.raises(ValueError, match="has trained 240 steps already"):
+        train(FAST, "dqn", 240, 1, 0, tmp_path, env_config={"duration": 5}, resume=True, **kwargs)

@@ -23,7 +23,9 @@ CELL_KEYS = {"label", "gap", "relative_speed", "episodes", "crashes", "crash_pro
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("stress")
-    document = stress_test(["idm", "constant"], "all", 2, out, workers=2, progress=False, **TINY)
+    document = stress_test(
+        ["idm", "constant"], "all", 2, out, workers=2, progress=False, plain_episodes=3, **TINY
+    )
     return out, document
 
 
@@ -31,6 +33,8 @@ def test_document_follows_the_schema_and_counts_per_event(run):
     out, document = run
     assert set(document) >= {"suite", "grid", "action_space", "policies"} and document["suite"] == "all"
     assert document["action_space"]["cut-in"]["target_speeds"][0] == 0.0
+    # One ego in both suites: a policy meets plain traffic at the frequency it meets cut-ins.
+    assert document["action_space"]["plain"] == document["action_space"]["cut-in"]
     for name in ("idm", "constant"):
         policy = document["policies"][name]
         assert len(policy["cells"]) == 4 and all(set(cell) >= CELL_KEYS for cell in policy["cells"])
@@ -41,6 +45,7 @@ def test_document_follows_the_schema_and_counts_per_event(run):
         assert set(policy["by_aggressiveness"]) == {"over", "highway-env"}
         assert policy["by_aggressiveness"]["over"]["episodes"] == 4
         assert set(policy["plain"]) >= {"episodes", "crashes", "crash_probability", "mean_speed"}
+        assert policy["plain"]["episodes"] == 3
         assert "naturalistic" not in policy  # a grid over a subset of labels has no naturalistic weights
     # A 8 m gap closing at 10 m/s is a crash for a constant-speed ego whatever the label.
     constant = {(c["label"], c["relative_speed"]): c for c in document["policies"]["constant"]["cells"]}

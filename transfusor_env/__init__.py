@@ -9,6 +9,7 @@ ENV_IDS = {
     "TransfusorHighway-v0": "transfusor_env.envs.transfusor_highway:TransfusorHighwayEnv",
     "TransfusorHighwayFast-v0": "transfusor_env.envs.transfusor_highway:TransfusorHighwayFastEnv",
     "TransfusorCutIn-v0": "transfusor_env.envs.cut_in:TransfusorCutInEnv",
+    "TransfusorCutInMix-v0": "transfusor_env.envs.cut_in_mixture:TransfusorCutInMixEnv",
 }
 
 

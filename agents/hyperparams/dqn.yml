@@ -29,3 +29,16 @@ TransfusorHighwayFast-v0: &transfusor_dqn
 
 TransfusorHighway-v0:
   <<: *transfusor_dqn
+
+# The benchmark's ego (agents.train_egos, both setups): target speeds 0..30 m/s, 2.5 decisions per
+# second. highway-env's settings, with gamma 0.8 per second (its 1 Hz) kept per second
+# (0.8 ** 0.4 = 0.915 per 0.4 s decision) and a replay buffer and warm-up sized for 100k+ steps.
+TransfusorCutInMix-v0:
+  <<: *highway_dqn
+  n_timesteps: !!float 1e5
+  buffer_size: 50000
+  learning_starts: 1000
+  gamma: 0.915
+  target_update_interval: 250
+  exploration_fraction: 0.1
+  exploration_final_eps: 0.05

@@ -25,3 +25,10 @@ TransfusorHighwayFast-v0: &transfusor_ppo
 
 TransfusorHighway-v0:
   <<: *transfusor_ppo
+
+# The benchmark's ego (agents.train_egos, both setups): target speeds 0..30 m/s, 2.5 decisions per
+# second; gamma 0.8 per second kept per second (0.915 per 0.4 s decision).
+TransfusorCutInMix-v0:
+  <<: *highway_ppo
+  n_timesteps: !!float 1e5
+  gamma: 0.915

@@ -47,6 +47,15 @@ HIGHWAY_ENV_LABEL = "highway-env"  # the cut-in by highway-env's lane-change con
 CUT_IN_LABELS: tuple[str, ...] = (*LABELS, HIGHWAY_ENV_LABEL)
 LEVELS: tuple[str, ...] = (*AGGRESSIVENESS, HIGHWAY_ENV_LABEL)  # aggressiveness of a cut-in label
 TARGET_SPEEDS: tuple[float, ...] = tuple(float(v) for v in range(0, 35, 5))  # m/s, the ego's actions
+# The benchmark's ego, in every suite and in training: one decision per 0.4 s, the dataset's time step;
+# a 10 Hz simulation agrees with 15 Hz (benchmarks/check_cut_in_frequency.py).
+BENCHMARK_EGO: dict = {
+    "action": {"type": "DiscreteMetaAction", "target_speeds": list(TARGET_SPEEDS)},
+    "simulation_frequency": 10,
+    "policy_frequency": 2.5,
+}
+BENCHMARK_GAPS: tuple[float, ...] = (5.0, 10.0, 20.0, 40.0, 60.0)  # m, bumper gap at the lateral onset
+BENCHMARK_RELATIVE_SPEEDS: tuple[float, ...] = (-20.0, -15.0, -10.0, -5.0, 0.0)  # m/s, cutter minus ego
 LATERAL_ONSET = 0.1  # m toward the target lane: a sampled trajectory's lateral movement starts here
 TTC_THRESHOLD = 1.5  # s; time spent below it is reported
 CENTRED = 0.1  # m from the target lane's centre: highway-env's controller has completed the change
@@ -302,9 +311,7 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
         utils.update_config(
             config,
             {
-                "action": {"type": "DiscreteMetaAction", "target_speeds": list(TARGET_SPEEDS)},
-                "simulation_frequency": 10,  # Hz; agrees with 15 Hz (benchmarks/check_cut_in_frequency.py)
-                "policy_frequency": 2.5,  # Hz: one decision per 0.4 s, the dataset's time step
+                **copy.deepcopy(BENCHMARK_EGO),
                 "lanes_count": 3,
                 "initial_lane_id": 1,  # the middle lane: a cutter can come from either side
                 "vehicles_count": 12,

@@ -1,0 +1,124 @@
+"""TransfusorCutInMix-v0: naturalistic traffic mixed with controlled cut-ins, for training egos.
+
+Each episode is, with probability ``cut_in_share``, a TransfusorCutIn-v0 episode (one controlled
+cut-in, its label, gap and relative speed drawn over the benchmark's range by default) and
+otherwise a TransfusorHighwayFast-v0 episode (naturalistic traffic with Transfusor-driven lane
+changes). Both act through the benchmark's ego (:data:`~transfusor_env.envs.cut_in.BENCHMARK_EGO`)
+and observe the same way, so one policy drives both. A seeded reset gives the same sequence of
+episodes; ``info["episode_kind"]`` says which kind each is.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping
+
+import gymnasium as gym
+import numpy as np
+
+from transfusor_env.envs.cut_in import (
+    BENCHMARK_EGO,
+    BENCHMARK_GAPS,
+    BENCHMARK_RELATIVE_SPEEDS,
+    TransfusorCutInEnv,
+)
+from transfusor_env.envs.transfusor_highway import TransfusorHighwayFastEnv
+
+EPISODE_KINDS = ("traffic", "cut-in")
+
+
+def merge_mixture_config(base: Mapping, override: Mapping) -> dict:
+    """``base`` with ``override`` merged in: "traffic" and "cut_in" key by key, "cut_in_scenario" too.
+
+    The environments merge their sections over their own defaults: a key left out keeps the
+    mixture's value (the benchmark's ego, the benchmark's cut-in range), not theirs.
+    """
+    merged = copy.deepcopy(dict(base))
+    for key, value in copy.deepcopy(dict(override)).items():
+        if key == "cut_in_share":
+            merged[key] = value
+            continue
+        if not isinstance(value, Mapping):
+            raise ValueError(f"config[{key!r}] must be a dict of environment config keys, got {value!r}")
+        scenario = {**merged[key].get("cut_in_scenario", {}), **value.get("cut_in_scenario", {})}
+        merged[key] = {**merged[key], **value}
+        if scenario:
+            merged[key]["cut_in_scenario"] = scenario
+    return merged
+
+
+class TransfusorCutInMixEnv(gym.Env):
+    """An episode of naturalistic traffic or of one controlled cut-in, drawn at each reset.
+
+    :param config: overrides of :meth:`default_config` ("traffic" and "cut_in" are merged key by key)
+    :param render_mode: passed to both environments
+    """
+
+    metadata = TransfusorCutInEnv.metadata
+
+    @classmethod
+    def default_config(cls) -> dict:
+        return {
+            "cut_in_share": 0.5,  # probability that an episode is a controlled cut-in
+            # TransfusorHighwayFast-v0 config overrides, over the benchmark's ego.
+            "traffic": copy.deepcopy(BENCHMARK_EGO),
+            # TransfusorCutIn-v0 config overrides: every label, over the benchmark's grid range.
+            "cut_in": {
+                "cut_in_scenario": {
+                    "label": None,
+                    "gap": [min(BENCHMARK_GAPS), max(BENCHMARK_GAPS)],
+                    "relative_speed": [min(BENCHMARK_RELATIVE_SPEEDS), max(BENCHMARK_RELATIVE_SPEEDS)],
+                }
+            },
+        }
+
+    def __init__(self, config: dict | None = None, render_mode: str | None = None) -> None:
+        self.config = self.default_config()
+        if config is not None:
+            if not isinstance(config, Mapping):
+                raise ValueError(f"config must be a dict, got {config!r}")
+            unknown = sorted(set(config) - set(self.config))
+            if unknown:
+                raise ValueError(f"unknown key(s) {unknown} in config; valid: {', '.join(self.config)}")
+            self.config = merge_mixture_config(self.config, config)
+        share = self.config["cut_in_share"]
+        if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0.0 <= share <= 1.0:
+            raise ValueError(f'config["cut_in_share"] must be a number in [0, 1], got {share!r}')
+        self.render_mode = render_mode
+        self.envs = {
+            "traffic": TransfusorHighwayFastEnv(self.config["traffic"], render_mode),
+            "cut-in": TransfusorCutInEnv(self.config["cut_in"], render_mode),
+        }
+        traffic, cut_in = self.envs["traffic"], self.envs["cut-in"]
+        for space in ("observation_space", "action_space"):
+            if getattr(traffic, space) != getattr(cut_in, space):
+                raise ValueError(
+                    f'config["traffic"] and config["cut_in"] give different {space}s: '
+                    f"{getattr(traffic, space)} and {getattr(cut_in, space)}; one policy must drive both"
+                )
+        self.observation_space, self.action_space = traffic.observation_space, traffic.action_space
+        self.kind = "traffic"
+
+    @property
+    def current(self) -> gym.Env:
+        """The environment of the running episode."""
+        return self.envs[self.kind]
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        cut_in = self.np_random.random() < self.config["cut_in_share"]
+        self.kind = "cut-in" if cut_in else "traffic"
+        episode_seed = int(self.np_random.integers(np.iinfo(np.int32).max))
+        obs, info = self.current.reset(seed=episode_seed, options=options)
+        return obs, {**info, "episode_kind": self.kind}
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.current.step(action)
+        return obs, reward, terminated, truncated, {**info, "episode_kind": self.kind}
+
+    def render(self):
+        return self.current.render()
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
