@@ -20,8 +20,8 @@ from safetensors.torch import load_file, save_file
 from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 
-from transfusor_env.checkpoint import WEIGHTS_ID, non_finite_tensors, resolve_name
 from transfusor_env.files import replace_together
+from transfusor_env.generation.checkpoint import WEIGHTS_ID, non_finite_tensors, resolve_name
 from transfusor_env.limits import MAX_POLICY_LAYERS, MAX_POLICY_UNITS
 
 FORMAT_VERSION = 1
@@ -115,7 +115,7 @@ def resolve_policy(folder_or_name: str | Path) -> Path:
 
     A bare shipped name is the shipped policy even when the working folder holds a folder of that
     name (a warning then says to write ./NAME): the rule of
-    :func:`transfusor_env.checkpoint.resolve_name`.
+    :func:`transfusor_env.generation.checkpoint.resolve_name`.
     """
     shipped = shipped_policies()
     named = resolve_name(folder_or_name, shipped, "policy")

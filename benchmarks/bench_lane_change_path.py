@@ -32,8 +32,8 @@ from transfusor_env.data.dataset import LaneChangeDataset
 from transfusor_env.data.synthetic import DEFAULT_SETTINGS, PROFILES, changer_lateral, sample_changers
 from transfusor_env.envs.vehicles import complete_lane_change, follow_path
 from transfusor_env.files import atomic_write
+from transfusor_env.generation.sampler import TrajectorySampler
 from transfusor_env.labels import LABELS, TIME_STEP, Label
-from transfusor_env.sampler import TrajectorySampler
 
 DT = 1 / 15  # s, highway-env's default simulation frequency
 LANE_WIDTH = 3.75  # m

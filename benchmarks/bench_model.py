@@ -18,11 +18,17 @@ import time
 import numpy as np
 import torch
 
-from transfusor_env.checkpoint import DEFAULT_CHECKPOINT, SHIPPED, build_model, read_config, shipped_path
-from transfusor_env.diffusion import Diffusion
+from transfusor_env.generation.checkpoint import (
+    DEFAULT_CHECKPOINT,
+    SHIPPED,
+    build_model,
+    read_config,
+    shipped_path,
+)
+from transfusor_env.generation.diffusion import Diffusion
+from transfusor_env.generation.sampler import TrajectorySampler
+from transfusor_env.generation.train import machine_info
 from transfusor_env.model import parameter_count
-from transfusor_env.sampler import TrajectorySampler
-from transfusor_env.train import machine_info
 
 TARGET_THROUGHPUT = 1000.0  # trajectories/s of the default sampler in batches, 2 threads
 TARGET_LATENCY_MS = 10.0  # one trajectory, one thread

@@ -24,8 +24,8 @@ from transfusor_env.data.corpus import build_default_corpus
 from transfusor_env.data.dataset import LaneChangeDataset
 from transfusor_env.evaluation.protocol import Protocol, _protocol_speeds
 from transfusor_env.evaluation.realism import derivatives, wasserstein_by_class
+from transfusor_env.generation.sampler import TrajectorySampler
 from transfusor_env.labels import LABELS
-from transfusor_env.sampler import TrajectorySampler
 
 
 def summary(positions: np.ndarray, classes: np.ndarray, reference: LaneChangeDataset) -> dict:

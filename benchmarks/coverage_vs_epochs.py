@@ -22,7 +22,7 @@ from transfusor_env.data.corpus import build_default_corpus
 from transfusor_env.data.dataset import LaneChangeDataset
 from transfusor_env.evaluation.protocol import Protocol, data_ceiling, evaluate_sampler
 from transfusor_env.files import atomic_savefig, atomic_write_text
-from transfusor_env.sampler import TrajectorySampler
+from transfusor_env.generation.sampler import TrajectorySampler
 
 THRESHOLD = "1.0"
 

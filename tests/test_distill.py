@@ -7,12 +7,12 @@ import pytest
 import torch
 from tiny_models import TINY
 
-from transfusor_env.checkpoint import Normalisation, read_config, save_checkpoint
 from transfusor_env.data.dataset import LaneChangeDataset
-from transfusor_env.diffusion import Diffusion, DiffusionConfig
-from transfusor_env.distill import DistillOptions, _ddim, _Grid, distil, main, two_step_target
+from transfusor_env.generation.checkpoint import Normalisation, read_config, save_checkpoint
+from transfusor_env.generation.diffusion import Diffusion, DiffusionConfig
+from transfusor_env.generation.distill import DistillOptions, _ddim, _Grid, distil, main, two_step_target
+from transfusor_env.generation.sampler import TrajectorySampler
 from transfusor_env.model import Transfusor, TransfusorConfig
-from transfusor_env.sampler import TrajectorySampler
 
 
 def tiny_data(tmp_path, n: int = 48):

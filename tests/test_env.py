@@ -259,7 +259,7 @@ def test_rgb_array_frames_are_drawn_and_follow_the_episode():
 
 
 def test_sampler_steps_default_to_the_checkpoints_own(monkeypatch):
-    from transfusor_env.sampler import TrajectorySampler
+    from transfusor_env.generation.sampler import TrajectorySampler
 
     assert TRANSFUSOR_DEFAULTS["sampler"]["steps"] is None
     calls = []

@@ -10,10 +10,8 @@ import pytest
 import torch
 from tiny_models import TINY, TINY_CVAE
 
-from transfusor_env.checkpoint import Normalisation, build_model, save_checkpoint
 from transfusor_env.cli import main
 from transfusor_env.data.dataset import LaneChangeDataset
-from transfusor_env.diffusion import DiffusionConfig
 from transfusor_env.evaluation.coverage import (
     ceiling_indices,
     coverage_by_class,
@@ -40,6 +38,8 @@ from transfusor_env.evaluation.realism import (
     trajectory_speed_ratio,
     wasserstein_by_class,
 )
+from transfusor_env.generation.checkpoint import Normalisation, build_model, save_checkpoint
+from transfusor_env.generation.diffusion import DiffusionConfig
 from transfusor_env.labels import LABELS
 
 TIME = np.arange(1, 16) * 0.4
@@ -364,7 +364,7 @@ def test_figures_write_pngs(tmp_path, splits, tiny_checkpoints):
 
 
 def test_the_checkpoint_from_checkpoint_loads_is_marked_default(splits):
-    from transfusor_env.checkpoint import DEFAULT_CHECKPOINT
+    from transfusor_env.generation.checkpoint import DEFAULT_CHECKPOINT
 
     train, test = splits
     reference = test.subset(np.flatnonzero(test.labels == np.bincount(test.labels).argmax())[:10])

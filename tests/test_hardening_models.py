@@ -14,10 +14,11 @@ from safetensors.torch import load_file, save_file
 from stable_baselines3 import DQN
 from tiny_models import TINY
 
-import transfusor_env.checkpoint as checkpoint_module
+import transfusor_env.generation.checkpoint as checkpoint_module
 from agents import policy_io
 from agents.train import parse_policy_kwargs
-from transfusor_env.checkpoint import (
+from transfusor_env.cli import main
+from transfusor_env.generation.checkpoint import (
     Normalisation,
     build_model,
     check_guidance,
@@ -26,11 +27,10 @@ from transfusor_env.checkpoint import (
     save_checkpoint,
     shipped_path,
 )
-from transfusor_env.cli import main
-from transfusor_env.diffusion import DiffusionConfig
+from transfusor_env.generation.diffusion import DiffusionConfig
+from transfusor_env.generation.sampler import TrajectorySampler
+from transfusor_env.generation.train import TrainOptions, fit
 from transfusor_env.labels import LABELS
-from transfusor_env.sampler import TrajectorySampler
-from transfusor_env.train import TrainOptions, fit
 
 
 def lane_changes(n: int = 48, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

@@ -9,15 +9,15 @@ import pytest
 import torch
 from tiny_models import TINY, TINY_CVAE
 
-from transfusor_env.checkpoint import FORMAT_VERSION, load_checkpoint, read_config
-from transfusor_env.diffusion import Diffusion, DiffusionConfig
+from transfusor_env.generation.checkpoint import FORMAT_VERSION, load_checkpoint, read_config
+from transfusor_env.generation.diffusion import Diffusion, DiffusionConfig
+from transfusor_env.generation.sampler import TrajectorySampler
+from transfusor_env.generation.train import TrainingDiverged, TrainOptions, fit
 from transfusor_env.labels import LABELS
 from transfusor_env.model import CVAE, CVAEConfig, Transfusor, TransfusorConfig, parameter_count
 from transfusor_env.model.cvae import PAPER_PARAMETER_COUNT as CVAE_PAPER_COUNT
 from transfusor_env.model.layers import ConditionInducedLinear
 from transfusor_env.model.transfusor import PAPER_PARAMETER_COUNT
-from transfusor_env.sampler import TrajectorySampler
-from transfusor_env.train import TrainingDiverged, TrainOptions, fit
 
 
 def synthetic_lane_changes(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -238,7 +238,7 @@ def test_checkpoint_round_trip_and_errors(tiny_checkpoints, tmp_path):
     with pytest.raises(FileNotFoundError, match="model.safetensors"):
         load_checkpoint(broken)
     with pytest.raises(ValueError, match="unknown shipped checkpoint"):
-        from transfusor_env.checkpoint import shipped_path
+        from transfusor_env.generation.checkpoint import shipped_path
 
         shipped_path("nonsense")
 

@@ -14,7 +14,9 @@ from gymnasium.utils.env_checker import check_env
 
 import transfusor_env  # noqa: F401  (registers the Transfusor environments)
 
-TRAINING_ONLY = ("diffusers", "huggingface_hub", "transfusor_env.train", "transfusor_env.distill")
+TRAINING_ONLY = (
+    "diffusers", "huggingface_hub", "transfusor_env.generation.train", "transfusor_env.generation.distill"
+)
 
 
 def test_import_and_env_build_import_nothing_training_needs():
@@ -27,7 +29,7 @@ env = gym.make("TransfusorHighwayFast-v0")
 env.reset(seed=0)
 env.step(env.action_space.sample())
 print(json.dumps({{"import": after_import, "env": [m for m in {TRAINING_ONLY!r} if m in sys.modules],
-                  "sampler": "transfusor_env.sampler" in sys.modules}}))
+                  "sampler": "transfusor_env.generation.sampler" in sys.modules}}))
 """
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr

@@ -10,9 +10,9 @@ import torch
 from diffusers import DDIMScheduler, DDPMScheduler, DPMSolverMultistepScheduler
 from tiny_models import TINY
 
-from transfusor_env.diffusion import Diffusion, DiffusionConfig
+from transfusor_env.generation.diffusion import Diffusion, DiffusionConfig
+from transfusor_env.generation.schedule import make_plan
 from transfusor_env.model import Transfusor, TransfusorConfig
-from transfusor_env.schedule import make_plan
 
 
 def diffusers_scheduler(sampler: str, config: DiffusionConfig):

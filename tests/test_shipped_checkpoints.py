@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from transfusor_env import TrajectorySampler
-from transfusor_env.checkpoint import SHIPPED, read_config
+from transfusor_env.generation.checkpoint import SHIPPED, read_config
 from transfusor_env.labels import LABELS, Label
 
 

@@ -28,7 +28,7 @@ register_envs()
 def __getattr__(name: str):
     # TrajectorySampler needs torch: import it on first use, so `import transfusor_env` stays fast.
     if name == "TrajectorySampler":
-        from transfusor_env.sampler import TrajectorySampler
+        from transfusor_env.generation.sampler import TrajectorySampler
 
         return TrajectorySampler
     raise AttributeError(f"module 'transfusor_env' has no attribute {name!r}")

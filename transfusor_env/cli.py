@@ -169,7 +169,7 @@ def _add_train(commands: argparse._SubParsersAction) -> None:
 def _run_train(args: argparse.Namespace) -> int:
     import torch
 
-    from transfusor_env.train import TrainingDiverged, TrainOptions, train
+    from transfusor_env.generation.train import TrainingDiverged, TrainOptions, train
 
     if args.threads is not None:
         if args.threads < 1:
@@ -237,11 +237,11 @@ def _run_sample(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from transfusor_env.checkpoint import check_guidance
     from transfusor_env.files import atomic_savefig, staged
+    from transfusor_env.generation.checkpoint import check_guidance
+    from transfusor_env.generation.sampler import TrajectorySampler
     from transfusor_env.labels import Label
     from transfusor_env.limits import MAX_SAMPLES
-    from transfusor_env.sampler import TrajectorySampler
 
     label = str(Label.parse(args.label))
     if not 1 <= args.n <= MAX_SAMPLES:
@@ -356,7 +356,6 @@ def _training_split_beside(data: str) -> str:
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
-    from transfusor_env.checkpoint import SHIPPED, check_guidance
     from transfusor_env.data.corpus import build_default_corpus
     from transfusor_env.data.dataset import LaneChangeDataset
     from transfusor_env.evaluation.protocol import (
@@ -367,6 +366,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         format_markdown,
     )
     from transfusor_env.files import atomic_write_text
+    from transfusor_env.generation.checkpoint import SHIPPED, check_guidance
 
     _set_threads(args.threads)
     # Arguments first: a bad one must not wait for the default corpus to be built.

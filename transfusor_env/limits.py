@@ -3,7 +3,7 @@
 The checkpoint loader, the environment's config validation and the command line all take their
 limits from here, so that a setting accepted at the door is one the sampler can run. The
 diffusion sampler's own step limit is the checkpoint's ``diffusion.num_steps`` (K): see
-:func:`transfusor_env.checkpoint.check_sampling`.
+:func:`transfusor_env.generation.checkpoint.check_sampling`.
 """
 
 from __future__ import annotations

@@ -148,7 +148,7 @@ def validate_transfusor_config(section: Mapping) -> None:
 def _check_checkpoint(section: Mapping) -> None:
     """The checkpoint is a diffusion checkpoint that accepts the sampler settings, within the
     limits the sampler applies itself (read from its config.json: no weights are loaded)."""
-    from transfusor_env.checkpoint import check_sampling, read_config
+    from transfusor_env.generation.checkpoint import check_sampling, read_config
 
     where = 'config["transfusor"]["checkpoint"]'
     try:
@@ -205,7 +205,7 @@ def validate_highway_config(config: Mapping) -> None:
 @lru_cache(maxsize=4)
 def _load_sampler(checkpoint: str | None, threads: int):
     # Imported here so that `import transfusor_env` (registration) stays light; loaded once per process.
-    from transfusor_env.sampler import TrajectorySampler
+    from transfusor_env.generation.sampler import TrajectorySampler
 
     return TrajectorySampler.from_checkpoint(checkpoint, num_threads=threads)
 

@@ -167,7 +167,7 @@ def figure_generated(
 ) -> Path:
     """Figures 6 and 7: ``n`` generated trajectories for each of the 12 classes.
 
-    :param sampler: a :class:`transfusor_env.sampler.TrajectorySampler`
+    :param sampler: a :class:`transfusor_env.generation.sampler.TrajectorySampler`
     :param path: PNG file to write
     :param name: model name for the title
     :param n: trajectories per class
@@ -199,7 +199,7 @@ def figure8(
 ) -> Path:
     """Figure 8: KDE density contours of ``n`` trajectories at diffusion steps 100 .. 0 of one class.
 
-    :param sampler: a diffusion :class:`transfusor_env.sampler.TrajectorySampler`
+    :param sampler: a diffusion :class:`transfusor_env.generation.sampler.TrajectorySampler`
     :param path: PNG file to write
     :param label: the class
     :param n: trajectories
@@ -258,7 +258,7 @@ def write_figures(
     :param seed: sampling seed
     :param dpi: resolution
     """
-    from transfusor_env.sampler import TrajectorySampler
+    from transfusor_env.generation.sampler import TrajectorySampler
 
     label = str(Label.parse(label))
     out = Path(out)

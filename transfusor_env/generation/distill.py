@@ -21,7 +21,7 @@ steps t -> t' -> t'' land:
 and the loss is ``max(SNR_t, 1) |x^ - x~|^2`` (Salimans and Ho's "truncated SNR" weighting) on
 the student's denoised estimate x^.
 
-    python -m transfusor_env.distill --teacher transfusor --data data/default/train.npz \
+    python -m transfusor_env.generation.distill --teacher transfusor --data data/default/train.npz \
         --out runs/distilled --start-steps 16 --final-steps 4
 """
 
@@ -43,11 +43,16 @@ import torch
 from torch import nn
 from torch.optim.swa_utils import AveragedModel
 
-from transfusor_env.checkpoint import DEFAULT_CHECKPOINT, Checkpoint, load_checkpoint, save_checkpoint
-from transfusor_env.diffusion import Diffusion
 from transfusor_env.files import atomic_write_text
-from transfusor_env.schedule import trailing_timesteps
-from transfusor_env.train import _ema_update, _file_sha256, _schedule, machine_info
+from transfusor_env.generation.checkpoint import (
+    DEFAULT_CHECKPOINT,
+    Checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
+from transfusor_env.generation.diffusion import Diffusion
+from transfusor_env.generation.schedule import trailing_timesteps
+from transfusor_env.generation.train import _ema_update, _file_sha256, _schedule, machine_info
 
 
 @dataclass
@@ -404,7 +409,7 @@ def main(argv: list[str] | None = None) -> None:
             args.out,
             options,
             command=" ".join(
-                ["python -m transfusor_env.distill", *(argv if argv is not None else sys.argv[1:])]
+                ["python -m transfusor_env.generation.distill", *(argv if argv is not None else sys.argv[1:])]
             ),
         )
     except (ValueError, FileNotFoundError) as error:

@@ -28,13 +28,13 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from torch.overrides import TorchFunctionMode
 
-from transfusor_env.diffusion import SAMPLERS, DiffusionConfig
 from transfusor_env.files import replace_together
+from transfusor_env.generation.diffusion import SAMPLERS, DiffusionConfig
+from transfusor_env.generation.schedule import max_steps
 from transfusor_env.labels import LABELS, TIME_STEP
 from transfusor_env.limits import MAX_DIFFUSION_STEPS, MAX_GUIDANCE, MAX_MODEL_PARAMETERS, MODEL_SIZE_LIMITS
 from transfusor_env.model.cvae import CVAE, CVAEConfig
 from transfusor_env.model.transfusor import Transfusor, TransfusorConfig
-from transfusor_env.schedule import max_steps
 
 FORMAT_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"

@@ -19,8 +19,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from transfusor_env.checkpoint import Checkpoint, check_guidance, load_checkpoint
-from transfusor_env.diffusion import SAMPLERS, Diffusion
+from transfusor_env.generation.checkpoint import Checkpoint, check_guidance, load_checkpoint
+from transfusor_env.generation.diffusion import SAMPLERS, Diffusion
 from transfusor_env.labels import LABELS, TIME_STEP, Label
 
 MAX_SPEED = 70.0  # m/s; 252 km/h, beyond any highway lane change
@@ -82,7 +82,7 @@ class TrajectorySampler:
         self.default_sampler = defaults.get("sampler", "dpmsolver++")
         self.default_steps = defaults.get("steps", 10)
         self.default_guidance = float(defaults.get("guidance", 1.0))
-        # A distilled student (transfusor_env.distill) has its teacher's guidance built into its
+        # A distilled student (transfusor_env.generation.distill) has its teacher's guidance built into its
         # one pass per step; guiding it again would not be the weight the user asked for.
         distillation = checkpoint.config.get("training", {}).get("distillation") or {}
         self.built_in_guidance: float | None = distillation.get("guidance")

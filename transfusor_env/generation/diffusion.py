@@ -1,7 +1,7 @@
 """Training loss, classifier-free guidance and sampling of the Transfusor.
 
 The schedule (linear betas from 1e-4 to 0.05, the paper's, or cosine) and the samplers'
-coefficients come from :mod:`transfusor_env.schedule`, computed once per (sampler, steps) and
+coefficients come from :mod:`transfusor_env.generation.schedule`, computed once per (sampler, steps) and
 kept: ``"ddpm"`` (the paper's ancestral sampler over all K steps, Sigma = beta_k I), ``"ddim"``
 (deterministic, any number of steps), ``"dpmsolver++"`` (the fast default, second-order
 multistep DPM-Solver++) and ``"sde-dpmsolver++"`` (its stochastic variant). The same
@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from transfusor_env.schedule import SAMPLERS, SCHEDULES, SamplerPlan, alphas_cumprod, make_plan
+from transfusor_env.generation.schedule import SAMPLERS, SCHEDULES, SamplerPlan, alphas_cumprod, make_plan
 
 __all__ = ["SAMPLERS", "SCHEDULES", "Diffusion", "DiffusionConfig"]
 

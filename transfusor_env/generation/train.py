@@ -33,15 +33,15 @@ from safetensors.torch import load_file, save_file
 from torch.optim.swa_utils import AveragedModel
 from tqdm import tqdm
 
-from transfusor_env.checkpoint import (
+from transfusor_env.files import atomic_write_text
+from transfusor_env.generation.checkpoint import (
     CONFIG_FILE,
     MODEL_KINDS,
     Normalisation,
     build_model,
     save_checkpoint,
 )
-from transfusor_env.diffusion import Diffusion, DiffusionConfig
-from transfusor_env.files import atomic_write_text
+from transfusor_env.generation.diffusion import Diffusion, DiffusionConfig
 from transfusor_env.labels import LABELS, TIME_STEP
 
 STATE_WEIGHTS = "training_state.safetensors"
