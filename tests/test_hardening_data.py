@@ -16,7 +16,8 @@ import pytest
 from highd_builders import write_tiny_recording
 
 from transfusor_env.cli import main
-from transfusor_env.data import corpus, synthetic
+from transfusor_env.data import corpus
+from transfusor_env.data.synthetic import generate
 from transfusor_env.data.dataset import LaneChangeDataset
 from transfusor_env.data.extract import extract_lane_changes
 from transfusor_env.data.highd import read_recording
@@ -196,7 +197,7 @@ def test_extract_writes_nothing_when_its_split_fails(recording, tmp_path, capsys
 def test_synth_overwrite_replaces_the_old_recordings_only(recording, pristine, monkeypatch):
     kinds = ("tracks", "tracksMeta", "recordingMeta")
     frames = tuple(pd.read_csv(pristine / f"01_{kind}.csv") for kind in kinds)
-    monkeypatch.setattr(synthetic, "generate_recording", lambda *args: frames)  # the slow part, stubbed
+    monkeypatch.setattr(generate, "generate_recording", lambda *args: frames)  # the slow part, stubbed
     for path in recording.glob("01_*.csv"):
         path.rename(recording / path.name.replace("01_", "07_"))  # an old recording 07
     (recording / "notes.txt").write_text("mine")

@@ -14,35 +14,18 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import pyarrow as pa
-import pyarrow.csv as pa_csv
 
-from transfusor_env.files import staged
-
-RECORDING_META_COLUMNS = (
-    "id", "frameRate", "locationId", "speedLimit", "month", "weekDay", "startTime", "duration",
-    "totalDrivenDistance", "totalDrivenTime", "numVehicles", "numCars", "numTrucks",
-    "upperLaneMarkings", "lowerLaneMarkings",
-)  # fmt: skip
-TRACKS_META_COLUMNS = (
-    "id", "width", "height", "initialFrame", "finalFrame", "numFrames", "class",
-    "drivingDirection", "traveledDistance", "minXVelocity", "maxXVelocity", "meanXVelocity",
-    "minDHW", "minTHW", "minTTC", "numLaneChanges",
-)  # fmt: skip
-TRACKS_COLUMNS = (
-    "frame", "id", "x", "y", "width", "height", "xVelocity", "yVelocity", "xAcceleration",
-    "yAcceleration", "frontSightDistance", "backSightDistance", "dhw", "thw", "ttc",
-    "precedingXVelocity", "precedingId", "followingId", "leftPrecedingId", "leftAlongsideId",
-    "leftFollowingId", "rightPrecedingId", "rightAlongsideId", "rightFollowingId", "laneId",
-)  # fmt: skip
-# Columns that hold text; every other column of the three files is numeric, and a missing,
-# non-numeric or non-finite cell there is an error naming the file, the column and the row.
-TEXT_COLUMNS = {"month", "weekDay", "startTime", "upperLaneMarkings", "lowerLaneMarkings", "class"}
-VEHICLE_CLASSES = {"Car": "car", "Truck": "truck"}
-UPPER, LOWER = 1, 2  # drivingDirection: upper carriageway drives toward -x, lower toward +x
-
-_RECORDING_FILE = re.compile(r"^(\d+)_recordingMeta\.csv$")
-HIGHD_FILE = re.compile(r"^\d+_(tracks|tracksMeta|recordingMeta)\.csv$")
+from transfusor_env.data.highd.columns import (
+    LOWER,
+    RECORDING_FILE,
+    RECORDING_META_COLUMNS,
+    TEXT_COLUMNS,
+    TRACKS_COLUMNS,
+    TRACKS_META_COLUMNS,
+    UPPER,
+    VEHICLE_CLASSES,
+    recording_paths,
+)
 
 
 @dataclass
@@ -126,15 +109,6 @@ def _parse_markings(text: object, path: Path, column: str) -> np.ndarray:
     if len(markings) < 2 or not np.isfinite(markings).all() or np.any(np.diff(markings) <= 0):
         raise ValueError(f"{path}: column {column} needs >= 2 increasing finite markings, got {text!r}")
     return markings
-
-
-def recording_paths(prefix: Path) -> tuple[Path, Path, Path]:
-    """(tracks, tracksMeta, recordingMeta) paths of the recording NN at ``DIR/NN``."""
-    return (
-        prefix.with_name(f"{prefix.name}_tracks.csv"),
-        prefix.with_name(f"{prefix.name}_tracksMeta.csv"),
-        prefix.with_name(f"{prefix.name}_recordingMeta.csv"),
-    )
 
 
 def _recording_prefix(path: Path) -> Path:
@@ -280,9 +254,7 @@ def find_recordings(folder: str | Path) -> list[Path]:
     if not folder.is_dir():
         raise FileNotFoundError(f"highD folder {folder} does not exist")
     prefixes = sorted(
-        folder / match.group(1)
-        for match in (_RECORDING_FILE.match(p.name) for p in folder.iterdir())
-        if match
+        folder / match.group(1) for match in (RECORDING_FILE.match(p.name) for p in folder.iterdir()) if match
     )
     if not prefixes:
         raise ValueError(f"{folder} holds no highD recording (no NN_recordingMeta.csv file)")
@@ -304,32 +276,3 @@ def read_recordings(path: str | Path) -> Iterator[HighDRecording]:
     prefixes = find_recordings(path) if path.is_dir() else [_recording_prefix(path)]
     for prefix in prefixes:
         yield read_recording(prefix)
-
-
-def _write_csv(frame: pd.DataFrame, path: Path) -> None:
-    floats = frame.select_dtypes("float").columns
-    frame = frame.copy()
-    frame[floats] = frame[floats].round(2)
-    # highD's files quote nothing, header included.
-    options = pa_csv.WriteOptions(include_header=False, quoting_style="none")
-    with staged(path) as temporary, temporary.open("wb") as handle:
-        handle.write((",".join(frame.columns) + "\n").encode())
-        pa_csv.write_csv(pa.Table.from_pandas(frame, preserve_index=False), handle, options)
-
-
-def write_recording(
-    prefix: str | Path, tracks: pd.DataFrame, tracks_meta: pd.DataFrame, recording_meta: pd.DataFrame
-) -> Path:
-    """Write the three files of recording ``DIR/NN`` (floats with 2 decimals, as highD); returns DIR/NN."""
-    prefix = Path(prefix)
-    for frame, columns, path in zip(
-        (tracks, tracks_meta, recording_meta),
-        (TRACKS_COLUMNS, TRACKS_META_COLUMNS, RECORDING_META_COLUMNS),
-        recording_paths(prefix),
-        strict=True,
-    ):
-        missing = [column for column in columns if column not in frame.columns]
-        if missing:
-            raise ValueError(f"cannot write {path.name}: missing column(s) {', '.join(missing)}")
-        _write_csv(frame[list(columns)], path)
-    return prefix

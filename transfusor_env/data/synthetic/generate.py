@@ -1,0 +1,115 @@
+"""Generate a synthetic highD corpus: which lane changes each recording holds, each recording's
+road and scenes, and the files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from transfusor_env.data.highd import HIGHD_FILE, write_recording
+from transfusor_env.data.synthetic.road import Road
+from transfusor_env.data.synthetic.scenes import SceneBuilder, SceneMotion, simulate_followers
+from transfusor_env.data.synthetic.settings import DEFAULT_SETTINGS, CorpusSettings
+from transfusor_env.data.synthetic.tracks import recording_tables
+
+HIGHD_RECORDINGS = 60  # recordings in highD; the profiles' counts are those of all of them
+
+
+def scene_grid(settings: CorpusSettings) -> np.ndarray:
+    """s, the scene-local time grid: every frame within ``scene_half_span`` of the CBT.
+
+    :param settings: the corpus settings
+    """
+    fps = settings.frame_rate
+    return np.arange(-settings.scene_half_span * fps, settings.scene_half_span * fps + 1) * (1.0 / fps)
+
+
+def generate_recording(
+    recording_id: int,
+    scenes: list[tuple[str, str]],
+    settings: CorpusSettings,
+    rng: np.random.Generator,
+    partial: np.ndarray | None = None,
+) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    """(tracks, tracksMeta, recordingMeta) of one recording holding the given lane changes.
+
+    :param recording_id: the recording's id
+    :param scenes: (vehicle_type, direction) of each lane change
+    :param settings: corpus settings
+    :param rng: the random generator
+    :param partial: per scene, True where its CBT lies too close to the view's edge for a 6 s window
+    """
+    grid = scene_grid(settings)
+    road = Road.draw(settings, rng)
+    if partial is None:
+        partial = np.zeros(len(scenes), dtype=bool)
+    builder = SceneBuilder(road, grid, settings, rng)
+    for number, scene in enumerate(rng.permutation(len(scenes))):
+        vehicle_type, direction = scenes[scene]
+        builder.add_scene(number, vehicle_type, direction, bool(partial[scene]))
+    motion = SceneMotion.stack(builder.vehicles)
+    if builder.followers:
+        simulate_followers(builder.followers, motion, grid, settings)
+    return recording_tables(recording_id, motion, road, grid, settings, rng)
+
+
+def corpus_lane_changes(
+    settings: CorpusSettings, rng: np.random.Generator
+) -> list[list[tuple[str, str, bool]]]:
+    """Per recording, the (vehicle_type, direction, partial) lane changes it holds.
+
+    :param settings: the corpus settings (recordings, profiles' counts, partial share)
+    :param rng: the random generator
+    """
+    scale = settings.recordings / HIGHD_RECORDINGS
+    changes = []
+    for (vehicle_type, direction), profile in settings.profiles.items():
+        count = max(1, round(profile.count * scale))
+        partial = round(count * settings.partial_share)
+        changes += [(vehicle_type, direction, False)] * count + [(vehicle_type, direction, True)] * partial
+    order = rng.permutation(len(changes))
+    return [[changes[i] for i in part] for part in np.array_split(order, settings.recordings)]
+
+
+def _clear_folder(out: Path, overwrite: bool) -> None:
+    """Make ``out`` a folder without highD files (removing them when ``overwrite``)."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out} is a file; synth writes recordings into a folder")
+    existing = sorted(p for p in out.glob("*.csv") if HIGHD_FILE.match(p.name)) if out.is_dir() else []
+    if existing and not overwrite:
+        raise ValueError(
+            f"{out} already holds {len(existing)} highD file(s) such as {existing[0].name}; "
+            "choose an empty folder or pass --overwrite to replace them"
+        )
+    for path in existing:
+        path.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def write_corpus(
+    out: str | Path, settings: CorpusSettings = DEFAULT_SETTINGS, seed: int = 0, overwrite: bool = False
+) -> list[Path]:
+    """Write ``settings.recordings`` highD-format recordings into ``out``; returns the recording prefixes.
+
+    :param out: folder for the NN_*.csv files
+    :param settings: what to generate
+    :param seed: random seed
+    :param overwrite: replace the highD files ``out`` already holds (else they are an error, since
+        old recordings would mix into the new corpus); other files are left alone
+    """
+    out = Path(out)
+    _clear_folder(out, overwrite)
+    # One stream plans the corpus, one more per recording: a recording does not depend on the others.
+    root = np.random.SeedSequence(seed)
+    plan = corpus_lane_changes(settings, np.random.default_rng(root.spawn(1)[0]))
+    prefixes = []
+    for recording_id, (changes, sequence) in enumerate(
+        zip(plan, root.spawn(settings.recordings), strict=True), 1
+    ):
+        scenes = [(vehicle_type, direction) for vehicle_type, direction, _ in changes]
+        partial = np.array([is_partial for *_, is_partial in changes], dtype=bool)
+        tables = generate_recording(recording_id, scenes, settings, np.random.default_rng(sequence), partial)
+        prefixes.append(write_recording(out / f"{recording_id:02d}", *tables))
+    return prefixes
