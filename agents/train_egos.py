@@ -44,7 +44,9 @@ def run_folder(out: Path, setup: str, seed: int) -> Path:
     return out / f"{setup}_seed{seed}"
 
 
-def _train_one(setup: str, seed: int, algo: str, timesteps: int, out: Path, command: str) -> str:
+def _train_one(
+    setup: str, seed: int, algo: str, timesteps: int, out: Path, command: str, eval_episodes: int
+) -> str:
     import json
 
     import torch
@@ -59,7 +61,8 @@ def _train_one(setup: str, seed: int, algo: str, timesteps: int, out: Path, comm
     if done >= timesteps and (folder / "policy.json").is_file():
         return f"{folder}: {done} steps, finished"
     train(
-        env_id, algo, timesteps, 1, seed, folder, copy.deepcopy(env_config), eval_freq=5000, eval_episodes=10,
+        env_id, algo, timesteps, 1, seed, folder, copy.deepcopy(env_config), eval_freq=5000,
+        eval_episodes=eval_episodes,
         progress_bar=False, command=command, hyperparameters=hyperparameters, tensorboard=False,
         resume=done > 0,
     )  # fmt: skip
@@ -74,16 +77,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timesteps", type=int, default=100_000, help="environment steps per run")
     parser.add_argument("--jobs", type=int, default=2, help="runs at a time, one core each")
     parser.add_argument("--out", default="runs/egos", help="folder of the runs")
+    parser.add_argument("--eval-episodes", type=int, default=10, help="greedy episodes per evaluation")
     args = parser.parse_args(argv)
-    if args.jobs < 1 or args.timesteps < 1:
-        print("agents.train_egos: error: --jobs and --timesteps must be >= 1", file=sys.stderr)
+    if min(args.jobs, args.timesteps, args.eval_episodes) < 1:
+        print("agents.train_egos: error: --jobs, --timesteps and --eval-episodes must be >= 1",
+              file=sys.stderr)  # fmt: skip
         return 2
     command = shlex.join(["python", "-m", "agents.train_egos", *(sys.argv[1:] if argv is None else argv)])
     runs = [(setup, seed) for seed in args.seeds for setup in (args.setup or list(SETUPS))]
     failed = 0
     with ProcessPoolExecutor(args.jobs, mp_context=get_context("forkserver")) as pool:
         futures = {
-            pool.submit(_train_one, *run, args.algo, args.timesteps, Path(args.out), command): run
+            pool.submit(
+                _train_one, *run, args.algo, args.timesteps, Path(args.out), command, args.eval_episodes
+            ): run
             for run in runs
         }
         for future in as_completed(futures):

@@ -1,0 +1,253 @@
+"""Learning curves and benchmark results of the ego pairs trained by ``agents.train_egos``.
+
+    python -m agents.ego_report --runs runs/egos --stress-test stress_test_egos/stress_test.json \
+        [--out docs] [--json]
+
+Reads each run's ``training_episodes.csv``, ``evaluations.csv`` and ``policy.json`` and the
+benchmark's JSON document (``agents.stress_test --suite all`` over the runs and the reference
+drivers, on seeds no run trained on); draws the learning curves (reward, crash rate and mean speed
+against steps, training episodes binned per ``--bin`` steps) into ``OUT/ego_learning_curves.png``,
+and prints markdown: the benchmark per policy, mean and spread over seeds per setup, wall time per
+run, and each of the targets (plain-traffic safety and speed of the highway-trained policy; per
+seed pair, the Transfusor-trained policy's crash probability under ``over`` cut-ins at most half
+the highway-trained one's with disjoint 95 % intervals, and no worse in plain traffic) as met or
+missed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import re
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from transfusor_env.files import atomic_savefig
+
+RUN_NAME = re.compile(r"^(?P<setup>[a-z]+)_seed(?P<seed>\d+)$")
+LEVELS_SHOWN = ("over", "normal", "less", "highway-env")
+SETUP_COLOURS = {"highway": "tab:blue", "transfusor": "tab:red"}
+PLAIN_CRASH_TARGET = 0.05  # the highway-trained policy's crash probability in plain traffic, at most
+OVER_RATIO_TARGET = 0.5  # Transfusor-trained over highway-trained crash probability under over cut-ins
+SPEED_TOLERANCE = 0.10  # the Transfusor-trained policy's plain mean speed within 10 % of the other's
+
+
+@dataclass(frozen=True)
+class Run:
+    """One training run: its setup, seed and folder."""
+
+    setup: str
+    seed: int
+    folder: Path
+
+    @property
+    def name(self) -> str:
+        return self.folder.name
+
+
+@dataclass(frozen=True)
+class Target:
+    """One target, its measured values and whether it is met."""
+
+    name: str
+    measured: str
+    met: bool
+
+
+def find_runs(runs: Path) -> list[Run]:
+    """The run folders under ``runs`` named ``{setup}_seed{k}`` that hold a policy."""
+    found = []
+    for folder in sorted(runs.iterdir()):
+        match = RUN_NAME.match(folder.name)
+        if match and (folder / "policy.json").is_file():
+            found.append(Run(match["setup"], int(match["seed"]), folder))
+    if not found:
+        raise FileNotFoundError(f"{runs} holds no finished run folder named SETUP_seedK")
+    return found
+
+
+def _read_csv(path: Path) -> dict[str, np.ndarray]:
+    with path.open(newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    return {key: np.array([float(row[key]) for row in rows]) for key in rows[0]} if rows else {}
+
+
+def binned_curve(episodes: dict[str, np.ndarray], width: int) -> dict[str, np.ndarray]:
+    """Per bin of ``width`` steps: mean reward, crash fraction and mean speed of the episodes ending in it."""
+    bins = (episodes["timesteps"] // width).astype(int)
+    kept = np.unique(bins)
+    curve = {"timesteps": (kept + 1) * width}
+    for key in ("reward", "crashed", "mean_speed"):
+        curve[key] = np.array([episodes[key][bins == b].mean() for b in kept])
+    return curve
+
+
+def plot_learning_curves(runs: list[Run], path: Path, width: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(1, 3, figsize=(15, 4.2), constrained_layout=True)
+    styles = ("-", "--", ":", "-.")
+    for run in runs:
+        curve = binned_curve(_read_csv(run.folder / "training_episodes.csv"), width)
+        for axis, key in zip(axes, ("reward", "crashed", "mean_speed"), strict=True):
+            axis.plot(curve["timesteps"], curve[key], styles[run.seed % len(styles)],
+                      color=SETUP_COLOURS.get(run.setup, "black"), label=run.name)  # fmt: skip
+    for axis, title in zip(axes, ("episode reward", "crash rate", "mean speed (m/s)"), strict=True):
+        axis.set_title(f"training episodes: {title}, per {width:,} steps")
+        axis.set_xlabel("environment steps")
+        axis.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    atomic_savefig(figure, path, dpi=110)
+    plt.close(figure)
+
+
+def _interval(p: dict) -> str:
+    return f"{p['value']:.2f} [{p['low']:.2f}, {p['high']:.2f}]"
+
+
+def _policy_row(name: str, document: dict) -> list[str]:
+    levels = document.get("by_aggressiveness", {})
+    cells = [
+        _interval(levels[level]["crash_probability"]) if level in levels else "-" for level in LEVELS_SHOWN
+    ]
+    plain = document.get("plain")
+    cells += [_interval(plain["crash_probability"]), f"{plain['mean_speed']:.1f}"] if plain else ["-", "-"]
+    naturalistic = document.get("naturalistic")
+    cells.append(_interval(naturalistic["crash_probability_per_cut_in"]) if naturalistic else "-")
+    return [name, *cells]
+
+
+def benchmark_table(policies: dict) -> str:
+    header = ["policy", *(f"{level}: crash p" for level in LEVELS_SHOWN), "plain: crash p", "plain: speed",
+              "naturalistic: crash p per cut-in"]  # fmt: skip
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(_policy_row(name, document)) + " |" for name, document in policies.items()]
+    return "\n".join(lines)
+
+
+def _level(document: dict, level: str) -> float:
+    return document["by_aggressiveness"][level]["crash_probability"]["value"]
+
+
+def spread_table(runs: list[Run], policies: dict) -> str:
+    """Mean and standard deviation over seeds, per setup."""
+    header = [
+        "setup (seeds)",
+        *(f"{level}: crash p" for level in LEVELS_SHOWN),
+        "plain: crash p",
+        "plain: speed",
+    ]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for setup in sorted({run.setup for run in runs}):
+        documents = [policies[run.name] for run in runs if run.setup == setup and run.name in policies]
+        if not documents:
+            continue
+        columns = [[_level(d, level) for d in documents] for level in LEVELS_SHOWN]
+        columns.append([d["plain"]["crash_probability"]["value"] for d in documents])
+        columns.append([d["plain"]["mean_speed"] for d in documents])
+        cells = [f"{np.mean(c):.2f} ± {np.std(c, ddof=1) if len(c) > 1 else 0.0:.2f}" for c in columns]
+        lines.append(f"| {setup} ({len(documents)}) | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def training_table(runs: list[Run]) -> str:
+    lines = [
+        "| run | steps | wall time (min) | last greedy evaluation: reward, crash rate, speed |",
+        "|---|---|---|---|",
+    ]
+    for run in runs:
+        training = json.loads((run.folder / "policy.json").read_text())["training"]
+        evaluations = _read_csv(run.folder / "evaluations.csv")
+        last = (f"{evaluations['mean_reward'][-1]:.1f}, {evaluations['crash_rate'][-1]:.2f}, "
+                f"{evaluations['mean_speed'][-1]:.1f}") if evaluations else "-"  # fmt: skip
+        lines.append(
+            f"| {run.name} | {training['timesteps']:,} | {training['wall_time_s'] / 60:.1f} | {last} |"
+        )
+    return "\n".join(lines)
+
+
+def check_targets(runs: list[Run], policies: dict, reference: str = "idm") -> list[Target]:
+    """The targets, per highway-trained run and per seed pair."""
+    targets = []
+    reference_speed = policies[reference]["plain"]["mean_speed"] if reference in policies else None
+    by_key = {(run.setup, run.seed): policies.get(run.name) for run in runs}
+    for (setup, seed), document in sorted(by_key.items()):
+        if setup != "highway" or document is None:
+            continue
+        plain = document["plain"]
+        crash = plain["crash_probability"]["value"]
+        fast_enough = reference_speed is None or plain["mean_speed"] >= reference_speed
+        targets.append(Target(
+            f"highway seed {seed}: plain crash p <= {PLAIN_CRASH_TARGET:.2f}, speed >= {reference}'s",
+            f"{_interval(plain['crash_probability'])}, {plain['mean_speed']:.1f} m/s against "
+            f"{reference_speed if reference_speed is None else round(reference_speed, 1)}",
+            crash <= PLAIN_CRASH_TARGET and fast_enough,
+        ))  # fmt: skip
+        other = by_key.get(("transfusor", seed))
+        if other is None:
+            continue
+        ours, theirs = other["by_aggressiveness"]["over"]["crash_probability"], document["by_aggressiveness"][
+            "over"]["crash_probability"]  # fmt: skip
+        targets.append(Target(
+            f"seed {seed}: over cut-ins, transfusor <= {OVER_RATIO_TARGET:g} x highway, disjoint intervals",
+            f"{_interval(ours)} against {_interval(theirs)}",
+            ours["value"] <= OVER_RATIO_TARGET * theirs["value"] and ours["high"] < theirs["low"],
+        ))  # fmt: skip
+        ours_plain, theirs_plain = other["plain"], plain
+        no_worse = ours_plain["crash_probability"]["low"] <= theirs_plain["crash_probability"]["high"]
+        speed_ratio = ours_plain["mean_speed"] / theirs_plain["mean_speed"]
+        targets.append(Target(
+            f"seed {seed}: plain traffic, transfusor no worse, speed within {SPEED_TOLERANCE:.0%}",
+            f"{_interval(ours_plain['crash_probability'])} against "
+            f"{_interval(theirs_plain['crash_probability'])}; speed ratio {speed_ratio:.2f}",
+            no_worse and abs(speed_ratio - 1.0) <= SPEED_TOLERANCE,
+        ))  # fmt: skip
+    return targets
+
+
+def targets_table(targets: list[Target]) -> str:
+    lines = ["| target | measured | |", "|---|---|---|"]
+    lines += [f"| {t.name} | {t.measured} | {'met' if t.met else 'missed'} |" for t in targets]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m agents.ego_report", description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--runs", type=Path, default=Path("runs/egos"), help="folder of agents.train_egos runs"
+    )
+    parser.add_argument(
+        "--stress-test", type=Path, default=None, help="stress_test.json of the runs (--suite all)"
+    )
+    parser.add_argument("--out", type=Path, default=Path("docs"), help="folder for ego_learning_curves.png")
+    parser.add_argument("--bin", type=int, default=5000, help="steps per bin of the learning curves")
+    parser.add_argument("--json", action="store_true", help="print the targets as JSON")
+    args = parser.parse_args(argv)
+    try:
+        runs = find_runs(args.runs)
+        policies = json.loads(args.stress_test.read_text())["policies"] if args.stress_test else {}
+    except (FileNotFoundError, json.JSONDecodeError, KeyError) as error:
+        print(f"agents.ego_report: error: {error}", file=sys.stderr)
+        return 2
+    plot_learning_curves(runs, args.out / "ego_learning_curves.png", args.bin)
+    targets = check_targets(runs, policies) if policies else []
+    if args.json:
+        print(json.dumps([asdict(t) for t in targets], indent=2))
+        return 0
+    print("## training\n\n" + training_table(runs) + "\n")
+    if policies:
+        print("## benchmark (held-out seeds)\n\n" + benchmark_table(policies) + "\n")
+        print("## mean ± standard deviation over seeds\n\n" + spread_table(runs, policies) + "\n")
+        print("## targets\n\n" + targets_table(targets))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
