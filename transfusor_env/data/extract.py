@@ -24,16 +24,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
 from transfusor_env.data.dataset import WINDOW_KINDS, LaneChangeDataset
-from transfusor_env.data.highd import UPPER, HighDRecording, read_recordings
+from transfusor_env.data.highd import FRAME_RATE, UPPER, HighDRecording, read_recordings
 from transfusor_env.data.labelling import speed_ratio
 
 POINTS = 15
-DEFAULT_HALF_WIDTH = 75  # frames: 3 s before and 3 s after the CBT at 25 Hz
+DEFAULT_HALF_WIDTH = 3 * FRAME_RATE  # frames: 3 s before and 3 s after the CBT
 DYNAMIC_SPEED_THRESHOLD = 0.2  # m/s
-DYNAMIC_INTERVAL = 25  # frames: the 1 s moving interval
-DYNAMIC_MAX_HALF_WIDTH = 375  # frames: the dynamic window is searched within 15 s of the CBT
+DYNAMIC_INTERVAL = FRAME_RATE  # frames: the 1 s moving interval
+DYNAMIC_MAX_HALF_WIDTH = 15 * FRAME_RATE  # frames: the dynamic window is searched within 15 s of the CBT
 SKIP_REASONS = (
     "across_two_lanes",
     "second_cbt_in_window",
@@ -121,33 +122,70 @@ def _first_below(means: np.ndarray, threshold: float) -> tuple[np.ndarray, np.nd
     return first_below, first_below < first_outside
 
 
-def extract_recording(recording: HighDRecording, settings: ExtractionSettings) -> RecordingLaneChanges:
-    """Every usable lane change of one recording, in the vehicle frame."""
-    tracks = recording.tracks
-    vehicle = tracks["id"].to_numpy()
-    frame = tracks["frame"].to_numpy()
-    lane = tracks["laneId"].to_numpy().astype(np.int64)
-    n_rows = len(tracks)
-    skipped: Counter = Counter()
+@dataclass(frozen=True)
+class _Tracks:
+    """A recording's rows as arrays, with each row's track bounds (rows sorted by id, frame)."""
 
-    new_track = np.ones(n_rows, dtype=bool)
-    new_track[1:] = vehicle[1:] != vehicle[:-1]
-    track_start_row = np.maximum.accumulate(np.where(new_track, np.arange(n_rows), 0))
-    track_end_row = np.empty(n_rows, dtype=np.int64)  # exclusive
-    starts = np.flatnonzero(new_track)
-    lengths = np.diff(np.append(starts, n_rows))
-    track_end_row[:] = np.repeat(starts + lengths, lengths)
-    if np.any(np.diff(frame)[~new_track[1:]] != 1):
-        raise ValueError(f"recording {recording.recording_id}: frames of a track are not consecutive")
+    vehicle: np.ndarray
+    frame: np.ndarray
+    lane: np.ndarray
+    new_track: np.ndarray  # the row starts a track
+    start_row: np.ndarray  # first row of the row's track
+    end_row: np.ndarray  # one past its last row
 
-    cbt_rows = np.flatnonzero(~new_track & (np.diff(lane, prepend=lane[0]) != 0))
-    crossings = len(cbt_rows)
+    @classmethod
+    def of(cls, recording: HighDRecording) -> _Tracks:
+        tracks = recording.tracks
+        vehicle = tracks["id"].to_numpy()
+        frame = tracks["frame"].to_numpy()
+        n_rows = len(tracks)
+        new_track = np.ones(n_rows, dtype=bool)
+        new_track[1:] = vehicle[1:] != vehicle[:-1]
+        if np.any(np.diff(frame)[~new_track[1:]] != 1):
+            raise ValueError(f"recording {recording.recording_id}: frames of a track are not consecutive")
+        starts = np.flatnonzero(new_track)
+        lengths = np.diff(np.append(starts, n_rows))
+        return cls(
+            vehicle=vehicle,
+            frame=frame,
+            lane=tracks["laneId"].to_numpy().astype(np.int64),
+            new_track=new_track,
+            start_row=np.maximum.accumulate(np.where(new_track, np.arange(n_rows), 0)),
+            end_row=np.repeat(starts + lengths, lengths).astype(np.int64),
+        )
+
+
+@dataclass
+class _Windows:
+    """The lane changes still kept, with what each window gives: positions, speed ratio, duration."""
+
+    cbt_rows: np.ndarray
+    lane_step: np.ndarray  # laneId after the CBT minus before
+    sign_lon: np.ndarray
+    sign_left: np.ndarray
+    meta: pd.DataFrame  # the tracksMeta rows of the lane changers
+    lon: np.ndarray | None = None
+    left: np.ndarray | None = None
+    ratios: np.ndarray | None = None
+    duration: np.ndarray | None = None
+
+    def keep(self, mask: np.ndarray) -> None:
+        self.cbt_rows, self.lane_step = self.cbt_rows[mask], self.lane_step[mask]
+        self.sign_lon, self.sign_left, self.meta = (
+            self.sign_lon[mask],
+            self.sign_left[mask],
+            self.meta.iloc[mask],
+        )
+
+
+def _crossings(tracks: _Tracks, reach: int, skipped: Counter) -> tuple[np.ndarray, np.ndarray, int]:
+    """(CBT rows, lane steps, laneId changes) of the lane changes to one adjacent lane that are
+    alone within ``reach`` frames of their vehicle's other CBTs."""
+    vehicle, lane = tracks.vehicle, tracks.lane
+    cbt_rows = np.flatnonzero(~tracks.new_track & (np.diff(lane, prepend=lane[0]) != 0))
     lane_step = lane[cbt_rows] - lane[cbt_rows - 1]
     adjacent = np.abs(lane_step) == 1
     skipped["across_two_lanes"] += int(np.sum(~adjacent))
-
-    half = settings.half_width if settings.window == "fixed" else DYNAMIC_MAX_HALF_WIDTH
-    reach = settings.half_width
     # Another CBT of the same vehicle within the fixed window's reach on either side.
     same_vehicle_next = np.append(vehicle[cbt_rows[1:]] == vehicle[cbt_rows[:-1]], False)
     gap_next = np.append(np.diff(cbt_rows), np.iinfo(np.int64).max)
@@ -155,81 +193,115 @@ def extract_recording(recording: HighDRecording, settings: ExtractionSettings) -
     crowded = crowded_next | np.concatenate([[False], crowded_next[:-1]])
     skipped["second_cbt_in_window"] += int(np.sum(crowded & adjacent))
     keep = adjacent & ~crowded
-    cbt_rows, lane_step = cbt_rows[keep], lane_step[keep]
+    return cbt_rows[keep], lane_step[keep], len(cbt_rows)
 
-    meta = recording.tracks_meta.loc[vehicle[cbt_rows]]
+
+def _fixed_window(
+    windows: _Windows, tracks: _Tracks, recording: HighDRecording, half: int, skipped: Counter
+) -> None:
+    """Cut ``half`` frames either side of each CBT; 15 points every 2 * half / 15 frames."""
+    rows = recording.tracks
+    x, y = rows["x_center"].to_numpy(), rows["y_center"].to_numpy()
+    v_lon_all, v_lat_all = rows["xVelocity"].to_numpy(), rows["yVelocity"].to_numpy()
+    cbt_rows = windows.cbt_rows
+    inside = (cbt_rows - half >= tracks.start_row[cbt_rows]) & (cbt_rows + half < tracks.end_row[cbt_rows])
+    skipped["window_leaves_track"] += int(np.sum(~inside))
+    windows.keep(inside)
+    cbt_rows, sign_lon, sign_left = windows.cbt_rows, windows.sign_lon, windows.sign_left
+    window_rows = cbt_rows[:, None] + np.arange(-half, half + 1)
+    sample_offsets = np.arange(1, POINTS + 1) * (2 * half // POINTS)
+    point_rows = window_rows[:, sample_offsets]
+    origin_rows = window_rows[:, 0]
+    windows.lon = sign_lon[:, None] * (x[point_rows] - x[origin_rows, None])
+    windows.left = sign_left[:, None] * (y[point_rows] - y[origin_rows, None])
+    windows.ratios = speed_ratio(
+        sign_left[:, None] * v_lat_all[window_rows], sign_lon[:, None] * v_lon_all[window_rows]
+    )
+    windows.duration = np.full(len(cbt_rows), 2 * half / recording.frame_rate)
+
+
+def _dynamic_window(
+    windows: _Windows,
+    tracks: _Tracks,
+    recording: HighDRecording,
+    settings: ExtractionSettings,
+    skipped: Counter,
+) -> None:
+    """From where the 1 s mean lateral speed rises above the threshold before each CBT to where it
+    falls below it after, within DYNAMIC_MAX_HALF_WIDTH frames; resampled to 15 points."""
+    rows = recording.tracks
+    x, y = rows["x_center"].to_numpy(), rows["y_center"].to_numpy()
+    v_lon_all, v_lat_all = rows["xVelocity"].to_numpy(), rows["yVelocity"].to_numpy()
+    n_rows, half = len(rows), DYNAMIC_MAX_HALF_WIDTH
+    moving = _centred_moving_mean(
+        np.abs(v_lat_all), tracks.start_row, tracks.end_row, settings.dynamic_interval
+    )
+    cbt_rows = windows.cbt_rows
+    offsets = np.arange(0, half + 1)
+    ahead_rows = np.minimum(cbt_rows[:, None] + offsets, n_rows - 1)
+    behind_rows = np.maximum(cbt_rows[:, None] - offsets, 0)
+    ahead = np.where(ahead_rows < tracks.end_row[cbt_rows, None], moving[ahead_rows], np.nan)
+    behind = np.where(behind_rows >= tracks.start_row[cbt_rows, None], moving[behind_rows], np.nan)
+    end_offset, end_found = _first_below(ahead, settings.dynamic_speed_threshold)
+    start_offset, start_found = _first_below(behind, settings.dynamic_speed_threshold)
+    no_motion = (end_offset == 0) | (start_offset == 0)
+    found = end_found & start_found
+    skipped["no_lateral_motion"] += int(np.sum(found & no_motion))
+    skipped["window_leaves_track"] += int(np.sum(~found))
+    ok = found & ~no_motion
+    windows.keep(ok)
+    cbt_rows, sign_lon, sign_left = windows.cbt_rows, windows.sign_lon, windows.sign_left
+    start_rows, end_rows = cbt_rows - start_offset[ok], cbt_rows + end_offset[ok]
+    # Resample the variable-length window to 15 points evenly spaced in time.
+    fractions = np.arange(1, POINTS + 1) / POINTS
+    point_times = start_rows[:, None] + fractions * (end_rows - start_rows)[:, None]
+    below = np.floor(point_times).astype(np.int64)
+    above = np.minimum(below + 1, end_rows[:, None])
+    weight = point_times - below
+    windows.lon = sign_lon[:, None] * ((1 - weight) * x[below] + weight * x[above] - x[start_rows, None])
+    windows.left = sign_left[:, None] * ((1 - weight) * y[below] + weight * y[above] - y[start_rows, None])
+    lengths = end_rows - start_rows + 1
+    longest = int(lengths.max()) if len(lengths) else 1
+    window_rows = np.minimum(start_rows[:, None] + np.arange(longest), end_rows[:, None])
+    in_window = np.arange(longest) < lengths[:, None]
+    v_lat = np.where(in_window, np.abs(v_lat_all[window_rows]), 0.0)
+    v_lon = np.where(in_window, sign_lon[:, None] * v_lon_all[window_rows], 0.0)
+    windows.ratios = v_lat.sum(axis=1) / np.maximum(v_lon.sum(axis=1), 1e-9)
+    windows.duration = (end_rows - start_rows) / recording.frame_rate
+
+
+def extract_recording(recording: HighDRecording, settings: ExtractionSettings) -> RecordingLaneChanges:
+    """Every usable lane change of one recording, in the vehicle frame.
+
+    :param recording: the recording
+    :param settings: how lane changes are cut out
+    """
+    tracks = _Tracks.of(recording)
+    skipped: Counter = Counter()
+    cbt_rows, lane_step, crossings = _crossings(tracks, settings.half_width, skipped)
+    meta = recording.tracks_meta.loc[tracks.vehicle[cbt_rows]]
     sign_lon, sign_left = _vehicle_frame_signs(meta["drivingDirection"].to_numpy())
-    x = tracks["x_center"].to_numpy()
-    y = tracks["y_center"].to_numpy()
-    v_lon_all = tracks["xVelocity"].to_numpy()
-    v_lat_all = tracks["yVelocity"].to_numpy()
-
+    windows = _Windows(cbt_rows, lane_step, sign_lon, sign_left, meta)
     if settings.window == "fixed":
-        inside = (cbt_rows - half >= track_start_row[cbt_rows]) & (cbt_rows + half < track_end_row[cbt_rows])
-        skipped["window_leaves_track"] += int(np.sum(~inside))
-        cbt_rows, lane_step = cbt_rows[inside], lane_step[inside]
-        sign_lon, sign_left, meta = sign_lon[inside], sign_left[inside], meta.iloc[inside]
-        window_rows = cbt_rows[:, None] + np.arange(-half, half + 1)
-        sample_offsets = np.arange(1, POINTS + 1) * (2 * half // POINTS)
-        point_rows = window_rows[:, sample_offsets]
-        origin_rows = window_rows[:, 0]
-        lon = sign_lon[:, None] * (x[point_rows] - x[origin_rows, None])
-        left = sign_left[:, None] * (y[point_rows] - y[origin_rows, None])
-        ratios = speed_ratio(
-            sign_left[:, None] * v_lat_all[window_rows], sign_lon[:, None] * v_lon_all[window_rows]
-        )
-        duration = np.full(len(cbt_rows), 2 * half / recording.frame_rate)
+        _fixed_window(windows, tracks, recording, settings.half_width, skipped)
     else:
-        moving = _centred_moving_mean(
-            np.abs(v_lat_all), track_start_row, track_end_row, settings.dynamic_interval
-        )
-        offsets = np.arange(0, half + 1)
-        ahead_rows = np.minimum(cbt_rows[:, None] + offsets, n_rows - 1)
-        behind_rows = np.maximum(cbt_rows[:, None] - offsets, 0)
-        ahead = np.where(ahead_rows < track_end_row[cbt_rows, None], moving[ahead_rows], np.nan)
-        behind = np.where(behind_rows >= track_start_row[cbt_rows, None], moving[behind_rows], np.nan)
-        end_offset, end_found = _first_below(ahead, settings.dynamic_speed_threshold)
-        start_offset, start_found = _first_below(behind, settings.dynamic_speed_threshold)
-        no_motion = (end_offset == 0) | (start_offset == 0)
-        found = end_found & start_found
-        skipped["no_lateral_motion"] += int(np.sum(found & no_motion))
-        skipped["window_leaves_track"] += int(np.sum(~found))
-        ok = found & ~no_motion
-        cbt_rows, lane_step = cbt_rows[ok], lane_step[ok]
-        sign_lon, sign_left, meta = sign_lon[ok], sign_left[ok], meta.iloc[ok]
-        start_rows, end_rows = cbt_rows - start_offset[ok], cbt_rows + end_offset[ok]
-        # Resample the variable-length window to 15 points evenly spaced in time.
-        fractions = np.arange(1, POINTS + 1) / POINTS
-        point_times = start_rows[:, None] + fractions * (end_rows - start_rows)[:, None]
-        below = np.floor(point_times).astype(np.int64)
-        above = np.minimum(below + 1, end_rows[:, None])
-        weight = point_times - below
-        lon = sign_lon[:, None] * ((1 - weight) * x[below] + weight * x[above] - x[start_rows, None])
-        left = sign_left[:, None] * ((1 - weight) * y[below] + weight * y[above] - y[start_rows, None])
-        lengths = end_rows - start_rows + 1
-        longest = int(lengths.max()) if len(lengths) else 1
-        window_rows = np.minimum(start_rows[:, None] + np.arange(longest), end_rows[:, None])
-        in_window = np.arange(longest) < lengths[:, None]
-        v_lat = np.where(in_window, np.abs(v_lat_all[window_rows]), 0.0)
-        v_lon = np.where(in_window, sign_lon[:, None] * v_lon_all[window_rows], 0.0)
-        ratios = v_lat.sum(axis=1) / np.maximum(v_lon.sum(axis=1), 1e-9)
-        duration = (end_rows - start_rows) / recording.frame_rate
+        _dynamic_window(windows, tracks, recording, settings, skipped)
 
-    is_left = left[:, -1] > 0
+    is_left = windows.left[:, -1] > 0
     # On the upper carriageway laneId grows toward the driver's left (image +y), on the lower
     # toward the right.
-    lane_says_left = lane_step * np.where(sign_left > 0, 1, -1) > 0
+    lane_says_left = windows.lane_step * np.where(windows.sign_left > 0, 1, -1) > 0
     agrees = is_left == lane_says_left
     skipped["direction_mismatch"] += int(np.sum(~agrees))
-    rows = cbt_rows[agrees]
+    rows = windows.cbt_rows[agrees]
     return RecordingLaneChanges(
-        positions=np.stack([lon, left], axis=-1)[agrees],
-        vehicle_type=meta["vehicle_type"].to_numpy()[agrees].astype("<U5"),
+        positions=np.stack([windows.lon, windows.left], axis=-1)[agrees],
+        vehicle_type=windows.meta["vehicle_type"].to_numpy()[agrees].astype("<U5"),
         direction=np.where(is_left[agrees], "left", "right"),
-        speed_ratio=ratios[agrees],
-        vehicle_id=vehicle[rows],
-        cbt_frame=frame[rows],
-        duration=duration[agrees],
+        speed_ratio=windows.ratios[agrees],
+        vehicle_id=tracks.vehicle[rows],
+        cbt_frame=tracks.frame[rows],
+        duration=windows.duration[agrees],
         recording_id=recording.recording_id,
         crossings=crossings,
         skipped=skipped,

@@ -20,15 +20,9 @@ from transfusor_env.labels import (
     VEHICLE_TYPES,
     Label,
 )
+from transfusor_env.paper import TABLE1_COUNTS
 
-# The paper's Table 1 (real highD, fixed window): lane changes per (vehicle type, direction) and
-# their (less, normal, over) split. The naturalistic mix weighs each class by its count.
-TABLE1_COUNTS: dict[tuple[str, str], tuple[int, int, int]] = {
-    ("truck", "left"): (2, 384, 24),
-    ("car", "left"): (130, 2733, 188),
-    ("truck", "right"): (58, 260, 51),
-    ("car", "right"): (206, 3271, 268),
-}
+# The naturalistic mix weighs each class by its count in the paper's Table 1.
 NATURALISTIC_WEIGHTS = np.array(
     [TABLE1_COUNTS[label.vehicle_type, label.direction][AGGRESSIVENESS.index(label.aggressiveness)]
      for label in map(Label.parse, LABELS)],
@@ -97,7 +91,7 @@ def parse_label_mix(spec: Mapping | None) -> np.ndarray:
 
 def aggressiveness_probabilities(weights: np.ndarray, vehicle_type: str, direction: str) -> np.ndarray | None:
     """P(less, normal, over) for a vehicle type and direction under a mix; None where all weigh 0."""
-    indices = [LABELS.index(f"{vehicle_type}-{direction}-{level}") for level in AGGRESSIVENESS]
+    indices = [Label(vehicle_type, direction, level).index for level in AGGRESSIVENESS]
     conditional = weights[indices]
     total = conditional.sum()
     return conditional / total if total > 0 else None
