@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 import transfusor_env
-from transfusor_env.envs.transfusor_highway import TRANSFUSOR_DEFAULTS, box_time_to_collision
+from transfusor_env.envs.planner import box_time_to_collision
+from transfusor_env.envs.settings import TransfusorSettings
 from transfusor_env.envs.vehicles import TrafficVehicle, TransfusorVehicle
 
 FAST = "TransfusorHighwayFast-v0"
@@ -33,10 +34,10 @@ def test_registration_is_idempotent_and_works_in_spawned_processes():
 
 def test_default_config_states_every_knob_and_partial_overrides_merge():
     env = make(transfusor={"cut_in": {"probability_per_second": 1.0}, "sampler": {"steps": 5}})
-    section = env.config["transfusor"]
-    assert set(section) == set(TRANSFUSOR_DEFAULTS)
+    section, defaults = env.config["transfusor"], TransfusorSettings.default_config()
+    assert set(section) == set(defaults)
     assert section["cut_in"]["probability_per_second"] == 1.0
-    assert section["cut_in"]["gap"] == TRANSFUSOR_DEFAULTS["cut_in"]["gap"]
+    assert section["cut_in"]["gap"] == defaults["cut_in"]["gap"]
     assert section["sampler"]["steps"] == 5 and section["sampler"]["threads"] == 1
     env.reset(options={"config": {"transfusor": {"share": 0.5}}})
     assert env.config["transfusor"]["share"] == 0.5 and env.config["transfusor"]["sampler"]["steps"] == 5
@@ -261,7 +262,7 @@ def test_rgb_array_frames_are_drawn_and_follow_the_episode():
 def test_sampler_steps_default_to_the_checkpoints_own(monkeypatch):
     from transfusor_env.generation.sampler import TrajectorySampler
 
-    assert TRANSFUSOR_DEFAULTS["sampler"]["steps"] is None
+    assert TransfusorSettings.default_config()["sampler"]["steps"] is None
     calls = []
     original = TrajectorySampler.sample
 

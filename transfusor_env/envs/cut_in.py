@@ -29,11 +29,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from highway_env import utils
 
-from transfusor_env.envs.transfusor_highway import (
-    LaneChangePlanner,
-    TransfusorHighwayEnv,
-    time_to_collision_and_gap,
-)
+from transfusor_env.envs.planner import LaneChangePlanner, time_to_collision_and_gap
+from transfusor_env.envs.transfusor_highway import TransfusorHighwayEnv
 from transfusor_env.envs.vehicles import (
     TRUCK_LENGTH,
     CutInEvent,
@@ -247,7 +244,7 @@ class CutInPlanner(LaneChangePlanner):
     def __init__(self, env: TransfusorCutInEnv, bank) -> None:
         super().__init__(env, bank)
         # The event is measured until the episode ends, not for a while after the manoeuvre.
-        self.cut_in = {**self.cut_in, "enabled": False, "measure_after": float("inf")}
+        self.measure_after = float("inf")
         self.elapsed = 0.0
         self._ego_speed: float | None = None
 

@@ -284,7 +284,7 @@ class TransfusorVehicle(TrafficVehicle):
         self.cooldown = 0.0
         self.lane_changes = 0
         self.color = TRANSFUSOR_IDLE_COLOR
-        # A cut-in is measured while it lasts and for measure_after seconds after (the planner's setting).
+        # A cut-in is measured while it lasts and for the planner's measure_after seconds after.
         self.measured_cut_in: CutInEvent | None = None
         self.measure_remaining = 0.0
 
@@ -366,8 +366,8 @@ class TransfusorVehicle(TrafficVehicle):
         if manoeuvre.cut_in is not None:
             manoeuvre.cut_in.crashed = manoeuvre.cut_in.crashed or crashed
             manoeuvre.cut_in.finished = True
-            self.measure_remaining = self.planner.cut_in["measure_after"] if self.planner else 0.0
+            self.measure_remaining = self.planner.measure_after if self.planner else 0.0
         if not crashed:
             self.target_lane_index = manoeuvre.target_lane_index
-            self.cooldown = self.planner.cooldown if self.planner else 0.0
+            self.cooldown = self.planner.settings.cooldown if self.planner else 0.0
         self.color = TRANSFUSOR_IDLE_COLOR if not crashed else self.color

@@ -1,0 +1,346 @@
+"""The environment's own knobs, ``config["transfusor"]``, as typed frozen dataclasses.
+
+A knob is one field: :func:`setting` gives its default, its meaning (with its unit) and its check
+in one place, and everything else is derived from the fields: the default config dict
+(:meth:`Section.default_config`, what ``TransfusorHighwayEnv.default_config()["transfusor"]``
+holds), the validation (each field's check, in ``__post_init__``), the merge of a partial
+override (:func:`merge_transfusor_config`) and the README's table (:func:`knobs_table`, printed
+by ``python scripts/knobs_table.py``). Users and highway-env's ``configure()`` still see
+a dict; the environment builds :class:`TransfusorSettings` once from the merged dict and reads
+attributes from it.
+
+The checks of highway-env's own settings that an episode cannot run with are here too
+(:func:`validate_highway_config`).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable, Mapping
+from dataclasses import Field, dataclass, field, fields
+from typing import Any, ClassVar
+
+import numpy as np
+
+from transfusor_env.envs.label_mix import parse_label_mix
+from transfusor_env.limits import MAX_PER_BIN
+
+# A field's check: (value, the section's name in messages, the field's name) -> raises ValueError.
+Check = Callable[[Any, str, str], None]
+
+
+def _check_number(value: object, where: str, low: float, high: float) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+        raise ValueError(f"{where} must be a finite number, got {value!r}")
+    if value < low or value > high:
+        raise ValueError(f"{where} must be in [{low}, {high}], got {value!r}")
+
+
+def number_in(low: float, high: float) -> Check:
+    """A finite number in [low, high] (not a bool)."""
+
+    def check(value: object, section: str, name: str) -> None:
+        _check_number(value, f'{section}["{name}"]', low, high)
+
+    return check
+
+
+def count_in(high: int | None = None, optional: bool = False) -> Check:
+    """An int in 1..high (no upper bound for None); None passes too where ``optional``."""
+
+    def check(value: object, section: str, name: str) -> None:
+        if optional and value is None:
+            return
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1 or (high and value > high):
+            raise ValueError(f"{section}[{name!r}] must be an int in 1..{high or 'inf'}, got {value!r}")
+
+    return check
+
+
+def flag(value: object, section: str, name: str) -> None:
+    """True or False."""
+    if not isinstance(value, bool):
+        raise ValueError(f'{section}["{name}"] must be True or False, got {value!r}')
+
+
+def checkpoint_name(value: object, section: str, name: str) -> None:
+    """None or a checkpoint folder / shipped name (whether it exists is checked with the sampler)."""
+    if value is not None and not isinstance(value, str):
+        raise ValueError(f'{section}["{name}"] must be None or a path/name, got {value!r}')
+
+
+def label_mix_spec(value: object, section: str, name: str) -> None:
+    """A label mix :func:`~transfusor_env.envs.label_mix.parse_label_mix` accepts."""
+    parse_label_mix(value)
+
+
+def gap_range(value: object, section: str, name: str) -> None:
+    """[min, max] bumper gap in m, min in [-50, 500] and max in [min, 500]."""
+    where = f'{section}["{name}"]'
+    if not (isinstance(value, (list, tuple)) and len(value) == 2):
+        raise ValueError(f"{where} must be [min, max] in m, got {value!r}")
+    _check_number(value[0], f"{where}[0]", -50, 500)
+    _check_number(value[1], f"{where}[1]", value[0], 500)
+
+
+def setting(default: object, meaning: str, check: Check | None = None) -> Any:
+    """A knob: its default, what it means (with its unit) and how a value is checked.
+
+    :param default: the default value (an immutable one: a tuple for a [min, max] pair)
+    :param meaning: one line for the README's table of knobs
+    :param check: raises ValueError for a bad value; None: any value
+    """
+    return field(default=default, metadata={"meaning": meaning, "check": check})
+
+
+def subsection(kind: type[Section], meaning: str) -> Any:
+    """A nested section of knobs (a dict in the config), with its own defaults and checks."""
+    return field(default_factory=kind, metadata={"meaning": meaning, "check": None})
+
+
+def _subsection_kind(knob: Field) -> type[Section] | None:
+    kind = knob.default_factory
+    return kind if isinstance(kind, type) and issubclass(kind, Section) else None
+
+
+def _config_value(value: object) -> object:
+    # The config dict spells a [min, max] pair as a list, as JSON and highway-env's configs do.
+    return list(value) if isinstance(value, tuple) else value
+
+
+@dataclass(frozen=True)
+class Section:
+    """A section of ``config["transfusor"]``: every field a knob, checked in ``__post_init__``."""
+
+    PATH: ClassVar[str]  # how error messages name the section
+
+    def __post_init__(self) -> None:
+        for knob in fields(self):
+            check = knob.metadata["check"]
+            if check is not None:
+                check(getattr(self, knob.name), self.PATH, knob.name)
+
+    @classmethod
+    def from_config(cls, section: Mapping) -> Section:
+        """The settings of a complete section dict (every key of :meth:`default_config`), checked."""
+        values = {}
+        for knob in fields(cls):
+            kind = _subsection_kind(knob)
+            values[knob.name] = kind.from_config(section[knob.name]) if kind else section[knob.name]
+        return cls(**values)
+
+    @classmethod
+    def default_config(cls) -> dict:
+        """The section's default config dict, from the fields' defaults (a new dict each call)."""
+        config = {}
+        for knob in fields(cls):
+            kind = _subsection_kind(knob)
+            config[knob.name] = kind.default_config() if kind else _config_value(knob.default)
+        return config
+
+
+@dataclass(frozen=True)
+class CutInSettings(Section):
+    """``config["transfusor"]["cut_in"]``: Transfusor-driven vehicles cutting in ahead of the ego."""
+
+    PATH: ClassVar[str] = 'config["transfusor"]["cut_in"]'
+
+    enabled: bool = setting(True, "Transfusor-driven vehicles cut in ahead of the ego", flag)
+    probability_per_second: float = setting(
+        0.3,
+        "cut-ins per second per Transfusor-driven vehicle in a lane next to the ego, in the gap range",
+        number_in(0, 100),
+    )
+    gap: tuple[float, float] = setting(
+        (10.0, 40.0), "m, [min, max] bumper gap ahead of the ego within which a cut-in may start", gap_range
+    )
+    measure_after: float = setting(
+        2.0, "s, TTC and gap are measured during the manoeuvre and this long after", number_in(0, 60)
+    )
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        object.__setattr__(self, "gap", tuple(self.gap))  # a list in the config dict
+
+
+@dataclass(frozen=True)
+class SamplerSettings(Section):
+    """``config["transfusor"]["sampler"]``: how the trajectory bank samples lane changes."""
+
+    PATH: ClassVar[str] = 'config["transfusor"]["sampler"]'
+
+    steps: int | None = setting(
+        None,
+        "sampler steps; None: the checkpoint's own (10 for transfusor, 2 for its student)",
+        count_in(optional=True),
+    )
+    # Checked against the checkpoint (TransfusorSettings), as the sampler itself checks it.
+    guidance: float | None = setting(None, "classifier-free guidance weight; None: the checkpoint's default")
+    per_bin: int = setting(
+        4, "trajectories sampled at once per (label, speed bin) of the bank", count_in(MAX_PER_BIN)
+    )
+    speed_bin_width: float = setting(2.0, "m/s, width of the bank's initial-speed bins", number_in(0.1, 20))
+    threads: int = setting(
+        1, "torch CPU threads of the sampler (1 suits vectorised environments)", count_in()
+    )
+
+
+@dataclass(frozen=True)
+class TransfusorSettings(Section):
+    """``config["transfusor"]``: the environment's own knobs (see :func:`knobs_table`).
+
+    Where ``enabled``, the checkpoint is also checked to be a diffusion checkpoint that accepts
+    the sampler settings, from its config.json (no weights are loaded).
+    """
+
+    PATH: ClassVar[str] = 'config["transfusor"]'
+
+    checkpoint: str | None = setting(
+        None, "checkpoint folder or shipped name; None: the shipped speed-conditioned one", checkpoint_name
+    )
+    share: float = setting(0.3, "share of background vehicles that are Transfusor-driven", number_in(0, 1))
+    label_mix: Mapping | None = setting(
+        None,
+        "labels of the lane changes: None: naturalistic (the paper's Table 1); per class or per factor, "
+        "see label_mix.py",
+        label_mix_spec,
+    )
+    truck_share: float = setting(
+        0.1, "share of background vehicles that are trucks (11.5-16.5 m long, 2.5 m wide)", number_in(0, 1)
+    )
+    lane_change_rate: float = setting(
+        0.02, "spontaneous lane changes per second per Transfusor-driven vehicle", number_in(0, 10)
+    )
+    mobil: bool = setting(
+        True, "Transfusor-driven vehicles also perform the lane changes MOBIL decides on", flag
+    )
+    min_side_gap: float = setting(
+        3.0, "m, bumper gap needed in the target lane for a spontaneous or MOBIL change", number_in(0, 100)
+    )
+    cooldown: float = setting(
+        3.0, "s after a lane change before the vehicle may change again", number_in(0, 1000)
+    )
+    cut_in: CutInSettings = subsection(CutInSettings, "cut-ins ahead of the ego")
+    sampler: SamplerSettings = subsection(SamplerSettings, "the trajectory bank's sampler")
+    enabled: bool = setting(
+        True,
+        "False: the scene and traffic of highway-v0 / highway-fast-v0 exactly (same episodes for the same "
+        "seed and actions), still on the accelerated core; the other knobs are then unused",
+        flag,
+    )
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.enabled:
+            self._check_checkpoint()
+
+    @property
+    def label_probabilities(self) -> np.ndarray:
+        """Probabilities over the 12 classes of :data:`~transfusor_env.labels.LABELS` under ``label_mix``."""
+        return parse_label_mix(self.label_mix)
+
+    def _check_checkpoint(self) -> None:
+        """The checkpoint is a diffusion checkpoint that accepts the sampler settings, within the
+        limits the sampler applies itself (read from its config.json: no weights are loaded)."""
+        from transfusor_env.generation.checkpoint import check_sampling, read_config
+
+        where = f'{self.PATH}["checkpoint"]'
+        try:
+            config = read_config(self.checkpoint)
+        except (ValueError, FileNotFoundError) as error:
+            raise type(error)(f"{where} {self.checkpoint!r}: {error}") from None
+        if config["kind"] != "transfusor":
+            raise ValueError(
+                f"{where} {self.checkpoint!r} is a {config['kind']} checkpoint; the environment "
+                "samples lane changes with a diffusion sampler (steps, guidance): use a transfusor checkpoint"
+            )
+        check_sampling(config, self.sampler.steps, self.sampler.guidance, SamplerSettings.PATH + "[{!r}]")
+
+
+def merge_transfusor_config(base: Mapping, override: Mapping) -> dict:
+    """``base`` with ``override`` merged in key by key (nested sections too); unknown keys are errors.
+
+    The values are checked by :meth:`TransfusorSettings.from_config` of the result.
+
+    :param base: a complete ``config["transfusor"]``
+    :param override: some of its keys (a nested section may be given partially too)
+    """
+    if not isinstance(override, Mapping):
+        raise ValueError(f'config["transfusor"] must be a dict, got {override!r}')
+    knobs = {knob.name: knob for knob in fields(TransfusorSettings)}
+    merged = copy.deepcopy(dict(base))
+    for key, value in override.items():
+        if key not in knobs:
+            raise ValueError(f'unknown key config["transfusor"][{key!r}]; valid: {", ".join(knobs)}')
+        kind = _subsection_kind(knobs[key])
+        if kind is None:
+            merged[key] = copy.deepcopy(value)
+            continue
+        if not isinstance(value, Mapping):
+            raise ValueError(f'config["transfusor"][{key!r}] must be a dict, got {value!r}')
+        names = [knob.name for knob in fields(kind)]
+        unknown = sorted(set(value) - set(names))
+        if unknown:
+            raise ValueError(
+                f'unknown key(s) {unknown} in config["transfusor"][{key!r}]; valid: {", ".join(names)}'
+            )
+        merged[key] = {**merged[key], **copy.deepcopy(dict(value))}
+    return merged
+
+
+def knob_rows(kind: type[Section] = TransfusorSettings, prefix: str = "") -> list[tuple[str, str, str]]:
+    """(key, default, meaning) of every knob of a section, nested ones as ``cut_in.gap``."""
+    rows = []
+    for knob in fields(kind):
+        name = prefix + knob.name
+        sub = _subsection_kind(knob)
+        if sub is None:
+            rows.append((name, repr(_config_value(knob.default)), knob.metadata["meaning"]))
+        else:
+            rows += knob_rows(sub, f"{name}.")
+    return rows
+
+
+def knobs_table() -> str:
+    """The knobs of ``config["transfusor"]`` as a markdown table: key, default, meaning."""
+    lines = ['| `config["transfusor"]` key | default | meaning |', "| --- | --- | --- |"]
+    lines += [f"| `{name}` | `{default}` | {meaning} |" for name, default, meaning in knob_rows()]
+    return "\n".join(lines)
+
+
+# highway-env settings that gym.make accepts but an episode crashes on (or silently mis-runs):
+# key -> (kind, lowest value); the count keys must be integers.
+HIGHWAY_LIMITS: dict[str, tuple[type, float]] = {
+    "lanes_count": (int, 1),
+    "vehicles_count": (int, 0),
+    "controlled_vehicles": (int, 1),
+    "simulation_frequency": (float, 1),
+    "policy_frequency": (float, 0.01),
+    "duration": (float, 0.01),
+    "vehicles_density": (float, 0.01),
+}
+
+
+def validate_highway_config(config: Mapping) -> None:
+    """Raise ValueError naming the first highway-env setting an episode cannot run with."""
+    for key, (kind, low) in HIGHWAY_LIMITS.items():
+        if key not in config:
+            continue
+        value = config[key]
+        number = isinstance(value, (int, float)) and np.isfinite(value)
+        valid = isinstance(value, int) if kind is int else number
+        if isinstance(value, bool) or not valid or value < low:
+            what = "an integer" if kind is int else "a finite number"
+            raise ValueError(f"config[{key!r}] must be {what} >= {low:g}, got {value!r}")
+    if config.get("policy_frequency", 1) > config.get("simulation_frequency", 1):
+        raise ValueError(
+            f"config['policy_frequency'] ({config['policy_frequency']}) must not exceed "
+            f"config['simulation_frequency'] ({config['simulation_frequency']}): each action is simulated "
+            "for simulation_frequency / policy_frequency steps"
+        )
+    lane = config.get("initial_lane_id")
+    lanes = config["lanes_count"]
+    if lane is not None and (isinstance(lane, bool) or not isinstance(lane, int) or not 0 <= lane < lanes):
+        raise ValueError(
+            f"config['initial_lane_id'] must be None or a lane index in 0..{lanes - 1}, got {lane!r}"
+        )
