@@ -4,8 +4,9 @@ For each (vehicle type, direction) it searches the speed and duration distributi
 ``transfusor_env.data.synthetic.LaneChangeProfile`` so that the speed ratios the generator's
 own lane-change model produces over the 6 s window match the paper's mean, std and shares of
 less/normal/over, with weak priors that keep speeds and durations realistic. It prints the
-fitted profiles in the form of ``synthetic.PROFILES``; paste them there, then confirm on the
-full pipeline with ``python benchmarks/bench_data.py`` (which runs synth, extract and stats).
+fitted profiles in the form of ``FITTED_PROFILES`` in ``transfusor_env/data/synthetic/settings.py``;
+paste them there, then confirm on the full pipeline with ``python benchmarks/bench_data.py``
+(which runs synth, extract and stats).
 
 The search starts from the current ``PROFILES``, so a rerun refines them. The shares are step
 functions of the parameters and Nelder-Mead can stall: truck-right, whose Table 1 row is
@@ -105,9 +106,12 @@ def main() -> None:
             replace(PROFILES[key], count=row["count"]), row["vehicle_type"], row, args.n
         )
         p = fitted[key]
-        print(f'    ("{key[0]}", "{key[1]}"): LaneChangeProfile({p.count}, {p.speed_median:.2f}, '
-              f"{p.speed_log_sigma:.3f}, {p.slow_share:.3f}, {p.slow_speed_median:.2f}, "
-              f"{p.duration_median:.2f}, {p.duration_log_sigma:.3f}),", flush=True)  # fmt: skip
+        print(
+            f'    ("{key[0]}", "{key[1]}"): ({p.speed_median:.2f}, {p.speed_log_sigma:.3f}, '
+            f"{p.slow_share:.3f}, {p.slow_speed_median:.2f}, {p.duration_median:.2f}, "
+            f"{p.duration_log_sigma:.3f}),",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

@@ -7,7 +7,10 @@ vehicle type, then direction, then aggressiveness, each in the order below.
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass
+
+import numpy as np
 
 VEHICLE_TYPES: tuple[str, ...] = ("car", "truck")
 DIRECTIONS: tuple[str, ...] = ("left", "right")
@@ -83,6 +86,36 @@ LABELS: tuple[str, ...] = tuple(
 
 
 def level_colour(level: str) -> str:
-    """Matplotlib colour (hex) of an aggressiveness level."""
+    """Matplotlib colour (hex) of an aggressiveness level.
+
+    :param level: 'less', 'normal' or 'over'
+    """
     red, green, blue = AGGRESSIVENESS_COLOURS[level]
     return f"#{red:02x}{green:02x}{blue:02x}"
+
+
+def class_indices(labels: Sequence[str | int] | np.ndarray, what: str = "labels") -> np.ndarray:
+    """Class indices into LABELS from class strings or indices; unknown classes are an error.
+
+    The one translation of labels into class indices: :attr:`Label.index` for one label, this
+    for many.
+
+    :param labels: class strings such as ``"car-left-over"`` or integer class indices
+    :param what: name of the argument, for error messages
+    """
+    labels = np.asarray(labels)
+    if labels.dtype.kind in "iu":
+        bad = sorted(set(labels[(labels < 0) | (labels >= len(LABELS))].tolist()))
+        if bad:
+            raise ValueError(f"{what} has class indices {bad} outside 0..{len(LABELS) - 1}")
+        return labels.astype(np.int64)
+    indices = np.empty(len(labels), dtype=np.int64)
+    for value in set(labels.tolist()):
+        try:
+            index = Label.parse(value).index
+        except ValueError:
+            raise ValueError(
+                f"{what} has the unknown class {value!r}; valid classes: {', '.join(LABELS)}"
+            ) from None
+        indices[labels == value] = index
+    return indices

@@ -17,7 +17,7 @@ import numpy as np
 
 from transfusor_env.data.labelling import AggressivenessThresholds, table1_rows
 from transfusor_env.files import staged
-from transfusor_env.labels import DIRECTIONS, LABELS, VEHICLE_TYPES
+from transfusor_env.labels import DIRECTIONS, LABELS, VEHICLE_TYPES, Label
 
 FORMAT_VERSION = 1
 WINDOW_KINDS = ("fixed", "dynamic")
@@ -95,7 +95,7 @@ class LaneChangeDataset:
         )
         self.labels = np.array(
             [
-                LABELS.index(f"{t}-{d}-{a}")
+                Label(t, d, a).index
                 for t, d, a in zip(self.vehicle_type, self.direction, self.aggressiveness, strict=True)
             ],
             dtype=np.int64,

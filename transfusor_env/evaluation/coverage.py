@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.distance import cdist
 
-from transfusor_env.labels import LABELS, Label
+from transfusor_env.labels import LABELS, class_indices
 
 DEFAULT_THRESHOLDS: tuple[float, ...] = (0.5, 1.0)
 CURVE_THRESHOLDS: tuple[float, ...] = tuple(np.round(np.arange(0.25, 2.0001, 0.25), 2).tolist())
@@ -34,31 +34,6 @@ def _trajectories(positions: np.ndarray, what: str) -> np.ndarray:
     if not np.isfinite(positions).all():
         raise ValueError(f"{what} contains NaN or infinite positions")
     return positions
-
-
-def class_indices(labels: Sequence[str | int] | np.ndarray, what: str = "labels") -> np.ndarray:
-    """Class indices into LABELS from class strings or indices; unknown classes are an error.
-
-    :param labels: class strings such as ``"car-left-over"`` or integer class indices
-    :param what: name of the argument, for error messages
-    """
-    labels = np.asarray(labels)
-    if labels.dtype.kind in "iu":
-        bad = sorted(set(labels[(labels < 0) | (labels >= len(LABELS))].tolist()))
-        if bad:
-            raise ValueError(f"{what} has class indices {bad} outside 0..{len(LABELS) - 1}")
-        return labels.astype(np.int64)
-    indices = np.empty(len(labels), dtype=np.int64)
-    known = {name: i for i, name in enumerate(LABELS)}
-    for value in set(labels.tolist()):
-        try:
-            index = Label.parse(value).index
-        except ValueError:
-            raise ValueError(
-                f"{what} has the unknown class {value!r}; valid classes: {', '.join(known)}"
-            ) from None
-        indices[labels == value] = index
-    return indices
 
 
 def pairwise_ade(generated: np.ndarray, reference: np.ndarray) -> np.ndarray:

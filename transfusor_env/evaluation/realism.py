@@ -22,8 +22,8 @@ from scipy.stats import wasserstein_distance
 
 from transfusor_env.data.dataset import LaneChangeDataset
 from transfusor_env.data.labelling import AggressivenessThresholds
-from transfusor_env.evaluation.coverage import class_indices, nearest_ade
-from transfusor_env.labels import AGGRESSIVENESS, DIRECTIONS, LABELS, TIME_STEP, Label
+from transfusor_env.evaluation.coverage import nearest_ade
+from transfusor_env.labels import AGGRESSIVENESS, DIRECTIONS, LABELS, TIME_STEP, Label, class_indices
 
 MAX_LATERAL_ACCELERATION = 4.0  # m/s^2
 MAX_LONGITUDINAL_ACCELERATION = 8.0  # m/s^2

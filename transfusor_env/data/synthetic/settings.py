@@ -38,19 +38,17 @@ MIN_SPEED = 8.0  # m/s: slower than this, highD's drivers rarely change lanes
 MAX_SPEED = 55.0  # m/s: the fastest lane changer
 TRUCK_SPEED = (23.5, 1.5)  # m/s, mean and std of a truck's own speed when it is a leader or follower
 
-# Fitted by scripts/fit_synthetic_profiles.py to the paper's Table 1 (fixed window); the counts are
-# Table 1's.
+# Fitted by scripts/fit_synthetic_profiles.py to the paper's Table 1 (fixed window), the fields of
+# LaneChangeProfile after count: (speed_median, speed_log_sigma, slow_share, slow_speed_median,
+# duration_median, duration_log_sigma). The counts are Table 1's.
+FITTED_PROFILES: dict[tuple[str, str], tuple[float, ...]] = {
+    ("car", "left"): (31.36, 0.094, 0.075, 16.33, 4.68, 0.404),
+    ("car", "right"): (32.01, 0.096, 0.099, 19.81, 4.29, 0.407),
+    ("truck", "left"): (25.79, 0.103, 0.066, 8.00, 4.59, 0.366),
+    ("truck", "right"): (24.20, 0.050, 0.000, 9.51, 4.00, 0.500),
+}
 PROFILES: dict[tuple[str, str], LaneChangeProfile] = {
-    ("car", "left"): LaneChangeProfile(table1_count("car", "left"), 31.36, 0.094, 0.075, 16.33, 4.68, 0.404),
-    ("car", "right"): LaneChangeProfile(
-        table1_count("car", "right"), 32.01, 0.096, 0.099, 19.81, 4.29, 0.407
-    ),
-    ("truck", "left"): LaneChangeProfile(
-        table1_count("truck", "left"), 25.79, 0.103, 0.066, 8.00, 4.59, 0.366
-    ),
-    ("truck", "right"): LaneChangeProfile(
-        table1_count("truck", "right"), 24.20, 0.050, 0.000, 9.51, 4.00, 0.500
-    ),
+    key: LaneChangeProfile(table1_count(*key), *fitted) for key, fitted in FITTED_PROFILES.items()
 }
 
 
