@@ -109,6 +109,7 @@ class ReplaySampler:
     """Stands in for TrajectorySampler: returns given trajectories per class, records its calls."""
 
     kind = "transfusor"
+    is_diffusion = True
     checkpoint = SimpleNamespace(path="replay", config={})
     default_guidance = 1.0
     built_in_guidance = None

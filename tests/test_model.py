@@ -139,7 +139,7 @@ def test_cvae_shapes_and_loss():
     model = CVAE(CVAEConfig(**TINY_CVAE))
     x, classes = torch.randn(5, 15, 2), torch.randint(0, 12, (5,))
     assert torch.isfinite(model.loss(x, classes))
-    assert model.sample(classes).shape == (5, 15, 2)
+    assert model.generate(torch.randn(5, TINY_CVAE["latent_dim"]), classes).shape == (5, 15, 2)
 
 
 def test_tiny_transfusor_overfits_eight_trajectories(tmp_path):

@@ -30,16 +30,14 @@ from torch.overrides import TorchFunctionMode
 
 from transfusor_env.files import replace_together
 from transfusor_env.generation.diffusion import SAMPLERS, DiffusionConfig
+from transfusor_env.generation.models import MODEL_KINDS, GenerativeModel
 from transfusor_env.generation.schedule import max_steps
 from transfusor_env.labels import LABELS, TIME_STEP
 from transfusor_env.limits import MAX_DIFFUSION_STEPS, MAX_GUIDANCE, MAX_MODEL_PARAMETERS, MODEL_SIZE_LIMITS
-from transfusor_env.model.cvae import CVAE, CVAEConfig
-from transfusor_env.model.transfusor import Transfusor, TransfusorConfig
 
 FORMAT_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
-MODEL_KINDS = {"transfusor": (Transfusor, TransfusorConfig), "cvae": (CVAE, CVAEConfig)}
 # transfusor_distilled: the transfusor distilled to 2 DDIM steps of one pass each (distill.py);
 # not the default: it falls short of the teacher's coverage on the rare "less" and "over" classes.
 SHIPPED = ("transfusor", "transfusor_paper", "cvae", "transfusor_distilled")
@@ -95,6 +93,17 @@ class Normalisation:
             time_step=float(time_step),
         )
 
+    def normalise(self, increments: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """Training data in model space: the normalised increments and initial speeds.
+
+        :param increments: (N, 15, 2) float32 increments in metres
+        :returns: (N, 15, 2) normalised increments and (N,) normalised initial speeds, float32
+        """
+        x = (increments - np.float32(self.increment_mean)) / np.float32(self.increment_std)
+        speed = increments[:, 0, 0] / self.time_step
+        speed = ((speed - self.speed_mean) / self.speed_std).astype(np.float32)
+        return torch.from_numpy(x), torch.from_numpy(speed)
+
     def to_json(self) -> dict:
         return dict(self.__dict__)
 
@@ -103,20 +112,31 @@ class Normalisation:
 class Checkpoint:
     """A loaded checkpoint: the model (eval mode, EMA weights) and its configuration.
 
-    :param model: the denoiser or the CVAE
-    :param kind: ``"transfusor"`` or ``"cvae"``
+    :param generative: the model behind the one interface of both kinds (loss, generate)
     :param normalisation: statistics to map to metres
-    :param diffusion: diffusion settings (Transfusor only)
     :param config: the whole JSON document
     :param path: folder the checkpoint came from
     """
 
-    model: nn.Module
-    kind: str
+    generative: GenerativeModel
     normalisation: Normalisation
-    diffusion: DiffusionConfig | None
     config: dict
     path: Path | None = None
+
+    @property
+    def model(self) -> nn.Module:
+        """The network: the denoiser or the CVAE."""
+        return self.generative.network
+
+    @property
+    def kind(self) -> str:
+        """The model kind as the config names it: ``"transfusor"`` or ``"cvae"``."""
+        return self.generative.kind
+
+    @property
+    def diffusion(self) -> DiffusionConfig | None:
+        """Diffusion settings (diffusion models only)."""
+        return self.generative.diffusion_config
 
 
 def shipped_path(name: str = DEFAULT_CHECKPOINT) -> Path:
@@ -213,27 +233,27 @@ def _check_fields(values: object, config_class: type, where: str) -> dict:
 
 
 def build_model(kind: str, hyperparameters: dict, where: str = "hyperparameters") -> nn.Module:
-    """A freshly initialised model of a kind from its (type- and size-checked) hyper-parameters.
+    """A freshly initialised network of a kind from its (type- and size-checked) hyper-parameters.
 
-    :param kind: ``"transfusor"`` or ``"cvae"``
+    :param kind: a key of :data:`~transfusor_env.generation.models.MODEL_KINDS`
     :param hyperparameters: fields of the kind's config dataclass
     :param where: how error messages name the hyper-parameters (e.g. the config file)
     """
     if kind not in MODEL_KINDS:
         raise ValueError(f"unknown model kind {kind!r}; valid choices: {', '.join(MODEL_KINDS)}")
-    model_class, config_class = MODEL_KINDS[kind]
-    _check_fields(hyperparameters, config_class, where)
+    model_kind = MODEL_KINDS[kind]
+    _check_fields(hyperparameters, model_kind.config_class, where)
     for key, limit in MODEL_SIZE_LIMITS.items():
         if key in hyperparameters and not -1 < hyperparameters[key] <= limit:
             raise ValueError(f"{where}.{key} must be in 0..{limit}, got {hyperparameters[key]}")
-    config = config_class(**hyperparameters)
+    config = model_kind.config_class(**hyperparameters)
     fixed = {"tokens": 15, "channels": 2, "num_classes": len(LABELS)}
     for key, value in fixed.items():
         if getattr(config, key) != value:
             raise ValueError(
                 f"{where}.{key} must be {value} (the trajectory format), got {getattr(config, key)}"
             )
-    return model_class(config)
+    return model_kind.network_class(config)
 
 
 def check_guidance(guidance: object, where: str = "guidance") -> float:
@@ -251,7 +271,7 @@ def check_sampling(config: dict, steps: object = None, guidance: object = None, 
     :param guidance: classifier-free guidance weight (None: not given); diffusion checkpoints only
     :param key: how error messages name a setting, e.g. ``'config["transfusor"]["sampler"][{!r}]'``
     """
-    if config["kind"] != "transfusor":
+    if not MODEL_KINDS[config["kind"]].is_diffusion:
         settings = (("steps", steps), ("guidance", guidance))
         given = [key.format(name) for name, value in settings if value is not None]
         if given:
@@ -326,9 +346,9 @@ def save_checkpoint(
 
     :param folder: output folder (created)
     :param model: the model whose weights to store (the EMA copy when training)
-    :param kind: ``"transfusor"`` or ``"cvae"``
+    :param kind: the model kind, a key of :data:`~transfusor_env.generation.models.MODEL_KINDS`
     :param normalisation: statistics to map to metres
-    :param diffusion: diffusion settings (Transfusor only)
+    :param diffusion: diffusion settings (diffusion models only)
     :param training: how it was trained (command, data, seed, epochs, wall time, machine)
     :param sampling: default sampler settings (sampler, steps, guidance)
     :param also: more files (path -> writer) replaced in the same group, e.g. the training state
@@ -399,14 +419,15 @@ def read_config(folder: str | os.PathLike | None) -> dict:
     kind = config["kind"]
     if kind not in MODEL_KINDS:
         raise ValueError(f"{config_path}: unknown kind {kind!r}; valid choices: {', '.join(MODEL_KINDS)}")
-    config_class = MODEL_KINDS[kind][1]
+    model_kind = MODEL_KINDS[kind]
+    config_class = model_kind.config_class
     where = f"{config_path}: hyperparameters"
     hyperparameters = _check_fields(config["hyperparameters"], config_class, where)
     speed_conditioned = hyperparameters.get("speed_dim", config_class.speed_dim) > 0
     _check_normalisation(config["normalisation"], speed_conditioned, f"{config_path}: normalisation")
-    if kind == "transfusor":
+    if model_kind.is_diffusion:
         if not config.get("diffusion"):
-            raise ValueError(f"transfusor checkpoint {config_path} lacks its diffusion settings")
+            raise ValueError(f"{kind} checkpoint {config_path} lacks its diffusion settings")
         diffusion = _check_fields(config["diffusion"], DiffusionConfig, f"{config_path}: diffusion")
         if not 2 <= diffusion.get("num_steps", DiffusionConfig.num_steps) <= MAX_DIFFUSION_STEPS:
             raise ValueError(f"{config_path}: diffusion.num_steps must be in 2..{MAX_DIFFUSION_STEPS}")
@@ -416,7 +437,7 @@ def read_config(folder: str | os.PathLike | None) -> dict:
         raise ValueError(
             f"{config_path}: sampling must be an object of sampler, steps, guidance; got {sampling!r}"
         )
-    if kind == "transfusor":
+    if model_kind.is_diffusion:
         if "sampler" in sampling and sampling["sampler"] not in SAMPLERS:
             raise ValueError(
                 f"{config_path}: sampling.sampler {sampling['sampler']!r} is unknown; "
@@ -529,13 +550,12 @@ def load_checkpoint(folder: str | os.PathLike | None = None) -> Checkpoint:
     model = build_model(config["kind"], config["hyperparameters"], where)
     model.load_state_dict({name: tensor.to(torch.float32) for name, tensor in state.items()})
     model.eval()
-    diffusion = DiffusionConfig(**config["diffusion"]) if config.get("diffusion") else None
+    model_kind = MODEL_KINDS[config["kind"]]
+    diffusion = DiffusionConfig(**config["diffusion"]) if model_kind.is_diffusion else None
     speed_conditioned = bool(model.config.speed_conditioned)
     return Checkpoint(
-        model=model,
-        kind=config["kind"],
+        generative=model_kind(model, diffusion),
         normalisation=_check_normalisation(config["normalisation"], speed_conditioned, where),
-        diffusion=diffusion,
         config=config,
         path=folder,
     )

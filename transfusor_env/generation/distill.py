@@ -52,7 +52,7 @@ from transfusor_env.generation.checkpoint import (
 )
 from transfusor_env.generation.diffusion import Diffusion
 from transfusor_env.generation.schedule import trailing_timesteps
-from transfusor_env.generation.train import _ema_update, _file_sha256, _schedule, machine_info
+from transfusor_env.generation.train import ema_average, file_sha256, learning_rate_factor, machine_info
 
 
 @dataclass
@@ -192,7 +192,7 @@ def distil_round(
     student = copy.deepcopy(teacher).train()
     for parameter in student.parameters():
         parameter.requires_grad_(True)
-    ema = AveragedModel(student, multi_avg_fn=_ema_update(options.ema_decay), use_buffers=True)
+    ema = AveragedModel(student, multi_avg_fn=ema_average(options.ema_decay), use_buffers=True)
     optimizer = torch.optim.Adam(student.parameters(), lr=options.learning_rate)
     counts = np.bincount(c_all.numpy(), minlength=int(c_all.max()) + 1).astype(np.float64)
     weights = torch.from_numpy(counts[c_all.numpy()] ** -options.class_balance)
@@ -223,7 +223,7 @@ def distil_round(
         if options.minutes is not None:
             progress = max(progress, wall / (60 * options.minutes))
         for group in optimizer.param_groups:
-            group["lr"] = options.learning_rate * _schedule(iteration, progress, warmup)
+            group["lr"] = options.learning_rate * learning_rate_factor(iteration, progress, warmup)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(student.parameters(), 1.0)
@@ -275,7 +275,7 @@ def distil(
     from transfusor_env.data.dataset import LaneChangeDataset
 
     checkpoint: Checkpoint = load_checkpoint(teacher)
-    if checkpoint.kind != "transfusor":
+    if not checkpoint.generative.is_diffusion:
         raise ValueError(
             f"only a transfusor checkpoint can be distilled, {checkpoint.path} is a {checkpoint.kind}"
         )
@@ -286,16 +286,9 @@ def distil(
     if len(dataset) == 0:
         raise ValueError(f"dataset {data} has no lane changes")
     normalisation = checkpoint.normalisation
-    increments = dataset.increments.astype(np.float32)
-    x_all = torch.from_numpy(
-        (increments - np.float32(normalisation.increment_mean)) / np.float32(normalisation.increment_std)
-    )
-    s_all = None
-    if checkpoint.model.config.speed_conditioned:
-        speed = increments[:, 0, 0] / normalisation.time_step
-        s_all = torch.from_numpy(
-            ((speed - normalisation.speed_mean) / normalisation.speed_std).astype(np.float32)
-        )
+    x_all, s_all = normalisation.normalise(dataset.increments.astype(np.float32))
+    if not checkpoint.model.config.speed_conditioned:
+        s_all = None
     c_all = torch.from_numpy(dataset.labels.astype(np.int64))
     guidance = (
         float(checkpoint.config.get("sampling", {}).get("guidance", 1.0))
@@ -306,7 +299,7 @@ def distil(
     torch.manual_seed(options.seed)
     out = Path(out)
     command = command if command is not None else " ".join(sys.argv)
-    data_info = {"path": str(data), "sha256": _file_sha256(data), "trajectories": len(dataset)}
+    data_info = {"path": str(data), "sha256": file_sha256(data), "trajectories": len(dataset)}
     teacher_model, teacher_guidance = checkpoint.model.eval(), guidance
     for parameter in teacher_model.parameters():
         parameter.requires_grad_(False)
@@ -337,7 +330,7 @@ def distil(
             save_checkpoint(
                 folder,
                 student,
-                "transfusor",
+                checkpoint.kind,
                 normalisation,
                 checkpoint.diffusion,
                 training,

@@ -15,12 +15,15 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
+from dataclasses import replace
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
 from transfusor_env.generation.checkpoint import Checkpoint, check_guidance, load_checkpoint
 from transfusor_env.generation.diffusion import SAMPLERS, Diffusion
+from transfusor_env.generation.models import SamplingOptions
 from transfusor_env.labels import LABELS, TIME_STEP, Label
 
 MAX_SPEED = 70.0  # m/s; 252 km/h, beyond any highway lane change
@@ -65,6 +68,17 @@ def _speeds(initial_speed: float | Sequence[float] | np.ndarray | None, n: int) 
     return speed
 
 
+class Generated(NamedTuple):
+    """What one generation returns.
+
+    :param positions: (n, 15, 2) absolute positions in metres
+    :param intermediates: {paper step k: (n, 15, 2) positions of x_k} for the recorded steps
+    """
+
+    positions: np.ndarray
+    intermediates: dict[int, np.ndarray]
+
+
 class TrajectorySampler:
     """Generates lane changes from a checkpoint.
 
@@ -74,10 +88,13 @@ class TrajectorySampler:
 
     def __init__(self, checkpoint: Checkpoint, num_threads: int | None = None) -> None:
         self.checkpoint = checkpoint
+        self.generative = checkpoint.generative
         self.model = checkpoint.model.eval()
         self.kind = checkpoint.kind
         self.normalisation = checkpoint.normalisation
-        self.diffusion = Diffusion(checkpoint.diffusion) if checkpoint.diffusion else None
+        self.is_diffusion = self.generative.is_diffusion
+        # The diffusion process, for callers that drive the denoiser step by step.
+        self.diffusion: Diffusion | None = self.generative.diffusion if self.is_diffusion else None
         defaults = checkpoint.config.get("sampling", {})
         self.default_sampler = defaults.get("sampler", "dpmsolver++")
         self.default_steps = defaults.get("steps", 10)
@@ -145,19 +162,8 @@ class TrajectorySampler:
         :param batch_size: trajectories per model batch
         :param precision: ``"float32"`` or ``"bfloat16"`` (faster on CPUs with AMX/AVX512-BF16)
         """
-        positions, _ = self._generate(
-            labels,
-            n,
-            initial_speed,
-            seed,
-            steps,
-            guidance,
-            sampler,
-            batch_size,
-            precision,
-            record_steps=(),
-        )
-        return positions
+        options = SamplingOptions(sampler=sampler, steps=steps, guidance=guidance, precision=precision)
+        return self._generate(labels, n, initial_speed, seed, options, batch_size).positions
 
     def sample_with_intermediates(
         self,
@@ -177,39 +183,47 @@ class TrajectorySampler:
         :param record_steps: diffusion steps k to return (K = the initial noise, 0 = the result)
         :param guidance: as in :meth:`sample`
         """
-        if self.diffusion is None:
+        if not self.is_diffusion:
             raise ValueError("intermediate diffusion steps exist only for a transfusor checkpoint")
-        _, recorded = self._generate(
-            labels,
-            n,
-            initial_speed,
-            seed,
-            None,
-            guidance,
-            "ddpm",
-            4096,
-            "float32",
-            record_steps=tuple(int(k) for k in record_steps),
+        options = SamplingOptions(
+            sampler="ddpm", guidance=guidance, record_steps=tuple(int(k) for k in record_steps)
         )
-        return recorded
+        return self._generate(labels, n, initial_speed, seed, options, batch_size=4096).intermediates
 
     def _to_positions(self, increments: torch.Tensor) -> np.ndarray:
         metres = increments.float() * self._std + self._mean
         return torch.cumsum(metres, dim=1).numpy().astype(np.float32)
 
+    def _with_defaults(self, options: SamplingOptions) -> SamplingOptions:
+        """The options with the checkpoint's defaults filled in, checked."""
+        if not self.is_diffusion:
+            if options.steps is not None or options.guidance is not None or options.sampler is not None:
+                raise ValueError("steps, guidance and sampler apply to diffusion checkpoints only")
+            return options
+        sampler = options.sampler or self.default_sampler
+        if sampler not in SAMPLERS:
+            raise ValueError(f"unknown sampler {sampler!r}; valid choices: {', '.join(SAMPLERS)}")
+        steps = options.steps
+        if sampler != "ddpm" and steps is None:
+            steps = self.default_steps
+        if self.built_in_guidance is not None and options.guidance not in (None, 1.0):
+            raise ValueError(
+                f"checkpoint {self.checkpoint.path} is a distilled student with guidance "
+                f"{self.built_in_guidance:g} built in: leave guidance None, or sample its "
+                "teacher for another guidance weight"
+            )
+        guidance = self.default_guidance if options.guidance is None else check_guidance(options.guidance)
+        return replace(options, sampler=sampler, steps=steps, guidance=guidance)
+
     def _generate(
         self,
-        labels,
-        n,
-        initial_speed,
-        seed,
-        steps,
-        guidance,
-        sampler,
-        batch_size,
-        precision,
-        record_steps,
-    ):
+        labels: str | Label | Sequence[str | Label],
+        n: int | None,
+        initial_speed: float | Sequence[float] | np.ndarray | None,
+        seed: int | None,
+        options: SamplingOptions,
+        batch_size: int,
+    ) -> Generated:
         classes = _class_indices(labels, n)
         speed = _speeds(initial_speed, len(classes))
         if int(batch_size) < 1:
@@ -225,22 +239,7 @@ class TrajectorySampler:
         if self.speed_conditioned and speed is None:
             speed = self._draw_speeds(classes, rng)
         generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
-        if self.kind == "cvae":
-            if steps is not None or guidance is not None or sampler is not None:
-                raise ValueError("steps, guidance and sampler apply to diffusion checkpoints only")
-        else:
-            sampler = sampler or self.default_sampler
-            if sampler not in SAMPLERS:
-                raise ValueError(f"unknown sampler {sampler!r}; valid choices: {', '.join(SAMPLERS)}")
-            if sampler != "ddpm" and steps is None:
-                steps = self.default_steps
-            if self.built_in_guidance is not None and guidance not in (None, 1.0):
-                raise ValueError(
-                    f"checkpoint {self.checkpoint.path} is a distilled student with guidance "
-                    f"{self.built_in_guidance:g} built in: leave guidance None, or sample its "
-                    "teacher for another guidance weight"
-                )
-            guidance = self.default_guidance if guidance is None else check_guidance(guidance)
+        options = self._with_defaults(options)
         class_tensor = torch.from_numpy(classes)
         speed_tensor = None
         if speed is not None:
@@ -249,38 +248,20 @@ class TrajectorySampler:
             ).float()
         # All the initial noise is drawn at once, so a deterministic sampler (dpmsolver++, ddim,
         # the CVAE) gives the same trajectories whatever the batch size.
-        config = self.model.config
-        noise_shape = (config.latent_dim,) if self.kind == "cvae" else (config.tokens, config.channels)
-        noise = torch.randn((len(classes), *noise_shape), generator=generator)
+        noise = torch.randn((len(classes), *self.generative.noise_shape()), generator=generator)
         outputs, recorded = [], {}
         with torch.inference_mode():
             for start in range(0, len(classes), int(batch_size)):
                 part = slice(start, start + int(batch_size))
                 part_speed = None if speed_tensor is None else speed_tensor[part]
-                if self.kind == "cvae":
-                    with torch.autocast(
-                        "cpu", dtype=torch.bfloat16, enabled=precision == "bfloat16"
-                    ):
-                        condition = self.model.condition(class_tensor[part], part_speed)
-                        x, steps_part = self.model.decode(noise[part], condition).float(), {}
-                else:
-                    x, steps_part = self.diffusion.sample(
-                        self.model,
-                        class_tensor[part],
-                        part_speed,
-                        sampler=sampler,
-                        steps=steps,
-                        guidance=guidance,
-                        generator=generator,
-                        record_steps=record_steps,
-                        precision=precision,
-                        initial_noise=noise[part],
-                    )
+                x, steps_part = self.generative.generate(
+                    noise[part], class_tensor[part], part_speed, options, generator
+                )
                 outputs.append(x)
                 for k, value in steps_part.items():
                     recorded.setdefault(k, []).append(value)
         positions = self._to_positions(torch.cat(outputs))
-        return positions, {k: self._to_positions(torch.cat(v)) for k, v in recorded.items()}
+        return Generated(positions, {k: self._to_positions(torch.cat(v)) for k, v in recorded.items()})
 
     def bank(
         self,

@@ -24,6 +24,7 @@ import os
 import platform
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,14 +35,9 @@ from torch.optim.swa_utils import AveragedModel
 from tqdm import tqdm
 
 from transfusor_env.files import atomic_write_text
-from transfusor_env.generation.checkpoint import (
-    CONFIG_FILE,
-    MODEL_KINDS,
-    Normalisation,
-    build_model,
-    save_checkpoint,
-)
-from transfusor_env.generation.diffusion import Diffusion, DiffusionConfig
+from transfusor_env.generation.checkpoint import CONFIG_FILE, Normalisation, build_model, save_checkpoint
+from transfusor_env.generation.diffusion import DiffusionConfig
+from transfusor_env.generation.models import MODEL_KINDS
 from transfusor_env.labels import LABELS, TIME_STEP
 
 STATE_WEIGHTS = "training_state.safetensors"
@@ -142,7 +138,8 @@ def machine_info() -> dict:
     }
 
 
-def _file_sha256(path: Path) -> str:
+def file_sha256(path: Path) -> str:
+    """Hex SHA-256 of a file's bytes (which data a checkpoint was trained on)."""
     digest = hashlib.sha256()
     with path.open("rb") as handle:
         for chunk in iter(lambda: handle.read(1 << 20), b""):
@@ -177,7 +174,7 @@ def train(
         raise ValueError(f"dataset {data} has no lane changes")
     data_info = {
         "path": str(data),
-        "sha256": _file_sha256(data),
+        "sha256": file_sha256(data),
         "trajectories": len(dataset),
         "class_counts": {LABELS[c]: int((dataset.labels == c).sum()) for c in range(len(LABELS))},
     }
@@ -226,9 +223,13 @@ def _restore_optimizer(optimizer: torch.optim.Optimizer, tensors: dict, groups: 
     optimizer.load_state_dict({"state": state, "param_groups": groups})
 
 
-def _ema_update(decay: float):
-    """EMA step with warm-up: decay min(decay, (1 + n) / (10 + n)) after n updates, so that a
-    short run's average is not dominated by its random initial weights."""
+def ema_average(decay: float) -> Callable[[list, list, torch.Tensor], None]:
+    """The EMA step of ``AveragedModel(multi_avg_fn=...)``, with warm-up: decay
+    min(decay, (1 + n) / (10 + n)) after n updates, so that a short run's average is not
+    dominated by its random initial weights.
+
+    :param decay: the decay the warm-up reaches
+    """
 
     def update(averaged: list, current: list, num_averaged: torch.Tensor) -> None:
         n = float(num_averaged)
@@ -238,10 +239,297 @@ def _ema_update(decay: float):
     return update
 
 
-def _schedule(step: int, progress: float, warmup_steps: int) -> float:
-    """Learning-rate factor: linear warm-up, then cosine decay over the run's progress 0..1."""
+def learning_rate_factor(step: int, progress: float, warmup_steps: int) -> float:
+    """Learning-rate factor: linear warm-up, then cosine decay over the run's progress.
+
+    :param step: optimiser steps taken
+    :param progress: share of the run done, 0..1 (more counts as 1)
+    :param warmup_steps: steps of the linear warm-up (0: none)
+    """
     warmup = min(1.0, (step + 1) / warmup_steps) if warmup_steps else 1.0
     return warmup * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
+
+
+def _checked_arrays(increments: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """float32 increments and int64 class indices, or ValueError naming what is wrong."""
+    increments = np.asarray(increments, dtype=np.float32)
+    labels = np.asarray(labels, dtype=np.int64)
+    if increments.ndim != 3 or increments.shape[2] != 2 or len(increments) != len(labels):
+        raise ValueError(
+            f"need (N, T, 2) increments and (N,) labels, got {increments.shape} and {labels.shape}"
+        )
+    if not np.isfinite(increments).all():
+        raise ValueError("increments contain NaN or infinite values")
+    if labels.min() < 0 or labels.max() >= len(LABELS):
+        raise ValueError(f"class indices must be in 0..{len(LABELS) - 1}")
+    return increments, labels
+
+
+def _prepare_folder(out: Path, resume: bool, overwrite: bool) -> dict | None:
+    """Check ``out`` for the run asked for; the saved training state to resume, None for a fresh run.
+
+    A fresh run in a folder that holds a run needs ``overwrite``, and then removes the old run's
+    training state, so that the fresh run cannot be resumed from it.
+    """
+    if resume and overwrite:
+        raise ValueError("--resume continues the run in --out and --overwrite replaces it: give one")
+    existing = [name for name in (CONFIG_FILE, STATE_JSON, LOSS_LOG) if (out / name).exists()]
+    if existing and not resume:
+        if not overwrite:
+            raise ValueError(
+                f"{out} already holds a training run ({', '.join(existing)}); pass --resume to "
+                "continue it or --overwrite to replace it"
+            )
+        for name in (STATE_JSON, STATE_WEIGHTS):
+            (out / name).unlink(missing_ok=True)
+    if not resume:
+        return None
+    if not (out / STATE_JSON).is_file() or not (out / STATE_WEIGHTS).is_file():
+        raise FileNotFoundError(f"--resume: {out} has no {STATE_JSON}/{STATE_WEIGHTS}")
+    return json.loads((out / STATE_JSON).read_text())
+
+
+class _LossLog:
+    """``loss.csv``, one row per epoch (and TensorBoard when it is installed), as a context manager.
+
+    :param out: the run's folder
+    :param resume_at: the epoch a resumed run continues from (the log is cut back to it); None
+        starts a new log
+    """
+
+    HEADER = ("epoch", "step", "loss", "learning_rate", "wall_time_s")
+
+    def __init__(self, out: Path, resume_at: int | None) -> None:
+        self.path = out / LOSS_LOG
+        new = resume_at is None or not self.path.is_file()
+        if not new:
+            _trim_loss_log(self.path, resume_at)
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tensorboard = SummaryWriter(str(out / "tensorboard"))
+        except ImportError:  # TensorBoard is optional
+            self.tensorboard = None
+        self.file = self.path.open("w" if new else "a", newline="")
+        self.csv = csv.writer(self.file)
+        if new:
+            self.csv.writerow(self.HEADER)
+
+    def __enter__(self) -> _LossLog:
+        return self
+
+    def __exit__(self, *exception) -> None:
+        self.file.close()
+        if self.tensorboard is not None:
+            self.tensorboard.close()
+
+    def write(self, epoch: int, step: int, loss: float, learning_rate: float, wall: float) -> None:
+        """Log one epoch's mean loss and its last learning rate."""
+        self.csv.writerow([epoch, step, f"{loss:.6f}", f"{learning_rate:.3e}", f"{wall:.1f}"])
+        self.file.flush()
+        if self.tensorboard is not None:
+            self.tensorboard.add_scalar("loss", loss, step)
+            self.tensorboard.add_scalar("learning_rate", learning_rate, step)
+
+    def cut_back(self, epoch: int) -> None:
+        """Drop the rows after ``epoch`` (those the checkpoint on disk lacks); errors are ignored."""
+        self.file.flush()
+        with contextlib.suppress(OSError):
+            _trim_loss_log(self.path, epoch)
+
+
+class _TrainingRun:
+    """One run's model, EMA, optimiser, noise, data and counters, cut as stable-baselines3 cuts
+    ``learn``: set up here, :meth:`resume`, then :meth:`learn` runs :meth:`train_epoch` and
+    :meth:`save`.
+
+    :param increments: (N, 15, 2) checked increments in metres
+    :param labels: (N,) checked class indices
+    :param options: what to train and how
+    :param normalisation: the statistics of the data (a resumed run's own)
+    :param out: checkpoint folder
+    :param command: the command line to record
+    :param data_info: description of the data to record
+    """
+
+    def __init__(
+        self,
+        increments: np.ndarray,
+        labels: np.ndarray,
+        options: TrainOptions,
+        normalisation: Normalisation,
+        out: Path,
+        command: str,
+        data_info: dict | None,
+    ) -> None:
+        self.options, self.normalisation, self.out, self.command = options, normalisation, out, command
+        torch.manual_seed(options.seed)  # the network's initial weights
+        self.generator = torch.Generator().manual_seed(options.seed)  # batches and loss noise
+        self.x_all, self.s_all = normalisation.normalise(increments)
+        self.c_all = torch.from_numpy(labels)
+        self.data_info = data_info or {"trajectories": len(self.x_all)}
+        model_kind = MODEL_KINDS[options.model]
+        network = build_model(options.model, options.model_hyperparameters())
+        if increments.shape[1] != network.config.tokens:
+            raise ValueError(
+                f"the model takes {network.config.tokens} points, data has {increments.shape[1]}"
+            )
+        diffusion = DiffusionConfig(schedule=options.schedule) if model_kind.is_diffusion else None
+        self.model = model_kind(network, diffusion)
+        self.ema = AveragedModel(network, multi_avg_fn=ema_average(options.ema_decay), use_buffers=True)
+        self.optimizer = torch.optim.Adam(network.parameters(), lr=options.learning_rate)
+        self.total_steps = options.epochs * math.ceil(len(self.x_all) / options.batch_size)
+        self.warmup_steps = min(options.warmup_steps, self.total_steps // 2)
+        counts = np.bincount(labels, minlength=len(LABELS)).astype(np.float64)
+        self.sample_weights = torch.from_numpy(counts[labels] ** -options.class_balance)
+        self.epoch, self.global_step = 0, 0
+        self.saved_epoch: int | None = None  # the epoch of the checkpoint on disk
+        self.elapsed_before, self.started = 0.0, time.perf_counter()  # started: reset by learn
+
+    def resume(self, state: dict) -> None:
+        """Continue where the saved training state (``training_state.json``'s document) left off."""
+        tensors = load_file(str(self.out / STATE_WEIGHTS))
+        self.model.network.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+        self.ema.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("ema.")})
+        _restore_optimizer(self.optimizer, tensors, state["param_groups"])
+        self.generator.set_state(tensors["rng"])
+        self.epoch, self.global_step = state["epoch"], state["global_step"]
+        self.saved_epoch = self.epoch
+        self.elapsed_before = state["wall_time_s"]
+
+    def wall(self) -> float:
+        """Seconds of training so far, those of the runs this one resumes included."""
+        return self.elapsed_before + time.perf_counter() - self.started
+
+    def train_epoch(self) -> float:
+        """One pass over the data in a fresh random order; returns the mean loss of its steps."""
+        options = self.options
+        if options.class_balance > 0:
+            order = torch.multinomial(
+                self.sample_weights, len(self.x_all), replacement=True, generator=self.generator
+            )
+        else:
+            order = torch.randperm(len(self.x_all), generator=self.generator)
+        losses = [
+            self._train_step(order[start : start + options.batch_size])
+            for start in range(0, len(order), options.batch_size)
+        ]
+        self.epoch += 1
+        return float(np.mean(losses))
+
+    def _train_step(self, index: torch.Tensor) -> float:
+        """One optimiser step on the trajectories at ``index``; returns its loss."""
+        options = self.options
+        speed = self.s_all[index] if options.speed_conditioned else None
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=options.precision == "bfloat16"):
+            loss = self.model.loss(self.x_all[index], self.c_all[index], speed, self.generator)
+        value = float(loss.detach())
+        if not math.isfinite(value):
+            raise TrainingDiverged(
+                f"training loss became {value} at epoch {self.epoch + 1}, "
+                f"step {self.global_step + 1}; stopped. The last good checkpoint "
+                f"(epoch {self.saved_epoch}) is kept in {self.out}; "
+                "try a lower --lr or --precision float32"
+            )
+        # The share of the run done: of its steps, or of its time budget when that ends first.
+        done = self.global_step / self.total_steps
+        if options.minutes is not None:
+            done = max(done, self.wall() / (60 * options.minutes))
+        factor = learning_rate_factor(self.global_step, done, self.warmup_steps)
+        for group in self.optimizer.param_groups:
+            group["lr"] = options.learning_rate * factor
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.network.parameters(), options.grad_clip)
+        self.optimizer.step()
+        self.ema.update_parameters(self.model.network)
+        self.global_step += 1
+        return value
+
+    def learn(self, progress: bool) -> None:
+        """Train until ``options.epochs`` (or the time budget), logging every epoch and saving
+        every ``checkpoint_every`` epochs and at the end.
+
+        :param progress: show a tqdm progress bar
+        """
+        options = self.options
+        self.out.mkdir(parents=True, exist_ok=True)
+        bar = tqdm(
+            total=options.epochs,
+            initial=self.epoch,
+            disable=not progress,
+            unit="epoch",
+            desc=f"train {options.model}",
+        )
+        with _LossLog(self.out, self.saved_epoch) as log, bar:
+            self.started = time.perf_counter()
+            self.model.network.train()
+            while self.epoch < options.epochs:
+                last_loss = self.train_epoch()
+                wall, learning_rate = self.wall(), self.optimizer.param_groups[0]["lr"]
+                log.write(self.epoch, self.global_step, last_loss, learning_rate, wall)
+                bar.set_postfix(loss=f"{last_loss:.4f}", lr=f"{learning_rate:.1e}")
+                bar.update(1)
+                out_of_time = options.minutes is not None and wall >= 60 * options.minutes
+                if self.epoch % options.checkpoint_every == 0 or self.epoch == options.epochs or out_of_time:
+                    self.save(final=self.epoch == options.epochs or out_of_time, last_loss=last_loss, log=log)
+                if out_of_time:
+                    break
+
+    def save(self, final: bool, last_loss: float, log: _LossLog) -> None:
+        """Write the checkpoint (EMA weights) and the training state to resume from, as one group.
+
+        :param final: whether the run ends here
+        :param last_loss: the mean loss of the last epoch
+        :param log: the loss log, cut back to the previous checkpoint if the write fails
+        """
+        options, wall = self.options, self.wall()
+        training = {
+            "command": self.command,
+            "data": self.data_info,
+            "options": dataclasses.asdict(options),
+            "seed": options.seed,
+            "epochs": self.epoch,
+            "steps": self.global_step,
+            "finished": final,
+            "final_epoch_loss": last_loss,
+            "wall_time_s": round(wall, 1),
+            "machine": machine_info(),
+            "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        }
+        tensors = {f"model.{k}": v.detach().clone() for k, v in self.model.network.state_dict().items()}
+        tensors.update({f"ema.{k}": v.detach().clone() for k, v in self.ema.state_dict().items()})
+        optimizer_tensors, optimizer_groups = _optimizer_tensors(self.optimizer)
+        tensors.update(optimizer_tensors)
+        tensors["rng"] = self.generator.get_state()
+        state = {
+            "options": dataclasses.asdict(options),
+            "normalisation": self.normalisation.to_json(),
+            "epoch": self.epoch,
+            "global_step": self.global_step,
+            "wall_time_s": wall,
+            **optimizer_groups,
+        }
+        # One group with the checkpoint: the training state never disagrees with it.
+        training_state = {
+            self.out / STATE_WEIGHTS: lambda p: save_file(tensors, str(p)),
+            self.out / STATE_JSON: lambda p: p.write_text(json.dumps(state, indent=2) + "\n"),
+        }
+        try:
+            save_checkpoint(
+                self.out,
+                self.ema.module,
+                options.model,
+                self.normalisation,
+                self.model.diffusion_config,
+                training,
+                options.sampling if self.model.is_diffusion else {},
+                also=training_state,
+            )
+        except OSError:
+            log.cut_back(self.saved_epoch or 0)  # the previous checkpoint stands
+            raise
+        self.saved_epoch = self.epoch
 
 
 def fit(
@@ -261,7 +549,7 @@ def fit(
     :param increments: (N, 15, 2) increments in metres
     :param labels: (N,) class indices into LABELS
     :param out: checkpoint folder
-    :param options: what to train and how
+    :param options: what to train and how (a resumed run keeps its own, but for epochs and minutes)
     :param resume: continue from the training state in ``out``
     :param command: the command line to record (default: sys.argv)
     :param data_info: description of the data to record in the checkpoint
@@ -269,213 +557,18 @@ def fit(
     :param progress: show a tqdm progress bar
     :param overwrite: start afresh in an ``out`` that holds a checkpoint (else that is an error)
     """
-    increments = np.asarray(increments, dtype=np.float32)
-    labels = np.asarray(labels, dtype=np.int64)
-    if increments.ndim != 3 or increments.shape[2] != 2 or len(increments) != len(labels):
-        raise ValueError(
-            f"need (N, T, 2) increments and (N,) labels, got {increments.shape} and {labels.shape}"
-        )
-    if not np.isfinite(increments).all():
-        raise ValueError("increments contain NaN or infinite values")
-    if labels.min() < 0 or labels.max() >= len(LABELS):
-        raise ValueError(f"class indices must be in 0..{len(LABELS) - 1}")
+    increments, labels = _checked_arrays(increments, labels)
     out = Path(out)
-    state_json = out / STATE_JSON
-    state_weights = out / STATE_WEIGHTS
-    saved_state = None
-    if resume and overwrite:
-        raise ValueError("--resume continues the run in --out and --overwrite replaces it: give one")
-    existing = [name for name in (CONFIG_FILE, STATE_JSON, LOSS_LOG) if (out / name).exists()]
-    if existing and not resume:
-        if not overwrite:
-            raise ValueError(
-                f"{out} already holds a training run ({', '.join(existing)}); pass --resume to "
-                "continue it or --overwrite to replace it"
-            )
-        # A fresh run must not be resumable from the old run's state.
-        for name in (STATE_JSON, STATE_WEIGHTS):
-            (out / name).unlink(missing_ok=True)
-    if resume:
-        if not state_json.is_file() or not state_weights.is_file():
-            raise FileNotFoundError(f"--resume: {out} has no {STATE_JSON}/{STATE_WEIGHTS}")
-        saved_state = json.loads(state_json.read_text())
-        stored = dict(saved_state["options"])
-        stored.update(epochs=options.epochs, minutes=options.minutes)
+    saved_state = _prepare_folder(out, resume, overwrite)
+    if saved_state is None:
+        normalisation = Normalisation.fit(increments, labels, time_step)
+    else:
+        stored = {**saved_state["options"], "epochs": options.epochs, "minutes": options.minutes}
         options = TrainOptions(**stored)
-
-    torch.manual_seed(options.seed)
-    generator = torch.Generator().manual_seed(options.seed)
-    normalisation = (
-        Normalisation(**saved_state["normalisation"])
-        if saved_state
-        else Normalisation.fit(increments, labels, time_step)
-    )
-    x_all = torch.from_numpy(
-        (increments - np.float32(normalisation.increment_mean)) / np.float32(normalisation.increment_std)
-    )
-    c_all = torch.from_numpy(labels)
-    s_all = torch.from_numpy(
-        ((increments[:, 0, 0] / time_step - normalisation.speed_mean) / normalisation.speed_std).astype(
-            np.float32
-        )
-    )
-    hyperparameters = options.model_hyperparameters()
-    model = build_model(options.model, hyperparameters)
-    if increments.shape[1] != model.config.tokens:
-        raise ValueError(f"the model takes {model.config.tokens} points, data has {increments.shape[1]}")
-    diffusion_config = DiffusionConfig(schedule=options.schedule) if options.model == "transfusor" else None
-    diffusion = Diffusion(diffusion_config) if diffusion_config else None
-    ema = AveragedModel(model, multi_avg_fn=_ema_update(options.ema_decay), use_buffers=True)
-    optimizer = torch.optim.Adam(model.parameters(), lr=options.learning_rate)
-    steps_per_epoch = math.ceil(len(x_all) / options.batch_size)
-    total_steps = options.epochs * steps_per_epoch
-    warmup_steps = min(options.warmup_steps, total_steps // 2)
-    epoch, global_step, elapsed_before = 0, 0, 0.0
-    if saved_state:
-        tensors = load_file(str(state_weights))
-        model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
-        ema.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("ema.")})
-        _restore_optimizer(optimizer, tensors, saved_state["param_groups"])
-        generator.set_state(tensors["rng"])
-        epoch, global_step = saved_state["epoch"], saved_state["global_step"]
-        elapsed_before = saved_state["wall_time_s"]
-    counts = np.bincount(labels, minlength=len(LABELS)).astype(np.float64)
-    sample_weights = torch.from_numpy(counts[labels] ** -options.class_balance)
-
-    saved = {"epoch": epoch if resume else None}
-
-    def record(final: bool, last_loss: float) -> None:
-        wall = elapsed_before + time.perf_counter() - started
-        training = {
-            "command": command if command is not None else " ".join(sys.argv),
-            "data": data_info or {"trajectories": len(x_all)},
-            "options": dataclasses.asdict(options),
-            "seed": options.seed,
-            "epochs": epoch,
-            "steps": global_step,
-            "finished": final,
-            "final_epoch_loss": last_loss,
-            "wall_time_s": round(wall, 1),
-            "machine": machine_info(),
-            "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        }
-        tensors = {f"model.{k}": v.detach().clone() for k, v in model.state_dict().items()}
-        tensors.update({f"ema.{k}": v.detach().clone() for k, v in ema.state_dict().items()})
-        optimizer_tensors, optimizer_groups = _optimizer_tensors(optimizer)
-        tensors.update(optimizer_tensors)
-        tensors["rng"] = generator.get_state()
-        state = {
-            "options": dataclasses.asdict(options),
-            "normalisation": normalisation.to_json(),
-            "epoch": epoch,
-            "global_step": global_step,
-            "wall_time_s": wall,
-            **optimizer_groups,
-        }
-        # One group with the checkpoint: the training state never disagrees with it.
-        training_state = {
-            state_weights: lambda p: save_file(tensors, str(p)),
-            state_json: lambda p: p.write_text(json.dumps(state, indent=2) + "\n"),
-        }
-        try:
-            save_checkpoint(
-                out,
-                ema.module,
-                options.model,
-                normalisation,
-                diffusion_config,
-                training,
-                options.sampling if options.model == "transfusor" else {},
-                also=training_state,
-            )
-        except OSError:
-            # The previous checkpoint stands: the log must not list epochs it lacks.
-            log_file.flush()
-            with contextlib.suppress(OSError):
-                _trim_loss_log(log_path, saved["epoch"] or 0)
-            raise
-        saved["epoch"] = epoch
-
-    out.mkdir(parents=True, exist_ok=True)
-    log_path = out / LOSS_LOG
-    new_log = not (resume and log_path.is_file())
-    if not new_log:
-        _trim_loss_log(log_path, epoch)
-    writer = None
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-
-        writer = SummaryWriter(str(out / "tensorboard"))
-    except ImportError:  # TensorBoard is optional
-        writer = None
-    started = time.perf_counter()
-    last_loss = float("nan")
-    model.train()
-    with log_path.open("w" if new_log else "a", newline="") as log_file:
-        log = csv.writer(log_file)
-        if new_log:
-            log.writerow(["epoch", "step", "loss", "learning_rate", "wall_time_s"])
-        bar = tqdm(
-            total=options.epochs,
-            initial=epoch,
-            disable=not progress,
-            unit="epoch",
-            desc=f"train {options.model}",
-        )
-        while epoch < options.epochs:
-            if options.class_balance > 0:
-                order = torch.multinomial(sample_weights, len(x_all), replacement=True, generator=generator)
-            else:
-                order = torch.randperm(len(x_all), generator=generator)
-            losses = []
-            for start in range(0, len(order), options.batch_size):
-                index = order[start : start + options.batch_size]
-                x, c = x_all[index], c_all[index]
-                s = s_all[index] if options.speed_conditioned else None
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=options.precision == "bfloat16"):
-                    if diffusion is not None:
-                        loss = diffusion.loss(model, x, c, s, generator)
-                    else:
-                        loss = model.loss(x, c, s, generator)
-                value = float(loss.detach())
-                if not math.isfinite(value):
-                    bar.close()
-                    raise TrainingDiverged(
-                        f"training loss became {value} at epoch {epoch + 1}, "
-                        f"step {global_step + 1}; stopped. The last good checkpoint "
-                        f"(epoch {saved['epoch']}) is kept in {out}; "
-                        "try a lower --lr or --precision float32"
-                    )
-                wall = elapsed_before + time.perf_counter() - started
-                progress = global_step / total_steps
-                if options.minutes is not None:
-                    progress = max(progress, wall / (60 * options.minutes))
-                for group in optimizer.param_groups:
-                    group["lr"] = options.learning_rate * _schedule(global_step, progress, warmup_steps)
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(model.parameters(), options.grad_clip)
-                optimizer.step()
-                ema.update_parameters(model)
-                global_step += 1
-                losses.append(value)
-            epoch += 1
-            last_loss = float(np.mean(losses))
-            wall = elapsed_before + time.perf_counter() - started
-            learning_rate = optimizer.param_groups[0]["lr"]
-            log.writerow([epoch, global_step, f"{last_loss:.6f}", f"{learning_rate:.3e}", f"{wall:.1f}"])
-            log_file.flush()
-            if writer is not None:
-                writer.add_scalar("loss", last_loss, global_step)
-                writer.add_scalar("learning_rate", learning_rate, global_step)
-            bar.set_postfix(loss=f"{last_loss:.4f}", lr=f"{learning_rate:.1e}")
-            bar.update(1)
-            out_of_time = options.minutes is not None and wall >= 60 * options.minutes
-            if epoch % options.checkpoint_every == 0 or epoch == options.epochs or out_of_time:
-                record(final=epoch == options.epochs or out_of_time, last_loss=last_loss)
-            if out_of_time:
-                break
-        bar.close()
-    if writer is not None:
-        writer.close()
+        normalisation = Normalisation(**saved_state["normalisation"])
+    command = command if command is not None else " ".join(sys.argv)
+    run = _TrainingRun(increments, labels, options, normalisation, out, command, data_info)
+    if saved_state is not None:
+        run.resume(saved_state)
+    run.learn(progress)
     return out

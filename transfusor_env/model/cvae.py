@@ -3,8 +3,8 @@
 As the paper describes it, the class (and, optionally, the initial speed) is fused with the
 trajectory features by the same condition-induced linear layers as in the Transfusor; the
 encoder and the decoder each have Transformer blocks; the loss is the reconstruction MSE plus
-a weighted KL divergence to the standard normal prior; sampling feeds the decoder prior noise
-and the class.
+a weighted KL divergence to the standard normal prior; generation decodes prior noise
+with the class.
 """
 
 from __future__ import annotations
@@ -166,17 +166,13 @@ class CVAE(nn.Module):
         return reconstruction + self.config.kl_weight * kl
 
     @torch.inference_mode()
-    def sample(
-        self,
-        class_index: torch.Tensor,
-        speed: torch.Tensor | None = None,
-        generator: torch.Generator | None = None,
+    def generate(
+        self, noise: torch.Tensor, class_index: torch.Tensor, speed: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """Normalised increments decoded from prior samples.
+        """Normalised increments decoded from prior noise.
 
+        :param noise: (batch, latent_dim) samples of the standard normal prior
         :param class_index: (batch,) class indices
         :param speed: (batch,) normalised initial speed for a speed-conditioned model
-        :param generator: source of the prior noise
         """
-        z = torch.randn((class_index.shape[0], self.config.latent_dim), generator=generator)
-        return self.decode(z, self.condition(class_index, speed))
+        return self.decode(noise, self.condition(class_index, speed))
