@@ -25,7 +25,7 @@ from transfusor_env.generation.checkpoint import (
     read_config,
     shipped_path,
 )
-from transfusor_env.generation.diffusion import Diffusion
+from transfusor_env.generation.models import MODEL_KINDS
 from transfusor_env.generation.sampler import TrajectorySampler
 from transfusor_env.generation.train import machine_info
 from transfusor_env.model import parameter_count
@@ -39,14 +39,14 @@ BATCH = 1024
 def training_throughput(kind: str, speed: bool, steps: int, batch: int = 128) -> float:
     """Trajectories per second through one optimiser step of a freshly built model."""
     torch.manual_seed(0)
-    model = build_model(kind, {"speed_dim": 64} if speed else {})
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
-    diffusion = Diffusion() if kind == "transfusor" else None
+    network = build_model(kind, {"speed_dim": 64} if speed else {})
+    model = MODEL_KINDS[kind].for_training(network)
+    optimizer = torch.optim.Adam(network.parameters(), lr=1e-3)
     x, c, s = torch.randn(batch, 15, 2), torch.randint(0, 12, (batch,)), torch.randn(batch)
     s = s if speed else None
 
     def step() -> None:
-        loss = diffusion.loss(model, x, c, s) if diffusion else model.loss(x, c, s)
+        loss = model.loss(x, c, s)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()

@@ -59,7 +59,9 @@ def test_the_target_is_where_one_student_step_lands_on_the_teachers_two():
     point = torch.tensor([0, 1, 0, 1, 0, 1])
     classes = torch.arange(6)
     with torch.no_grad():
-        target, x_next = two_step_target(model, 2.0, x_t, point, classes, None, student_grid, teacher_grid)
+        target, x_next = two_step_target(
+            model, 2.0, x_t, point, classes, None, student_grid=student_grid, teacher_grid=teacher_grid
+        )
 
     def at(values):
         return values[point].view(-1, 1, 1)

@@ -179,9 +179,12 @@ def copy_policy(policy: Path, folder: Path) -> Path:
 
 @pytest.mark.parametrize(
     "net_arch, message",
-    [([5000], r"net_arch must be a list of at most 16 layer sizes, each an integer in 1..4096"),
-     ([8] * 17, r"at most 16 layer sizes"), ({"pi": ["8"]}, r"net_arch.pi must be a list")],
-)  # fmt: skip
+    [
+        ([5000], r"net_arch must be a list of at most 16 layer sizes, each an integer in 1..4096"),
+        ([8] * 17, r"at most 16 layer sizes"),
+        ({"pi": ["8"]}, r"net_arch.pi must be a list"),
+    ],
+)
 def test_policy_net_arch_is_capped(policy, tmp_path, net_arch, message):
     folder = copy_policy(policy, tmp_path / "bad")
     document = json.loads((folder / policy_io.CONFIG).read_text())

@@ -9,8 +9,9 @@ import pytest
 import torch
 from tiny_models import TINY, TINY_CVAE
 
-from transfusor_env.generation.checkpoint import FORMAT_VERSION, load_checkpoint, read_config
+from transfusor_env.generation.checkpoint import FORMAT_VERSION, build_model, load_checkpoint, read_config
 from transfusor_env.generation.diffusion import Diffusion, DiffusionConfig
+from transfusor_env.generation.models import MODEL_KINDS, SamplingOptions
 from transfusor_env.generation.sampler import TrajectorySampler
 from transfusor_env.generation.train import TrainingDiverged, TrainOptions, fit
 from transfusor_env.labels import LABELS
@@ -140,6 +141,21 @@ def test_cvae_shapes_and_loss():
     x, classes = torch.randn(5, 15, 2), torch.randint(0, 12, (5,))
     assert torch.isfinite(model.loss(x, classes))
     assert model.generate(torch.randn(5, TINY_CVAE["latent_dim"]), classes).shape == (5, 15, 2)
+
+
+@pytest.mark.parametrize("kind, hyperparameters", [("transfusor", TINY), ("cvae", TINY_CVAE)])
+def test_both_models_train_and_generate_through_one_interface(kind, hyperparameters):
+    model = MODEL_KINDS[kind].for_training(build_model(kind, hyperparameters))
+    assert model.kind == kind and model.is_diffusion == (model.diffusion_config is not None)
+    x, classes = torch.randn(4, 15, 2), torch.randint(0, 12, (4,))
+    generator = torch.Generator().manual_seed(0)
+    assert model.loss(x, classes, generator=generator).ndim == 0
+    noise = torch.randn(4, *model.noise_shape(), generator=generator)
+    diffusion_settings = {"sampler": "ddim", "steps": 3, "guidance": 1.0} if model.is_diffusion else {}
+    options = SamplingOptions(**diffusion_settings)
+    with torch.inference_mode():
+        generated, intermediates = model.generate(noise, classes, None, options, generator)
+    assert generated.shape == (4, 15, 2) and torch.isfinite(generated).all() and not intermediates
 
 
 def test_tiny_transfusor_overfits_eight_trajectories(tmp_path):

@@ -17,7 +17,7 @@ def shipped(request) -> TrajectorySampler:
 
 def test_default_is_the_speed_conditioned_transfusor():
     sampler = TrajectorySampler.from_checkpoint()
-    assert sampler.kind == "transfusor" and sampler.speed_conditioned
+    assert sampler.kind == "transfusor" and sampler.is_diffusion and sampler.speed_conditioned
     assert not TrajectorySampler.from_checkpoint("transfusor_paper").speed_conditioned
 
 

@@ -69,18 +69,14 @@ class Normalisation:
     time_step: float = TIME_STEP
 
     @classmethod
-    def fit(
-        cls, increments: np.ndarray, labels: np.ndarray, time_step: float = TIME_STEP
-    ) -> Normalisation:
+    def fit(cls, increments: np.ndarray, labels: np.ndarray, time_step: float = TIME_STEP) -> Normalisation:
         """Statistics of (N, 15, 2) increments in metres and their (N,) class indices."""
         increments = np.asarray(increments, dtype=np.float64)
         speed = increments[:, 0, 0] / time_step
         overall = np.quantile(speed, np.linspace(0, 1, 21))
         quantiles = [
             (
-                np.quantile(speed[labels == c], np.linspace(0, 1, 21))
-                if np.any(labels == c)
-                else overall
+                np.quantile(speed[labels == c], np.linspace(0, 1, 21)) if np.any(labels == c) else overall
             ).tolist()
             for c in range(len(LABELS))
         ]
@@ -145,9 +141,7 @@ def shipped_path(name: str = DEFAULT_CHECKPOINT) -> Path:
     :param name: one of SHIPPED (``transfusor``, ``transfusor_paper``, ``cvae``, ``transfusor_distilled``)
     """
     if name not in SHIPPED:
-        raise ValueError(
-            f"unknown shipped checkpoint {name!r}; valid choices: {', '.join(SHIPPED)}"
-        )
+        raise ValueError(f"unknown shipped checkpoint {name!r}; valid choices: {', '.join(SHIPPED)}")
     return Path(str(resources.files("transfusor_env._shipped") / name))
 
 
@@ -157,9 +151,7 @@ def is_bare_name(text: str | os.PathLike) -> bool:
     return not any(separator and separator in text for separator in (os.sep, os.altsep, "/"))
 
 
-def resolve_name(
-    text: str | os.PathLike, shipped: dict[str, Path], what: str
-) -> Path | None:
+def resolve_name(text: str | os.PathLike, shipped: dict[str, Path], what: str) -> Path | None:
     """The shipped-name rule shared by checkpoints and policies; None when ``text`` is a path.
 
     A bare shipped name (no separator) is the shipped item, even when the working folder holds
@@ -356,9 +348,7 @@ def save_checkpoint(
     if kind not in MODEL_KINDS:
         raise ValueError(f"unknown model kind {kind!r}; valid choices: {', '.join(MODEL_KINDS)}")
     folder = Path(folder)
-    state = {
-        name: tensor.detach().contiguous().clone() for name, tensor in model.state_dict().items()
-    }
+    state = {name: tensor.detach().contiguous().clone() for name, tensor in model.state_dict().items()}
     weights_id = uuid.uuid4().hex
     config = {
         "format_version": FORMAT_VERSION,

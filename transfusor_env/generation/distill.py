@@ -35,6 +35,7 @@ import io
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -110,6 +111,36 @@ class DistillOptions:
             raise ValueError(f"class_balance must be in [0, 1], got {self.class_balance}")
 
 
+@dataclass(frozen=True)
+class LogRow:
+    """One row of a round's loss log (``loss.csv``).
+
+    :param iteration: optimiser steps taken in the round
+    :param loss: mean loss of the steps since the previous row
+    :param learning_rate: the last step's learning rate
+    :param wall_time_s: seconds since the round started
+    """
+
+    iteration: int
+    loss: float
+    learning_rate: float
+    wall_time_s: float
+
+
+@dataclass(frozen=True)
+class Round:
+    """What one distillation round did, as the student's config records it.
+
+    :param teacher_steps: DDIM steps of the round's teacher
+    :param steps: DDIM steps of its student
+    :param iterations: optimiser steps it took
+    """
+
+    teacher_steps: int
+    steps: int
+    iterations: int
+
+
 class _Grid:
     """A trailing DDIM grid of n steps with alpha and sigma at each point and at the clean end."""
 
@@ -137,6 +168,7 @@ def two_step_target(
     point: torch.Tensor,
     classes: torch.Tensor,
     speed: torch.Tensor | None,
+    *,
     student_grid: _Grid,
     teacher_grid: _Grid,
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -168,12 +200,13 @@ def two_step_target(
 def distil_round(
     teacher: nn.Module,
     teacher_guidance: float,
+    *,
     alphas_cumprod: torch.Tensor,
     student_steps: int,
     data: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None],
     options: DistillOptions,
-    save,
-) -> tuple[nn.Module, list[dict]]:
+    save: Callable[[nn.Module, list[LogRow], bool], None],
+) -> tuple[nn.Module, list[LogRow]]:
     """One round: a student of ``student_steps`` DDIM steps matching two steps of the teacher.
 
     :param teacher: the teacher denoiser (eval mode)
@@ -197,7 +230,7 @@ def distil_round(
     counts = np.bincount(c_all.numpy(), minlength=int(c_all.max()) + 1).astype(np.float64)
     weights = torch.from_numpy(counts[c_all.numpy()] ** -options.class_balance)
     warmup = min(options.warmup_steps, options.iterations // 2)
-    log: list[dict] = []
+    log: list[LogRow] = []
     losses: list[float] = []
     started = time.perf_counter()
     for iteration in range(options.iterations):
@@ -210,7 +243,14 @@ def distil_round(
         step = student_grid.timesteps[point]
         with torch.no_grad():
             target, _ = two_step_target(
-                teacher, teacher_guidance, x_t, point, classes, speed, student_grid, teacher_grid
+                teacher,
+                teacher_guidance,
+                x_t,
+                point,
+                classes,
+                speed,
+                student_grid=student_grid,
+                teacher_grid=teacher_grid,
             )
         predicted = (x_t - sigma * student(x_t, step, classes, speed)) / alpha
         snr_weight = torch.clamp((alpha / sigma) ** 2, min=1.0).view(-1)
@@ -219,11 +259,12 @@ def distil_round(
         if not math.isfinite(value):
             raise RuntimeError(f"distillation loss became {value} at iteration {iteration + 1}; stopped")
         wall = time.perf_counter() - started
-        progress = iteration / options.iterations
+        # The share of the round done: of its iterations, or of its time budget when that ends first.
+        done = iteration / options.iterations
         if options.minutes is not None:
-            progress = max(progress, wall / (60 * options.minutes))
+            done = max(done, wall / (60 * options.minutes))
         for group in optimizer.param_groups:
-            group["lr"] = options.learning_rate * learning_rate_factor(iteration, progress, warmup)
+            group["lr"] = options.learning_rate * learning_rate_factor(iteration, done, warmup)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(student.parameters(), 1.0)
@@ -234,12 +275,12 @@ def distil_round(
         last = iteration == options.iterations - 1 or out_of_time
         if (iteration + 1) % options.checkpoint_every == 0 or last:
             log.append(
-                {
-                    "iteration": iteration + 1,
-                    "loss": round(float(np.mean(losses)), 6),
-                    "learning_rate": optimizer.param_groups[0]["lr"],
-                    "wall_time_s": round(wall, 1),
-                }
+                LogRow(
+                    iteration=iteration + 1,
+                    loss=round(float(np.mean(losses)), 6),
+                    learning_rate=optimizer.param_groups[0]["lr"],
+                    wall_time_s=round(wall, 1),
+                )
             )
             losses = []
             save(ema.module, log, last)
@@ -248,11 +289,11 @@ def distil_round(
     return ema.module.eval(), log
 
 
-def _log_csv(log: list[dict]) -> str:
+def _log_csv(log: list[LogRow]) -> str:
     buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=["iteration", "loss", "learning_rate", "wall_time_s"])
+    writer = csv.DictWriter(buffer, fieldnames=[item.name for item in dataclasses.fields(LogRow)])
     writer.writeheader()
-    writer.writerows(log)
+    writer.writerows(dataclasses.asdict(row) for row in log)
     return buffer.getvalue()
 
 
@@ -304,13 +345,13 @@ def distil(
     for parameter in teacher_model.parameters():
         parameter.requires_grad_(False)
     folders, steps, started = [], options.start_steps // 2, time.perf_counter()
-    rounds: list[dict] = []  # the earlier rounds: teacher steps, steps, iterations
+    rounds: list[Round] = []  # the earlier rounds
     while steps >= options.final_steps:
         folder = out / f"steps{steps}"
         teacher_steps = 2 * steps
 
         def save(student, log, finished, folder=folder, steps=steps, teacher_steps=teacher_steps) -> None:
-            this_round = {"teacher_steps": teacher_steps, "steps": steps, "iterations": log[-1]["iteration"]}
+            this_round = Round(teacher_steps=teacher_steps, steps=steps, iterations=log[-1].iteration)
             training = {
                 "command": command,
                 "data": data_info,
@@ -318,11 +359,11 @@ def distil(
                 "distillation": {
                     "teacher": DEFAULT_CHECKPOINT if teacher is None else str(teacher),
                     "guidance": guidance,
-                    "rounds": [*rounds, this_round],
+                    "rounds": [dataclasses.asdict(done) for done in (*rounds, this_round)],
                 },
                 "seed": options.seed,
                 "finished": finished,
-                "final_loss": log[-1]["loss"],
+                "final_loss": log[-1].loss,
                 "wall_time_s": round(time.perf_counter() - started, 1),
                 "machine": machine_info(),
                 "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -332,25 +373,25 @@ def distil(
                 student,
                 checkpoint.kind,
                 normalisation,
-                checkpoint.diffusion,
-                training,
-                {"sampler": "ddim", "steps": steps, "guidance": 1.0},
+                diffusion=checkpoint.diffusion,
+                training=training,
+                sampling={"sampler": "ddim", "steps": steps, "guidance": 1.0},
             )
             atomic_write_text(folder / "loss.csv", _log_csv(log))
 
         teacher_model, log = distil_round(
             teacher_model,
             teacher_guidance,
-            diffusion.alphas_cumprod,
-            steps,
-            (x_all, c_all, s_all),
-            options,
-            save,
+            alphas_cumprod=diffusion.alphas_cumprod,
+            student_steps=steps,
+            data=(x_all, c_all, s_all),
+            options=options,
+            save=save,
         )
         for parameter in teacher_model.parameters():
             parameter.requires_grad_(False)
         teacher_guidance = 1.0  # the student has the guidance built in
-        rounds.append({"teacher_steps": teacher_steps, "steps": steps, "iterations": log[-1]["iteration"]})
+        rounds.append(Round(teacher_steps=teacher_steps, steps=steps, iterations=log[-1].iteration))
         folders.append(folder)
         steps //= 2
     return folders

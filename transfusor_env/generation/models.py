@@ -60,6 +60,15 @@ class GenerativeModel(ABC):
     def __init__(self, network: nn.Module, diffusion: DiffusionConfig | None = None) -> None:
         self.network = network
 
+    @classmethod
+    @abstractmethod
+    def for_training(cls, network: nn.Module, schedule: str = "linear") -> GenerativeModel:
+        """The model around a freshly built network, with the default settings of its kind.
+
+        :param network: the network to train
+        :param schedule: beta schedule of a diffusion model (``"linear"`` or ``"cosine"``)
+        """
+
     @property
     def diffusion_config(self) -> DiffusionConfig | None:
         """The diffusion settings a checkpoint stores (None for a model without diffusion)."""
@@ -122,6 +131,10 @@ class DiffusionModel(GenerativeModel):
             raise ValueError("a diffusion model needs its diffusion settings")
         self.diffusion = Diffusion(diffusion)
 
+    @classmethod
+    def for_training(cls, network: Transfusor, schedule: str = "linear") -> DiffusionModel:
+        return cls(network, DiffusionConfig(schedule=schedule))
+
     @property
     def diffusion_config(self) -> DiffusionConfig:
         return self.diffusion.config
@@ -163,6 +176,10 @@ class CVAEModel(GenerativeModel):
         super().__init__(network)
         if diffusion is not None:
             raise ValueError("a CVAE has no diffusion settings")
+
+    @classmethod
+    def for_training(cls, network: CVAE, schedule: str = "linear") -> CVAEModel:
+        return cls(network)
 
     def noise_shape(self) -> tuple[int, ...]:
         return (self.network.config.latent_dim,)

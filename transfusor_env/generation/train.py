@@ -36,7 +36,6 @@ from tqdm import tqdm
 
 from transfusor_env.files import atomic_write_text
 from transfusor_env.generation.checkpoint import CONFIG_FILE, Normalisation, build_model, save_checkpoint
-from transfusor_env.generation.diffusion import DiffusionConfig
 from transfusor_env.generation.models import MODEL_KINDS
 from transfusor_env.labels import LABELS, TIME_STEP
 
@@ -368,14 +367,12 @@ class _TrainingRun:
         self.x_all, self.s_all = normalisation.normalise(increments)
         self.c_all = torch.from_numpy(labels)
         self.data_info = data_info or {"trajectories": len(self.x_all)}
-        model_kind = MODEL_KINDS[options.model]
         network = build_model(options.model, options.model_hyperparameters())
         if increments.shape[1] != network.config.tokens:
             raise ValueError(
                 f"the model takes {network.config.tokens} points, data has {increments.shape[1]}"
             )
-        diffusion = DiffusionConfig(schedule=options.schedule) if model_kind.is_diffusion else None
-        self.model = model_kind(network, diffusion)
+        self.model = MODEL_KINDS[options.model].for_training(network, options.schedule)
         self.ema = AveragedModel(network, multi_avg_fn=ema_average(options.ema_decay), use_buffers=True)
         self.optimizer = torch.optim.Adam(network.parameters(), lr=options.learning_rate)
         self.total_steps = options.epochs * math.ceil(len(self.x_all) / options.batch_size)
@@ -521,9 +518,9 @@ class _TrainingRun:
                 self.ema.module,
                 options.model,
                 self.normalisation,
-                self.model.diffusion_config,
-                training,
-                options.sampling if self.model.is_diffusion else {},
+                diffusion=self.model.diffusion_config,
+                training=training,
+                sampling=options.sampling if self.model.is_diffusion else {},
                 also=training_state,
             )
         except OSError:
