@@ -355,6 +355,7 @@ class _TrainingRun:
         self,
         increments: np.ndarray,
         labels: np.ndarray,
+        *,
         options: TrainOptions,
         normalisation: Normalisation,
         out: Path,
@@ -550,7 +551,7 @@ def fit(
     :param resume: continue from the training state in ``out``
     :param command: the command line to record (default: sys.argv)
     :param data_info: description of the data to record in the checkpoint
-    :param time_step: seconds between trajectory points
+    :param time_step: seconds between trajectory points (a resumed run keeps its normalisation's)
     :param progress: show a tqdm progress bar
     :param overwrite: start afresh in an ``out`` that holds a checkpoint (else that is an error)
     """
@@ -564,7 +565,15 @@ def fit(
         options = TrainOptions(**stored)
         normalisation = Normalisation(**saved_state["normalisation"])
     command = command if command is not None else " ".join(sys.argv)
-    run = _TrainingRun(increments, labels, options, normalisation, out, command, data_info)
+    run = _TrainingRun(
+        increments,
+        labels,
+        options=options,
+        normalisation=normalisation,
+        out=out,
+        command=command,
+        data_info=data_info,
+    )
     if saved_state is not None:
         run.resume(saved_state)
     run.learn(progress)
