@@ -5,7 +5,7 @@ memory is measured on its own. Prints one JSON document, then the fixed- and dyn
 Table 1 beside the paper's (../shared/reference/highd_table1.json when present).
 
 Usage: python benchmarks/bench_data.py [--out DIR] [--recordings 60] [--seed 0]
-Targets (issue 2): at most 5 minutes and 2 GB of memory on 2 cores.
+Targets: at most 5 minutes and 2 GB of memory on 2 cores.
 """
 
 from __future__ import annotations

@@ -48,7 +48,7 @@ PAIRS = {
     "fast": ("highway-fast-v0", "TransfusorHighwayFast-v0"),
 }
 DISABLED = {"transfusor": {"enabled": False}}
-# The last commit before the accelerated core (issue 11): "today's" TransfusorHighwayFast-v0.
+# The last commit before the accelerated core: "today's" TransfusorHighwayFast-v0.
 BEFORE_CORE = "68b2052"
 SECTIONS = ("speed", "scaling", "parity", "dqn", "reset", "memory")
 

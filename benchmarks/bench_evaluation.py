@@ -5,7 +5,7 @@ the two peaks are measured separately. Prints one JSON document.
 
 Usage: python benchmarks/bench_evaluation.py [--checkpoint A --checkpoint B ...] [--figures-out DIR]
        [--threads N] [--report-out evaluation.json]
-Targets (issue 4): the evaluation of three models in at most 10 minutes and 4 GB on 2 cores,
+Targets: the evaluation of three models in at most 10 minutes and 4 GB on 2 cores,
 the figures in at most 2 minutes.
 """
 

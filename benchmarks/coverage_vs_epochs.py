@@ -37,10 +37,10 @@ def evaluate_snapshot(checkpoint: str, sampler_name: str, test, protocol: Protoc
         "checkpoint": checkpoint,
         "sampler": sampler_name,
         "epochs": int(sampler.checkpoint.config["training"]["epochs"]),
-        "c1": result["mean"][THRESHOLD]["c1"],
-        "c2": result["mean"][THRESHOLD]["c2"],
-        "aggressiveness_accuracy": result["aggressiveness_accuracy"],
-        "seconds": result["seconds"],
+        "c1": result.measures.coverage.mean_c1(THRESHOLD),
+        "c2": result.measures.coverage.mean_c2(THRESHOLD),
+        "aggressiveness_accuracy": result.measures.aggressiveness_accuracy,
+        "seconds": result.seconds,
     }
 
 
@@ -95,8 +95,8 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(row), flush=True)
             atomic_write_text(path, json.dumps(document, indent=2) + "\n")
     if "ceiling" not in document:
-        mean = data_ceiling(test, train, protocol)["mean"][THRESHOLD]
-        document["ceiling"] = {"c1": mean["c1"], "c2": mean["c2"]}
+        coverage = data_ceiling(test, train, protocol).measures.coverage
+        document["ceiling"] = {"c1": coverage.mean_c1(THRESHOLD), "c2": coverage.mean_c2(THRESHOLD)}
         atomic_write_text(path, json.dumps(document, indent=2) + "\n")
     if args.figure:
         plot(document["results"], document["ceiling"], document["references"], Path(args.figure))

@@ -25,8 +25,6 @@ from transfusor_env.evaluation.protocol import (
     Protocol,
     evaluate,
     evaluate_sampler,
-    format_csv,
-    format_markdown,
     generate,
     speed_bands,
 )
@@ -38,11 +36,12 @@ from transfusor_env.evaluation.realism import (
     trajectory_speed_ratio,
     wasserstein_by_class,
 )
+from transfusor_env.evaluation.report import format_csv, format_markdown
 from transfusor_env.generation.checkpoint import Normalisation, build_model, save_checkpoint
 from transfusor_env.generation.diffusion import DiffusionConfig
-from transfusor_env.labels import LABELS
+from transfusor_env.labels import LABELS, TIME_STEP
 
-TIME = np.arange(1, 16) * 0.4
+TIME = np.arange(1, 16) * TIME_STEP
 
 
 def lane_changes(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -205,9 +204,9 @@ def test_the_dataset_labelled_by_its_own_rules_is_fully_consistent(splits):
     train, test = splits
     for data in (train, test):
         control = data_controllability(data)
-        assert control["direction_accuracy"] == 1.0
-        assert control["aggressiveness_accuracy"] == 1.0
-        matrix = np.array(control["aggressiveness_confusion"]["matrix"])
+        assert control.direction_accuracy == 1.0
+        assert control.aggressiveness_accuracy == 1.0
+        matrix = np.array(control.aggressiveness_confusion["matrix"])
         assert matrix.trace() == len(data) and set(np.flatnonzero(matrix.sum(axis=1))) == {0, 1, 2}
 
 
@@ -215,21 +214,21 @@ def test_controllability_sees_wrong_directions(splits):
     _, test = splits
     flipped = test.positions * np.array([1.0, -1.0])
     control = controllability(flipped, test.labels, test.thresholds)
-    assert control["direction_accuracy"] == 0.0
-    assert control["direction_confusion"]["matrix"][0][0] == 0
+    assert control.direction_accuracy == 0.0
+    assert control.direction_confusion["matrix"][0][0] == 0
 
 
 def test_feasibility_and_memorisation():
     positions, _, _ = lane_changes(20)
-    assert feasibility(positions)["feasible_share"] == 1.0
+    assert feasibility(positions).feasible_share == 1.0
     reversing = positions.copy()
     reversing[0, 5:, 0] = reversing[0, 4, 0] - 1.0
     result = feasibility(reversing)
-    assert result["no_reversing_share"] == 0.95 and result["feasible_share"] == 0.95
+    assert result.no_reversing_share == 0.95 and result.feasible_share == 0.95
     train, test = positions[:10], positions[10:]
     copied = memorisation(train + 0.001, test, train)
-    assert copied["memorised"] and copied["generated"][0] < copied["test"][0]
-    assert not memorisation(test, test, train)["memorised"]
+    assert copied.memorised and copied.generated[0] < copied.test[0]
+    assert not memorisation(test, test, train).memorised
 
 
 def test_ceiling_draw_without_replacement_or_all():
@@ -275,34 +274,35 @@ def test_evaluate_sampler_reports_na_for_classes_without_reference(splits):
     reference = test.subset(test.labels != missing)
     sampler = ReplaySampler(train)
     result = evaluate_sampler(sampler, reference, train, Protocol(guidance_weights=(1.0, 2.0)))
-    row = result["rows"][missing]
+    row = result.measures.coverage.rows[missing]
     assert row["n_reference"] == 0 and row["c1"]["1.0"] is None
-    assert result["guidance_sweep"]["weights"] == [1.0, 2.0]
+    assert result.guidance_sweep.weights == [1.0, 2.0]
     assert len(sampler.calls) == 2  # the default weight's samples are reused in the sweep
-    assert 0 <= result["direction_accuracy"] <= 1 and "memorisation" in result
+    assert 0 <= result.measures.direction_accuracy <= 1 and result.measures.memorisation is not None
+    assert "memorisation" in result.to_dict() and "default" not in result.to_dict()
     with pytest.raises(ValueError, match="no lane changes"):
         evaluate_sampler(ReplaySampler(train), test.subset(test.labels < 0), train)
 
 
 def test_speed_bands_split_both_sides_by_their_own_initial_speed(splits):
     _, test = splits
-    bands = {band["band"]: band for band in speed_bands(test.positions, test.labels, test, Protocol())}
+    bands = {band.band: band for band in speed_bands(test.positions, test.labels, test, Protocol())}
     assert list(bands) == ["<15", "15-25", "25-35", ">35"]
-    assert sum(band["n_reference"] for band in bands.values()) == len(test)
+    assert sum(band.n_reference for band in bands.values()) == len(test)
     for name in ("15-25", "25-35"):  # the tiny data's speeds are 20-35 m/s
-        assert bands[name]["n_reference"] == bands[name]["n_generated"] > 0
-        assert bands[name]["c1"]["1.0"] == bands[name]["c2"]["1.0"] == 1.0
-        assert bands[name]["direction_accuracy"] == 1.0
-    assert bands[">35"]["n_reference"] == 0 and bands[">35"]["c1"]["1.0"] is None
-    assert bands["<15"]["direction_accuracy"] is None
+        assert bands[name].n_reference == bands[name].n_generated > 0
+        assert bands[name].c1["1.0"] == bands[name].c2["1.0"] == 1.0
+        assert bands[name].direction_accuracy == 1.0
+    assert bands[">35"].n_reference == 0 and bands[">35"].c1["1.0"] is None
+    assert bands["<15"].direction_accuracy is None
     # Generated trajectories 2 m to the side cover nothing, in every band.
     shifted = test.positions + np.array([0.0, 2.0])
     bands = speed_bands(shifted, test.labels, test, Protocol())
-    assert all(band["c1"]["1.0"] in (0.0, None) for band in bands)
+    assert all(band.c1["1.0"] in (0.0, None) for band in bands)
     # Generated trajectories all at 30 m/s: only the 25-35 band has generated ones.
     slow = test.positions.copy()
     slow[..., 0] = 30.0 * TIME
-    counts = [band["n_generated"] for band in speed_bands(slow, test.labels, test, Protocol())]
+    counts = [band.n_generated for band in speed_bands(slow, test.labels, test, Protocol())]
     assert counts == [0, 0, len(test), 0]
 
 
@@ -311,16 +311,17 @@ def test_evaluate_report_cli_and_bad_checkpoint(tmp_path, splits, tiny_checkpoin
     reference = test.subset(test.labels != int(np.bincount(test.labels, minlength=12).argmax()))
     data, train_path = reference.save(tmp_path / "small_test.npz"), train.save(tmp_path / "small_train.npz")
     checkpoints = [str(tiny_checkpoints["transfusor"]), str(tiny_checkpoints["cvae"])]
-    document = evaluate(checkpoints, reference, train, Protocol(guidance_weights=(1.0,)))
-    assert set(document["models"]) == {"transfusor", "cvae"}
-    assert not any(result["default"] for result in document["models"].values())
-    assert [band["band"] for band in document["ceiling"]["speed_bands"]] == ["<15", "15-25", "25-35", ">35"]
-    assert "Per initial-speed band" in format_markdown(document)
-    assert "guidance_sweep" not in document["models"]["cvae"]
-    markdown, table = format_markdown(document), format_csv(document)
+    report = evaluate(checkpoints, reference, train, Protocol(guidance_weights=(1.0,)))
+    assert set(report.models) == {"transfusor", "cvae"}
+    assert not any(result.default for result in report.models.values())
+    assert [band.band for band in report.ceiling.measures.speed_bands] == ["<15", "15-25", "25-35", ">35"]
+    assert "Per initial-speed band" in format_markdown(report)
+    assert report.models["cvae"].guidance_sweep is None
+    assert "guidance_sweep" not in report.to_dict()["models"]["cvae"]
+    markdown, table = format_markdown(report), format_csv(report)
     assert "n/a" in markdown and "data ceiling" in markdown and "different data" in markdown
     assert ",n/a," in table and "paper transfusor (real highD, different data)" in table
-    assert any(t["target"].startswith("mean c1") for t in document["targets"])
+    assert any(t.target.startswith("mean c1") for t in report.targets)
 
     csv_path = tmp_path / "out" / "table.csv"
     arguments = ["evaluate", "--data", str(data), "--json", "--csv", str(csv_path), "--guidance-weights"]
@@ -369,6 +370,7 @@ def test_the_checkpoint_from_checkpoint_loads_is_marked_default(splits):
 
     train, test = splits
     reference = test.subset(np.flatnonzero(test.labels == np.bincount(test.labels).argmax())[:10])
-    document = evaluate([DEFAULT_CHECKPOINT], reference, train, Protocol(min_per_class=1), sweep=False)
-    assert document["models"][DEFAULT_CHECKPOINT]["default"] is True
-    assert document["targets"]  # about the default model
+    report = evaluate([DEFAULT_CHECKPOINT], reference, train, Protocol(min_per_class=1), sweep=False)
+    assert report.models[DEFAULT_CHECKPOINT].default is True
+    assert report.to_dict()["models"][DEFAULT_CHECKPOINT]["default"] is True
+    assert report.targets  # about the default model

@@ -358,13 +358,8 @@ def _training_split_beside(data: str) -> str:
 def _run_evaluate(args: argparse.Namespace) -> int:
     from transfusor_env.data.corpus import build_default_corpus
     from transfusor_env.data.dataset import LaneChangeDataset
-    from transfusor_env.evaluation.protocol import (
-        DEFAULT_GUIDANCE_WEIGHTS,
-        Protocol,
-        evaluate,
-        format_csv,
-        format_markdown,
-    )
+    from transfusor_env.evaluation.protocol import DEFAULT_GUIDANCE_WEIGHTS, Protocol, evaluate
+    from transfusor_env.evaluation.report import format_csv, format_markdown
     from transfusor_env.files import atomic_write_text
     from transfusor_env.generation.checkpoint import SHIPPED, check_guidance
 
@@ -382,21 +377,21 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         train = args.train or _training_split_beside(args.data)
         if args.train is None:
             print(f"transfusor evaluate: training split {train}", file=sys.stderr)
-    document = evaluate(
+    report = evaluate(
         args.checkpoint or list(SHIPPED),
         LaneChangeDataset.load(data),
         LaneChangeDataset.load(train),
         protocol,
         sweep=bool(weights),
     )
-    document["protocol"].update(reference=data, train=train)
+    report.protocol.update(reference=data, train=train)
     if args.csv:
-        out = atomic_write_text(args.csv, format_csv(document))
+        out = atomic_write_text(args.csv, format_csv(report))
         print(f"transfusor evaluate: coverage rows written to {out}", file=sys.stderr)
     if args.json:
-        _print_json(document)
+        _print_json(report.to_dict())
     else:
-        print(format_markdown(document))
+        print(format_markdown(report))
     return 0
 
 

@@ -23,6 +23,7 @@ from scipy.stats import wasserstein_distance
 from transfusor_env.data.dataset import LaneChangeDataset
 from transfusor_env.data.labelling import AggressivenessThresholds
 from transfusor_env.evaluation.coverage import nearest_ade
+from transfusor_env.evaluation.results import Controllability, Feasibility, Memorisation
 from transfusor_env.labels import AGGRESSIVENESS, DIRECTIONS, LABELS, TIME_STEP, Label, class_indices
 
 MAX_LATERAL_ACCELERATION = 4.0  # m/s^2
@@ -42,6 +43,7 @@ FEATURE_UNITS = {
     "peak_jerk": "m/s^3",
 }
 MEMORISATION_QUANTILES: tuple[float, ...] = (0.05, 0.25, 0.5, 0.75, 0.95)
+MEMORISED_BELOW = 0.8  # train_to_test_ratio below which a generator has memorised its training data
 
 
 def _positions(positions: np.ndarray) -> np.ndarray:
@@ -159,7 +161,7 @@ def controllability(
     labels: Sequence[str | int] | np.ndarray,
     thresholds: AggressivenessThresholds,
     time_step: float = TIME_STEP,
-) -> dict:
+) -> Controllability:
     """Confusion matrices (rows requested, columns measured) and accuracies of direction and aggressiveness.
 
     ``aggressiveness_accuracy`` counts a trajectory right when its measured level equals the
@@ -194,20 +196,20 @@ def controllability(
             if mine.any()
             else None
         )
-    return {
-        "direction_accuracy": float(np.mean(direction == want_direction)),
-        "aggressiveness_accuracy": float(np.mean(level == want_level)),
-        "aggressiveness_balanced_accuracy": float(np.mean(recalls)),
-        "direction_confusion": {
+    return Controllability(
+        direction_accuracy=float(np.mean(direction == want_direction)),
+        aggressiveness_accuracy=float(np.mean(level == want_level)),
+        aggressiveness_balanced_accuracy=float(np.mean(recalls)),
+        direction_confusion={
             "levels": list(DIRECTIONS),
             "matrix": _confusion(want_direction, direction, DIRECTIONS),
         },
-        "aggressiveness_confusion": {"levels": list(AGGRESSIVENESS), "matrix": level_confusion},
-        "per_class": per_class,
-    }
+        aggressiveness_confusion={"levels": list(AGGRESSIVENESS), "matrix": level_confusion},
+        per_class=per_class,
+    )
 
 
-def data_controllability(dataset: LaneChangeDataset) -> dict:
+def data_controllability(dataset: LaneChangeDataset) -> Controllability:
     """Controllability of a dataset's own trajectories against its stored labels (the rule's ceiling).
 
     :param dataset: labelled lane changes
@@ -215,7 +217,7 @@ def data_controllability(dataset: LaneChangeDataset) -> dict:
     return controllability(dataset.positions, dataset.labels, dataset.thresholds, float(dataset.time_step[0]))
 
 
-def feasibility(positions: np.ndarray, time_step: float = TIME_STEP) -> dict:
+def feasibility(positions: np.ndarray, time_step: float = TIME_STEP) -> Feasibility:
     """Shares with no reversing (v_lon > 0 everywhere), |a_lat| <= 4 m/s^2, |a_lon| <= 8 m/s^2, and all three.
 
     :param positions: (n, 15, 2) positions in metres
@@ -225,12 +227,12 @@ def feasibility(positions: np.ndarray, time_step: float = TIME_STEP) -> dict:
     forward = (velocity[..., 0] > 0).all(axis=1)
     lateral = (np.abs(acceleration[..., 1]) <= MAX_LATERAL_ACCELERATION).all(axis=1)
     longitudinal = (np.abs(acceleration[..., 0]) <= MAX_LONGITUDINAL_ACCELERATION).all(axis=1)
-    return {
-        "feasible_share": float(np.mean(forward & lateral & longitudinal)),
-        "no_reversing_share": float(np.mean(forward)),
-        "lateral_acceleration_share": float(np.mean(lateral)),
-        "longitudinal_acceleration_share": float(np.mean(longitudinal)),
-    }
+    return Feasibility(
+        feasible_share=float(np.mean(forward & lateral & longitudinal)),
+        no_reversing_share=float(np.mean(forward)),
+        lateral_acceleration_share=float(np.mean(lateral)),
+        longitudinal_acceleration_share=float(np.mean(longitudinal)),
+    )
 
 
 def memorisation(
@@ -239,7 +241,7 @@ def memorisation(
     train: np.ndarray,
     quantiles: Sequence[float] = MEMORISATION_QUANTILES,
     seed: int = 0,
-) -> dict:
+) -> Memorisation:
     """Nearest-training-trajectory ADE of generated trajectories beside that of test trajectories.
 
     ``generated`` and ``test`` are the quantiles of the two distributions of the ADE to the
@@ -247,8 +249,9 @@ def memorisation(
     its training data lies much nearer to training trajectories than to unseen ones, so
     ``train_to_test_ratio`` = median nearest ADE of the generated set to a random training
     subset of the test split's size / the same to the test split; ``memorised`` is True when it
-    is below 0.8. ``share_below_test_p05`` (share of generated trajectories nearer to training
-    than the test's 5 % quantile; 0.05 for a copy of the test distribution) is for information.
+    is below :data:`MEMORISED_BELOW` (0.8). ``share_below_test_p05`` (share of generated
+    trajectories nearer to training than the test's 5 % quantile; 0.05 for a copy of the test
+    distribution) is for information.
 
     :param generated: (n, 15, 2) generated positions in metres
     :param test: (m, 15, 2) held-out positions in metres
@@ -264,13 +267,13 @@ def memorisation(
     to_subset = float(np.median(nearest_ade(generated, subset)[0]))
     to_test = float(np.median(nearest_ade(generated, test)[0]))
     ratio = to_subset / to_test if to_test > 0 else float("inf")
-    return {
-        "quantiles": [float(q) for q in quantiles],
-        "generated": np.quantile(generated_nearest, quantiles).tolist(),
-        "test": np.quantile(test_nearest, quantiles).tolist(),
-        "share_below_test_p05": float(np.mean(generated_nearest < test_p05)),
-        "median_to_train_subset": to_subset,
-        "median_to_test": to_test,
-        "train_to_test_ratio": ratio,
-        "memorised": bool(ratio < 0.8),
-    }
+    return Memorisation(
+        quantiles=[float(q) for q in quantiles],
+        generated=np.quantile(generated_nearest, quantiles).tolist(),
+        test=np.quantile(test_nearest, quantiles).tolist(),
+        share_below_test_p05=float(np.mean(generated_nearest < test_p05)),
+        median_to_train_subset=to_subset,
+        median_to_test=to_test,
+        train_to_test_ratio=ratio,
+        memorised=bool(ratio < MEMORISED_BELOW),
+    )
