@@ -38,6 +38,15 @@ from transfusor_env.data.synthetic import (
 SPEED_PRIOR = {"car": (31.0, 4.0), "truck": (23.0, 2.5)}
 SPEED_SIGMA_PRIOR = (0.10, 0.05)
 DURATION_PRIOR = (5.0, 2.0)
+# The LaneChangeProfile fields the search fits, in the order of FITTED_PROFILES' values.
+FITTED_FIELDS = (
+    "speed_median",
+    "speed_log_sigma",
+    "slow_share",
+    "slow_speed_median",
+    "duration_median",
+    "duration_log_sigma",
+)
 
 
 def ratio_statistics(ratios: np.ndarray) -> tuple[float, float, float, float]:
@@ -75,16 +84,17 @@ def fit_profile(base: LaneChangeProfile, vehicle_type: str, target: dict, n: int
             + ((profile.duration_median - DURATION_PRIOR[0]) / DURATION_PRIOR[1]) ** 2
         )
 
-    start = np.array([base.speed_median, base.speed_log_sigma, base.slow_share, base.slow_speed_median,
-                      base.duration_median, base.duration_log_sigma])  # fmt: skip
+    start = np.array([getattr(base, name) for name in FITTED_FIELDS])
     result = optimize.minimize(
         loss, start, method="Nelder-Mead", options={"maxiter": 800, "xatol": 1e-3, "fatol": 1e-3}
     )
     profile = profile_of(result.x)
     stats = ratio_statistics(fixed_window_speed_ratio(profile, n, DEFAULT_SETTINGS, np.random.default_rng(8)))
-    print(f"# {vehicle_type}: loss {result.fun:.3f}; got mean {stats[0]:.4f} std {stats[1]:.4f} "
-          f"less {stats[2]:.3f} over {stats[3]:.3f}; "
-          f"want {goal[0]:.4f} {goal[1]:.4f} {goal[2]:.3f} {goal[3]:.3f}")  # fmt: skip
+    print(
+        f"# {vehicle_type}: loss {result.fun:.3f}; got mean {stats[0]:.4f} std {stats[1]:.4f} "
+        f"less {stats[2]:.3f} over {stats[3]:.3f}; "
+        f"want {goal[0]:.4f} {goal[1]:.4f} {goal[2]:.3f} {goal[3]:.3f}"
+    )
     return profile
 
 

@@ -3,6 +3,7 @@ import pytest
 
 from transfusor_env.data.dataset import LaneChangeDataset
 from transfusor_env.data.labelling import AggressivenessThresholds
+from transfusor_env.labels import TIME_STEP
 
 
 def make_dataset(n=120, recordings=6, seed=0):
@@ -32,7 +33,7 @@ def test_save_load_round_trip(tmp_path):
 def test_increments_sum_to_positions():
     data = make_dataset()
     np.testing.assert_allclose(np.cumsum(data.increments, axis=1), data.positions, atol=1e-4)
-    np.testing.assert_allclose(data.initial_speed, data.positions[:, 0, 0] / 0.4, rtol=1e-6)
+    np.testing.assert_allclose(data.initial_speed, data.positions[:, 0, 0] / TIME_STEP, rtol=1e-6)
 
 
 def test_labels_follow_their_own_rules():
