@@ -128,84 +128,16 @@ def read_recording(path: str | Path) -> HighDRecording:
     Every numeric cell must be finite; frameRate > 0; the recordingMeta id must be the NN of the
     file names; each vehicle's initialFrame, finalFrame and numFrames must match its rows, whose
     frames are consecutive. A violation is a ValueError naming the file, the column and the row.
+
+    :param path: ``DIR/NN`` or one of the recording's three files
     """
     prefix = _recording_prefix(Path(path))
     tracks_path, tracks_meta_path, recording_meta_path = recording_paths(prefix)
-
-    recording_meta_frame = _read_csv(recording_meta_path, RECORDING_META_COLUMNS)
-    if len(recording_meta_frame) != 1:
-        raise ValueError(f"{recording_meta_path} must have one data row, has {len(recording_meta_frame)}")
-    recording_meta = recording_meta_frame.iloc[0]
-    if recording_meta["id"] != int(prefix.name):
-        raise ValueError(
-            f"{recording_meta_path}: column id is {_show(recording_meta['id'])} (data row 1), but the file "
-            f"name says recording {int(prefix.name)}"
-        )
-    if not recording_meta["frameRate"] > 0:
-        raise ValueError(
-            f"{recording_meta_path}: column frameRate must be > 0 frames per second, got "
-            f"{_show(recording_meta['frameRate'])} (data row 1)"
-        )
+    recording_meta = _read_recording_meta(recording_meta_path, int(prefix.name))
     upper = _parse_markings(recording_meta["upperLaneMarkings"], recording_meta_path, "upperLaneMarkings")
     lower = _parse_markings(recording_meta["lowerLaneMarkings"], recording_meta_path, "lowerLaneMarkings")
-
-    tracks_meta = _read_csv(tracks_meta_path, TRACKS_META_COLUMNS)
-    if tracks_meta["id"].duplicated().any():
-        row = _first_row(tracks_meta["id"].duplicated().to_numpy())
-        raise ValueError(
-            f"{tracks_meta_path}: column id repeats vehicle {_show(tracks_meta['id'].iloc[row - 1])} "
-            f"(data row {row})"
-        )
-    classes = tracks_meta["class"].astype(str)
-    unknown_classes = ~classes.isin(list(VEHICLE_CLASSES)).to_numpy()
-    if unknown_classes.any():
-        row = _first_row(unknown_classes)
-        raise ValueError(
-            f"{tracks_meta_path}: column class has unknown value {_show(classes.iloc[row - 1])} "
-            f"(first at data row {row}); valid: {', '.join(VEHICLE_CLASSES)}"
-        )
-    unknown_directions = ~tracks_meta["drivingDirection"].isin([UPPER, LOWER]).to_numpy()
-    if unknown_directions.any():
-        row = _first_row(unknown_directions)
-        raise ValueError(
-            f"{tracks_meta_path}: column drivingDirection has unknown value "
-            f"{_show(tracks_meta['drivingDirection'].iloc[row - 1])} (first at data row {row}); "
-            f"valid: {UPPER} (upper, toward -x), {LOWER} (lower, toward +x)"
-        )
-    tracks_meta["drivingDirection"] = tracks_meta["drivingDirection"].astype(np.int64)
-    tracks_meta = tracks_meta.set_index("id", drop=False)
-    tracks_meta["vehicle_type"] = tracks_meta["class"].map(VEHICLE_CLASSES)
-
-    tracks = _read_csv(tracks_path, TRACKS_COLUMNS)
-    for column in ("frame", "id", "laneId"):
-        fractional = (tracks[column] % 1 != 0).to_numpy()
-        if fractional.any():
-            row = _first_row(fractional)
-            raise ValueError(
-                f"{tracks_path}: column {column} must hold integers, got "
-                f"{_show(tracks[column].iloc[row - 1])} (first at data row {row})"
-            )
-    track_ids = pd.unique(tracks["id"])
-    not_in_meta = ~np.isin(tracks["id"].to_numpy(), tracks_meta.index.to_numpy())
-    if not_in_meta.any():
-        row = _first_row(not_in_meta)
-        unlisted = pd.unique(tracks["id"].to_numpy()[not_in_meta])[:5].tolist()
-        raise ValueError(
-            f"{tracks_path}: column id has vehicle(s) {unlisted} (first at data row {row}) "
-            f"that {tracks_meta_path.name} does not list"
-        )
-    without_rows = ~np.isin(tracks_meta.index.to_numpy(), track_ids)
-    if without_rows.any():
-        row = _first_row(without_rows)
-        raise ValueError(
-            f"{tracks_meta_path}: column id lists vehicle(s) {tracks_meta.index[without_rows][:5].tolist()} "
-            f"(first at data row {row}) that have no rows in {tracks_path.name}"
-        )
-    tracks = tracks.sort_values(["id", "frame"], kind="stable")
-    _check_track_frames(tracks, tracks_meta, tracks_path, tracks_meta_path)
-    tracks = tracks.reset_index(drop=True)
-    tracks["x_center"] = tracks["x"] + tracks["width"] / 2
-    tracks["y_center"] = tracks["y"] + tracks["height"] / 2
+    tracks_meta = _read_tracks_meta(tracks_meta_path)
+    tracks = _read_tracks(tracks_path, tracks_meta, tracks_meta_path)
     return HighDRecording(
         recording_id=int(recording_meta["id"]),
         frame_rate=float(recording_meta["frameRate"]),
@@ -215,6 +147,91 @@ def read_recording(path: str | Path) -> HighDRecording:
         upper_markings=upper,
         lower_markings=lower,
     )
+
+
+def _read_recording_meta(path: Path, recording_id: int) -> pd.Series:
+    """The recordingMeta row: one row, the file name's id, a positive frame rate."""
+    frame = _read_csv(path, RECORDING_META_COLUMNS)
+    if len(frame) != 1:
+        raise ValueError(f"{path} must have one data row, has {len(frame)}")
+    recording_meta = frame.iloc[0]
+    if recording_meta["id"] != recording_id:
+        raise ValueError(
+            f"{path}: column id is {_show(recording_meta['id'])} (data row 1), but the file "
+            f"name says recording {recording_id}"
+        )
+    if not recording_meta["frameRate"] > 0:
+        raise ValueError(
+            f"{path}: column frameRate must be > 0 frames per second, got "
+            f"{_show(recording_meta['frameRate'])} (data row 1)"
+        )
+    return recording_meta
+
+
+def _read_tracks_meta(path: Path) -> pd.DataFrame:
+    """The tracksMeta rows indexed by id, with vehicle_type: unique ids, known classes and directions."""
+    tracks_meta = _read_csv(path, TRACKS_META_COLUMNS)
+    if tracks_meta["id"].duplicated().any():
+        row = _first_row(tracks_meta["id"].duplicated().to_numpy())
+        raise ValueError(
+            f"{path}: column id repeats vehicle {_show(tracks_meta['id'].iloc[row - 1])} (data row {row})"
+        )
+    classes = tracks_meta["class"].astype(str)
+    unknown_classes = ~classes.isin(list(VEHICLE_CLASSES)).to_numpy()
+    if unknown_classes.any():
+        row = _first_row(unknown_classes)
+        raise ValueError(
+            f"{path}: column class has unknown value {_show(classes.iloc[row - 1])} "
+            f"(first at data row {row}); valid: {', '.join(VEHICLE_CLASSES)}"
+        )
+    unknown_directions = ~tracks_meta["drivingDirection"].isin([UPPER, LOWER]).to_numpy()
+    if unknown_directions.any():
+        row = _first_row(unknown_directions)
+        raise ValueError(
+            f"{path}: column drivingDirection has unknown value "
+            f"{_show(tracks_meta['drivingDirection'].iloc[row - 1])} (first at data row {row}); "
+            f"valid: {UPPER} (upper, toward -x), {LOWER} (lower, toward +x)"
+        )
+    tracks_meta["drivingDirection"] = tracks_meta["drivingDirection"].astype(np.int64)
+    tracks_meta = tracks_meta.set_index("id", drop=False)
+    tracks_meta["vehicle_type"] = tracks_meta["class"].map(VEHICLE_CLASSES)
+    return tracks_meta
+
+
+def _read_tracks(path: Path, tracks_meta: pd.DataFrame, tracks_meta_path: Path) -> pd.DataFrame:
+    """The tracks rows sorted by (id, frame), with x_center and y_center: integer frames, ids and
+    lanes, the same vehicles as tracksMeta, frames that agree with it."""
+    tracks = _read_csv(path, TRACKS_COLUMNS)
+    for column in ("frame", "id", "laneId"):
+        fractional = (tracks[column] % 1 != 0).to_numpy()
+        if fractional.any():
+            row = _first_row(fractional)
+            raise ValueError(
+                f"{path}: column {column} must hold integers, got "
+                f"{_show(tracks[column].iloc[row - 1])} (first at data row {row})"
+            )
+    track_ids = pd.unique(tracks["id"])
+    not_in_meta = ~np.isin(tracks["id"].to_numpy(), tracks_meta.index.to_numpy())
+    if not_in_meta.any():
+        row = _first_row(not_in_meta)
+        unlisted = pd.unique(tracks["id"].to_numpy()[not_in_meta])[:5].tolist()
+        raise ValueError(
+            f"{path}: column id has vehicle(s) {unlisted} (first at data row {row}) "
+            f"that {tracks_meta_path.name} does not list"
+        )
+    without_rows = ~np.isin(tracks_meta.index.to_numpy(), track_ids)
+    if without_rows.any():
+        row = _first_row(without_rows)
+        raise ValueError(
+            f"{tracks_meta_path}: column id lists vehicle(s) {tracks_meta.index[without_rows][:5].tolist()} "
+            f"(first at data row {row}) that have no rows in {path.name}"
+        )
+    tracks = tracks.sort_values(["id", "frame"], kind="stable")
+    _check_track_frames(tracks, tracks_meta, path, tracks_meta_path)
+    tracks = tracks.reset_index(drop=True)
+    tracks["x_center"] = tracks["x"] + tracks["width"] / 2
+    tracks["y_center"] = tracks["y"] + tracks["height"] / 2
+    return tracks
 
 
 def _check_track_frames(
