@@ -38,7 +38,7 @@ from transfusor_env.envs.vehicles import (
     TransfusorVehicle,
     plan_manoeuvre,
 )
-from transfusor_env.labels import AGGRESSIVENESS, LABELS, Label
+from transfusor_env.labels import AGGRESSIVENESS, LABELS, TIME_STEP, Label
 
 HIGHWAY_ENV_LABEL = "highway-env"  # the cut-in by highway-env's lane-change controller
 CUT_IN_LABELS: tuple[str, ...] = (*LABELS, HIGHWAY_ENV_LABEL)
@@ -49,7 +49,7 @@ TARGET_SPEEDS: tuple[float, ...] = tuple(float(v) for v in range(0, 35, 5))  # m
 BENCHMARK_EGO: dict = {
     "action": {"type": "DiscreteMetaAction", "target_speeds": list(TARGET_SPEEDS)},
     "simulation_frequency": 10,
-    "policy_frequency": 2.5,
+    "policy_frequency": 1 / TIME_STEP,  # 2.5 Hz
 }
 BENCHMARK_GAPS: tuple[float, ...] = (5.0, 10.0, 20.0, 40.0, 60.0)  # m, bumper gap at the lateral onset
 BENCHMARK_RELATIVE_SPEEDS: tuple[float, ...] = (-20.0, -15.0, -10.0, -5.0, 0.0)  # m/s, cutter minus ego
