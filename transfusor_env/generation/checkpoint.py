@@ -416,26 +416,37 @@ def read_config(folder: str | os.PathLike | None) -> dict:
     speed_conditioned = hyperparameters.get("speed_dim", config_class.speed_dim) > 0
     _check_normalisation(config["normalisation"], speed_conditioned, f"{config_path}: normalisation")
     if model_kind.is_diffusion:
-        if not config.get("diffusion"):
-            raise ValueError(f"{kind} checkpoint {config_path} lacks its diffusion settings")
-        diffusion = _check_fields(config["diffusion"], DiffusionConfig, f"{config_path}: diffusion")
-        if not 2 <= diffusion.get("num_steps", DiffusionConfig.num_steps) <= MAX_DIFFUSION_STEPS:
-            raise ValueError(f"{config_path}: diffusion.num_steps must be in 2..{MAX_DIFFUSION_STEPS}")
-        DiffusionConfig(**diffusion)  # its own range checks
+        _check_diffusion(config, config_path)
     sampling = config.setdefault("sampling", {})
     if not isinstance(sampling, dict) or sorted(set(sampling) - {"sampler", "steps", "guidance"}):
         raise ValueError(
             f"{config_path}: sampling must be an object of sampler, steps, guidance; got {sampling!r}"
         )
     if model_kind.is_diffusion:
-        if "sampler" in sampling and sampling["sampler"] not in SAMPLERS:
-            raise ValueError(
-                f"{config_path}: sampling.sampler {sampling['sampler']!r} is unknown; "
-                f"valid: {', '.join(SAMPLERS)}"
-            )
-        key = f"{config_path}: sampling.{{}}"
-        check_sampling(config, sampling.get("steps"), sampling.get("guidance"), key)
+        _check_sampling_defaults(config, config_path)
     return config
+
+
+def _check_diffusion(config: dict, config_path: Path) -> None:
+    """A diffusion checkpoint's ``diffusion`` section: present, typed and within range."""
+    if not config.get("diffusion"):
+        raise ValueError(f"{config['kind']} checkpoint {config_path} lacks its diffusion settings")
+    diffusion = _check_fields(config["diffusion"], DiffusionConfig, f"{config_path}: diffusion")
+    if not 2 <= diffusion.get("num_steps", DiffusionConfig.num_steps) <= MAX_DIFFUSION_STEPS:
+        raise ValueError(f"{config_path}: diffusion.num_steps must be in 2..{MAX_DIFFUSION_STEPS}")
+    DiffusionConfig(**diffusion)  # its own range checks
+
+
+def _check_sampling_defaults(config: dict, config_path: Path) -> None:
+    """A diffusion checkpoint's ``sampling`` section: settings the sampler accepts."""
+    sampling = config["sampling"]
+    if "sampler" in sampling and sampling["sampler"] not in SAMPLERS:
+        raise ValueError(
+            f"{config_path}: sampling.sampler {sampling['sampler']!r} is unknown; "
+            f"valid: {', '.join(SAMPLERS)}"
+        )
+    key = f"{config_path}: sampling.{{}}"
+    check_sampling(config, sampling.get("steps"), sampling.get("guidance"), key)
 
 
 def _check_weights_header(weights_path: Path, expected: dict[str, torch.Tensor], config: dict) -> None:
