@@ -18,7 +18,7 @@ from __future__ import annotations
 import copy
 from collections.abc import Callable, Mapping
 from dataclasses import Field, dataclass, field, fields
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
@@ -27,6 +27,7 @@ from transfusor_env.limits import MAX_PER_BIN
 
 # A field's check: (value, the section's name in messages, the field's name) -> raises ValueError.
 Check = Callable[[Any, str, str], None]
+SectionType = TypeVar("SectionType", bound="Section")
 
 
 def _check_number(value: object, where: str, low: float, high: float) -> None:
@@ -93,9 +94,9 @@ def setting(default: object, meaning: str, check: Check | None = None) -> Any:
     return field(default=default, metadata={"meaning": meaning, "check": check})
 
 
-def subsection(kind: type[Section], meaning: str) -> Any:
+def subsection(kind: type[Section]) -> Any:
     """A nested section of knobs (a dict in the config), with its own defaults and checks."""
-    return field(default_factory=kind, metadata={"meaning": meaning, "check": None})
+    return field(default_factory=kind, metadata={"check": None})
 
 
 def _subsection_kind(knob: Field) -> type[Section] | None:
@@ -121,7 +122,7 @@ class Section:
                 check(getattr(self, knob.name), self.PATH, knob.name)
 
     @classmethod
-    def from_config(cls, section: Mapping) -> Section:
+    def from_config(cls: type[SectionType], section: Mapping) -> SectionType:
         """The settings of a complete section dict (every key of :meth:`default_config`), checked."""
         values = {}
         for knob in fields(cls):
@@ -171,11 +172,11 @@ class SamplerSettings(Section):
 
     steps: int | None = setting(
         None,
-        "sampler steps; None: the checkpoint's own (10 for transfusor, 2 for its student)",
+        "sampler steps; `None`: the checkpoint's own (10 for `transfusor`, 2 for `transfusor_distilled`)",
         count_in(optional=True),
     )
     # Checked against the checkpoint (TransfusorSettings), as the sampler itself checks it.
-    guidance: float | None = setting(None, "classifier-free guidance weight; None: the checkpoint's default")
+    guidance: float | None = setting(None, "classifier-free guidance weight; `None`: the checkpoint's")
     per_bin: int = setting(
         4, "trajectories sampled at once per (label, speed bin) of the bank", count_in(MAX_PER_BIN)
     )
@@ -196,17 +197,23 @@ class TransfusorSettings(Section):
     PATH: ClassVar[str] = 'config["transfusor"]'
 
     checkpoint: str | None = setting(
-        None, "checkpoint folder or shipped name; None: the shipped speed-conditioned one", checkpoint_name
+        None,
+        "checkpoint folder or shipped name; `None`: the shipped speed-conditioned `transfusor`",
+        checkpoint_name,
     )
     share: float = setting(0.3, "share of background vehicles that are Transfusor-driven", number_in(0, 1))
     label_mix: Mapping | None = setting(
         None,
-        "labels of the lane changes: None: naturalistic (the paper's Table 1); per class or per factor, "
-        "see label_mix.py",
+        "the lane changes' labels: `None`: naturalistic (the paper's Table 1 frequencies); per class "
+        '`{"car-left-over": 1}` or per factor `{"aggressiveness": {"over": 1}}` (unnamed factors keep '
+        "naturalistic proportions)",
         label_mix_spec,
     )
     truck_share: float = setting(
-        0.1, "share of background vehicles that are trucks (11.5-16.5 m long, 2.5 m wide)", number_in(0, 1)
+        0.1,
+        "share of background vehicles that are trucks (11.5-16.5 m x 2.5 m; gentler, slower IDM, "
+        "2 s headway)",
+        number_in(0, 1),
     )
     lane_change_rate: float = setting(
         0.02, "spontaneous lane changes per second per Transfusor-driven vehicle", number_in(0, 10)
@@ -215,16 +222,16 @@ class TransfusorSettings(Section):
         True, "Transfusor-driven vehicles also perform the lane changes MOBIL decides on", flag
     )
     min_side_gap: float = setting(
-        3.0, "m, bumper gap needed in the target lane for a spontaneous or MOBIL change", number_in(0, 100)
+        3.0, "m, bumper gap needed in the target lane (the ego is exempt for cut-ins)", number_in(0, 100)
     )
     cooldown: float = setting(
-        3.0, "s after a lane change before the vehicle may change again", number_in(0, 1000)
+        3.0, "s after a lane change before the vehicle may change lanes again", number_in(0, 1000)
     )
-    cut_in: CutInSettings = subsection(CutInSettings, "cut-ins ahead of the ego")
-    sampler: SamplerSettings = subsection(SamplerSettings, "the trajectory bank's sampler")
+    cut_in: CutInSettings = subsection(CutInSettings)
+    sampler: SamplerSettings = subsection(SamplerSettings)
     enabled: bool = setting(
         True,
-        "False: the scene and traffic of highway-v0 / highway-fast-v0 exactly (same episodes for the same "
+        "`False`: exactly highway-v0's / highway-fast-v0's scene and traffic (same episodes for the same "
         "seed and actions), still on the accelerated core; the other knobs are then unused",
         flag,
     )
@@ -304,7 +311,11 @@ def knob_rows(kind: type[Section] = TransfusorSettings, prefix: str = "") -> lis
 def knobs_table() -> str:
     """The knobs of ``config["transfusor"]`` as a markdown table: key, default, meaning."""
     lines = ['| `config["transfusor"]` key | default | meaning |', "| --- | --- | --- |"]
-    lines += [f"| `{name}` | `{default}` | {meaning} |" for name, default, meaning in knob_rows()]
+    escaped = r"\|"  # a | inside a cell would end it
+    lines += [
+        f"| `{name}` | `{default}` | {meaning.replace('|', escaped)} |"
+        for name, default, meaning in knob_rows()
+    ]
     return "\n".join(lines)
 
 
