@@ -34,9 +34,21 @@ def digest(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()[:16]
 
 
+# Where a checkout and the work folder lie differs between two records: strings name them by role.
+PLACES: dict[str, str] = {str(Path(__file__).resolve().parents[1]): "<checkout>"}
+
+
+def without_places(text: str) -> str:
+    for place, role in PLACES.items():
+        text = text.replace(place, role)
+    return text
+
+
 def array_digest(array: np.ndarray) -> str:
+    if array.dtype.kind == "U":
+        array = np.array([without_places(str(item)) for item in array.ravel()]).reshape(array.shape)
     array = np.ascontiguousarray(array)
-    return f"{array.dtype}{list(array.shape)}:{digest(array.tobytes())}"
+    return f"{array.dtype.kind}{list(array.shape)}:{digest(array.tobytes())}"
 
 
 def strip_volatile(value):
@@ -44,7 +56,7 @@ def strip_volatile(value):
         return {k: strip_volatile(v) for k, v in value.items() if k not in VOLATILE}
     if isinstance(value, list):
         return [strip_volatile(v) for v in value]
-    return value
+    return without_places(value) if isinstance(value, str) else value
 
 
 def transfusor(*args: str) -> str:
@@ -156,6 +168,7 @@ def record(out: Path, work: Path | None) -> None:
     with tempfile.TemporaryDirectory() as temporary:
         work = Path(work or temporary)
         work.mkdir(parents=True, exist_ok=True)
+        PLACES[str(work.resolve())] = "<work>"
         parts = {}
         for name, step in (
             ("data", lambda: record_data(work)),
