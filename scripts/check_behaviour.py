@@ -45,10 +45,11 @@ def without_places(text: str) -> str:
 
 
 def array_digest(array: np.ndarray) -> str:
-    if array.dtype.kind == "U":
-        array = np.array([without_places(str(item)) for item in array.ravel()]).reshape(array.shape)
+    if array.dtype.kind == "U":  # a path's length is in the dtype: the text alone is compared
+        text = "\0".join(without_places(str(item)) for item in array.ravel())
+        return f"str{list(array.shape)}:{digest(text.encode())}"
     array = np.ascontiguousarray(array)
-    return f"{array.dtype.kind}{list(array.shape)}:{digest(array.tobytes())}"
+    return f"{array.dtype}{list(array.shape)}:{digest(array.tobytes())}"
 
 
 def strip_volatile(value):
