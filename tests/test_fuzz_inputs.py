@@ -1,4 +1,4 @@
-"""Issue 9: property-based fuzzing of highD files and environment configs.
+"""Property-based fuzzing of highD files and environment configs.
 
 Every corrupted input must give either a correct result or a ValueError / FileNotFoundError that
 names the file or the config key at fault; any other exception (TypeError, IndexError, a

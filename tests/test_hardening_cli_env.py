@@ -1,4 +1,4 @@
-"""Issue 9: the command line answers bad input with one line and exit 2; environment settings that
+"""The command line answers bad input with one line and exit 2; environment settings that
 crashed mid-episode are errors at gym.make; figures and samples are written atomically."""
 
 from __future__ import annotations

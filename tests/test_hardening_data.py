@@ -1,4 +1,4 @@
-"""Issue 9: impossible highD values, truncated datasets, the corpus cache, atomic writes, inputs kept."""
+"""Impossible highD values, truncated datasets, the corpus cache, atomic writes, inputs kept."""
 
 from __future__ import annotations
 
@@ -17,10 +17,10 @@ from highd_builders import write_tiny_recording
 
 from transfusor_env.cli import main
 from transfusor_env.data import corpus
-from transfusor_env.data.synthetic import generate
 from transfusor_env.data.dataset import LaneChangeDataset
 from transfusor_env.data.extract import extract_lane_changes
 from transfusor_env.data.highd import read_recording
+from transfusor_env.data.synthetic import generate
 
 
 @pytest.fixture(scope="module")

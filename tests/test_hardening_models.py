@@ -1,4 +1,4 @@
-"""Issue 9: tampered checkpoints and policies, shipped names, policy_kwargs without eval, safe training."""
+"""Tampered checkpoints and policies, shipped names, policy_kwargs without eval, safe training."""
 
 from __future__ import annotations
 
@@ -59,7 +59,7 @@ def tampered(checkpoint: Path, folder: Path, config=None, weights=None) -> Path:
     if weights:
         weights(state)
     (folder / "config.json").write_text(json.dumps(document))
-    metadata = {"weights_id": weights_id} if weights_id else None  # checkpoints of before issue 9 have none
+    metadata = {"weights_id": weights_id} if weights_id else None  # older checkpoints have none
     save_file(state, folder / "model.safetensors", metadata=metadata)
     return folder
 
