@@ -1,6 +1,6 @@
 """Learning curves and benchmark results of the ego pairs trained by ``agents.train_egos``.
 
-    python -m agents.ego_report --runs runs/egos --stress-test stress_test_egos/stress_test.json \
+    python -m agents.ego_report --runs runs/egos --stress-test DIR/stress_test.json [--stress-test ...] \
         [--out docs] [--json]
 
 Reads each run's ``training_episodes.csv``, ``evaluations.csv`` and ``policy.json`` and the
@@ -218,13 +218,24 @@ def targets_table(targets: list[Target]) -> str:
     return "\n".join(lines)
 
 
+def merge_policies(documents: list[dict]) -> dict:
+    """The policies of several benchmark documents run with the same grid, seed and episodes."""
+    policies: dict = {}
+    for document in documents:
+        if document["grid"] != documents[0]["grid"] or document["suite"] != documents[0]["suite"]:
+            raise ValueError("the stress-test documents were run with different grids, seeds or suites")
+        policies.update(document["policies"])
+    return policies
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m agents.ego_report", description=__doc__.splitlines()[0])
     parser.add_argument(
         "--runs", type=Path, default=Path("runs/egos"), help="folder of agents.train_egos runs"
     )
     parser.add_argument(
-        "--stress-test", type=Path, default=None, help="stress_test.json of the runs (--suite all)"
+        "--stress-test", type=Path, action="append", default=[],
+        help="stress_test.json of runs (--suite all); repeat to merge documents",
     )
     parser.add_argument("--out", type=Path, default=Path("docs"), help="folder for ego_learning_curves.png")
     parser.add_argument("--bin", type=int, default=5000, help="steps per bin of the learning curves")
@@ -232,8 +243,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         runs = find_runs(args.runs)
-        policies = json.loads(args.stress_test.read_text())["policies"] if args.stress_test else {}
-    except (FileNotFoundError, json.JSONDecodeError, KeyError) as error:
+        policies = merge_policies([json.loads(path.read_text()) for path in args.stress_test])
+    except (FileNotFoundError, ValueError, KeyError) as error:
         print(f"agents.ego_report: error: {error}", file=sys.stderr)
         return 2
     plot_learning_curves(runs, args.out / "ego_learning_curves.png", args.bin)

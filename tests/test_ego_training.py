@@ -57,3 +57,14 @@ def test_a_run_trains_resumes_and_is_reported(tmp_path, capsys):
     assert (tmp_path / "ego_learning_curves.png").is_file()
     with pytest.raises(FileNotFoundError, match="holds no finished run"):
         find_runs(tmp_path / "highway_seed0")
+
+
+def test_documents_of_different_grids_are_not_merged():
+    from agents.ego_report import merge_policies
+
+    grid = {"gaps": [5.0], "seed": 5000}
+    first = {"suite": "all", "grid": grid, "policies": {"a": {}}}
+    second = {"suite": "all", "grid": grid, "policies": {"b": {}}}
+    assert set(merge_policies([first, second])) == {"a", "b"}
+    with pytest.raises(ValueError, match="different grids, seeds or suites"):
+        merge_policies([first, {**second, "grid": {**grid, "seed": 0}}])
