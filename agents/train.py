@@ -58,6 +58,8 @@ EVALUATIONS_HEADER = ("timesteps", "mean_reward", "crash_rate", "mean_speed", "e
 # The resume state: weights and optimizer, counters and the run's record, the replay buffer (DQN).
 RESUME, STATE_WEIGHTS, STATE_JSON = "resume", "state.safetensors", "state.json"
 REPLAY_BUFFER = "replay_buffer.npz"
+BEST_WEIGHTS, BEST_JSON = "best_policy.safetensors", "best.json"  # the best greedy evaluation's policy
+KEEP = ("last", "best")  # which weights a run's policy folder keeps
 REPLAY_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 RESUME_MUST_AGREE = ("algo", "env_id", "env_config", "seed", "n_envs", "hyperparameters")
 
@@ -192,7 +194,9 @@ class LearningCurve(BaseCallback):
 
     ``training_episodes.csv``: timesteps, reward, length, crashed, mean_speed of each finished
     training episode. ``evaluations.csv``: timesteps, mean reward, crash rate and mean speed over
-    ``eval_episodes`` deterministic episodes of ``eval_env``.
+    ``eval_episodes`` deterministic episodes of ``eval_env``. The weights of the evaluation with
+    the highest mean reward so far go to ``best_policy.safetensors``, its step and reward to
+    ``best.json`` (a resumed run keeps them).
     """
 
     def __init__(self, out: Path, eval_env, eval_freq: int, eval_episodes: int) -> None:
@@ -201,6 +205,7 @@ class LearningCurve(BaseCallback):
         self.eval_freq, self.eval_episodes = eval_freq, eval_episodes
         self.last_mean_reward: float | None = None
         self.last_evaluated_at: int | None = None
+        self.best = json.loads((out / BEST_JSON).read_text()) if (out / BEST_JSON).is_file() else None
         self._next_eval = 0
 
     def _init_callback(self) -> None:
@@ -234,6 +239,15 @@ class LearningCurve(BaseCallback):
         )  # fmt: skip
         _append_csv(self.out / EVALUATIONS, EVALUATIONS_HEADER, row)
         self.last_evaluated_at = self.num_timesteps
+        if self.best is None or self.last_mean_reward > self.best["mean_reward"]:
+            self.best = {"timesteps": self.num_timesteps, "mean_reward": self.last_mean_reward,
+                         "crash_rate": row[2], "mean_speed": row[3]}  # fmt: skip
+            state = {k: v.detach().cpu().contiguous() for k, v in self.model.policy.state_dict().items()}
+            best = dict(self.best)
+            replace_together({
+                self.out / BEST_WEIGHTS: lambda path: save_file(state, path),
+                self.out / BEST_JSON: lambda path: path.write_text(json.dumps(best, indent=2)),
+            })  # fmt: skip
 
 
 class ResumePoint(BaseCallback):
@@ -375,6 +389,7 @@ def train(
     resume: bool = False,
     overwrite: bool = False,
     checkpoint_freq: int = 10_000,
+    keep: str = "last",
 ) -> Path:
     """Train, evaluate periodically and save a policy folder; returns it.
 
@@ -394,6 +409,8 @@ def train(
     :param resume: continue the run whose resume state is in ``out/resume`` up to ``timesteps``
     :param overwrite: start afresh in an ``out`` that holds a policy or a resume state
     :param checkpoint_freq: environment steps between resume states
+    :param keep: the policy saved: 'last' (the final weights) or 'best' (the greedy evaluation with the
+        highest mean reward; the final weights stay in the resume state)
     """
     if algo not in ALGORITHMS:
         raise ValueError(f"unknown algo {algo!r}; valid: {', '.join(ALGORITHMS)}")
@@ -408,6 +425,8 @@ def train(
         )
     if resume and overwrite:
         raise ValueError("resume and overwrite exclude each other")
+    if keep not in KEEP:
+        raise ValueError(f"unknown keep {keep!r}; valid: {', '.join(KEEP)}")
     out = Path(out)
     has_state = (out / RESUME / STATE_JSON).is_file()
     if resume and not has_state:
@@ -429,7 +448,7 @@ def train(
     tensorboard_log = tensorboard_folder(out, tensorboard)
     if overwrite:
         shutil.rmtree(out / RESUME, ignore_errors=True)
-        for name in (TRAINING_EPISODES, EVALUATIONS):
+        for name in (TRAINING_EPISODES, EVALUATIONS, BEST_WEIGHTS, BEST_JSON):
             (out / name).unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
     # A resumed run meets new episodes: its environments are seeded past the steps already taken.
@@ -457,6 +476,8 @@ def train(
         record["wall_time_s"] = load_training_state(model, out / RESUME, record)["wall_time_s"]
     for name in (TRAINING_EPISODES, EVALUATIONS):
         _trim_csv(out / name, done)
+    if (out / BEST_JSON).is_file() and json.loads((out / BEST_JSON).read_text())["timesteps"] > done:
+        (out / BEST_JSON).unlink()  # an evaluation after the resume state: the resumed run repeats it
     curve = LearningCurve(out, eval_env, eval_freq, eval_episodes)
     callbacks = CallbackList([curve, ResumePoint(out, checkpoint_freq, record)])
     model.learn(
@@ -468,6 +489,8 @@ def train(
     save_training_state(model, out / RESUME, record)
     env.close()
     wall_time = record["wall_time_s"] + time.perf_counter() - record["_started"]
+    if keep == "best":
+        model.policy.load_state_dict(load_file(out / BEST_WEIGHTS))
     unwrapped = gym.make(qualified, config=config).unwrapped
     training = {
         "command": command,
@@ -481,6 +504,7 @@ def train(
         "wall_time_s": round(wall_time, 1),
         "resumed": resume,
         "last_eval_mean_reward": curve.last_mean_reward,
+        "kept": {"weights": keep, **({"best_evaluation": curve.best} if keep == "best" else {})},
         "machine": machine_record(),
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
@@ -501,6 +525,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.add_argument("--checkpoint-freq", type=int, default=10_000,
                         help="environment steps between resume states (out/resume)")
+    parser.add_argument("--keep", choices=KEEP, default="last",
+                        help="the policy saved: the last weights or the best greedy evaluation's")
     start = parser.add_mutually_exclusive_group()
     start.add_argument("--resume", action="store_true",
                        help="continue the run in --out up to --timesteps (the steps already taken included)")
@@ -520,7 +546,7 @@ def main(argv: list[str] | None = None) -> int:
             args.eval_freq, args.eval_episodes, not args.no_progress,
             command=shlex.join(["python", "-m", "agents.train", *(sys.argv[1:] if argv is None else argv)]),
             tensorboard=args.tensorboard, resume=args.resume, overwrite=args.overwrite,
-            checkpoint_freq=args.checkpoint_freq,
+            checkpoint_freq=args.checkpoint_freq, keep=args.keep,
         )  # fmt: skip
     except (ValueError, FileNotFoundError) as error:
         print(f"agents.train: error: {error}", file=sys.stderr)

@@ -13,7 +13,9 @@ Two setups, one variable changed: the traffic the ego trains in.
 
 Both use the benchmark's ego (target speeds 0..30 m/s, 2.5 decisions per second, a 10 Hz
 simulation), the same algorithm, steps, seeds and hyper-parameters (the TransfusorCutInMix-v0 entry
-of ``agents/hyperparams/{algo}.yml``). Each run is :func:`agents.train.train` in a process of its
+of ``agents/hyperparams/{algo}.yml``). A run keeps the policy of its best greedy evaluation
+(highest mean reward, every 5,000 steps, ``--eval-episodes`` episodes of its own traffic on seeds
+it does not train on). Each run is :func:`agents.train.train` in a process of its
 own, ``--jobs`` at a time (one core each); a run whose folder holds a resume state resumes, one
 that is finished is skipped, so the command can be repeated until every run is done. Runs go to
 ``OUT/{setup}_seed{k}/``.
@@ -64,7 +66,7 @@ def _train_one(
         env_id, algo, timesteps, 1, seed, folder, copy.deepcopy(env_config), eval_freq=5000,
         eval_episodes=eval_episodes,
         progress_bar=False, command=command, hyperparameters=hyperparameters, tensorboard=False,
-        resume=done > 0,
+        resume=done > 0, keep="best",
     )  # fmt: skip
     return f"{folder}: trained to {timesteps} steps"
 
