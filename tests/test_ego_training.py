@@ -48,6 +48,8 @@ def test_a_run_trains_resumes_and_is_reported(tmp_path, capsys):
     assert train_egos_main(argv(30)) == 0
     training = json.loads((tmp_path / "highway_seed0" / "policy.json").read_text())["training"]
     assert training["env_config"]["policy_frequency"] == 2.5 and training["hyperparameters"]["gamma"] == 0.915
+    best = json.loads((tmp_path / "highway_seed0" / "best.json").read_text())
+    assert training["kept"] == {"weights": "best", "best_evaluation": best} and best["timesteps"] == 30
     assert train_egos_main(argv(45)) == 0
     assert "trained to 45 steps" in capsys.readouterr().out
     assert json.loads((tmp_path / "highway_seed0" / "policy.json").read_text())["training"]["resumed"]
@@ -57,3 +59,14 @@ def test_a_run_trains_resumes_and_is_reported(tmp_path, capsys):
     assert (tmp_path / "ego_learning_curves.png").is_file()
     with pytest.raises(FileNotFoundError, match="holds no finished run"):
         find_runs(tmp_path / "highway_seed0")
+
+
+def test_documents_of_different_grids_are_not_merged():
+    from agents.ego_report import merge_policies
+
+    grid = {"gaps": [5.0], "seed": 5000}
+    first = {"suite": "all", "grid": grid, "policies": {"a": {}}}
+    second = {"suite": "all", "grid": grid, "policies": {"b": {}}}
+    assert set(merge_policies([first, second])) == {"a", "b"}
+    with pytest.raises(ValueError, match="different grids, seeds or suites"):
+        merge_policies([first, {**second, "grid": {**grid, "seed": 0}}])
