@@ -60,6 +60,7 @@ RESUME, STATE_WEIGHTS, STATE_JSON = "resume", "state.safetensors", "state.json"
 REPLAY_BUFFER = "replay_buffer.npz"
 BEST_WEIGHTS, BEST_JSON = "best_policy.safetensors", "best.json"  # the best greedy evaluation's policy
 KEEP = ("last", "best")  # which weights a run's policy folder keeps
+EVAL_SEED_OFFSET = 10_000  # evaluation episodes are seeded apart from the training ones
 REPLAY_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 RESUME_MUST_AGREE = ("algo", "env_id", "env_config", "seed", "n_envs", "hyperparameters")
 
@@ -194,14 +195,14 @@ class LearningCurve(BaseCallback):
 
     ``training_episodes.csv``: timesteps, reward, length, crashed, mean_speed of each finished
     training episode. ``evaluations.csv``: timesteps, mean reward, crash rate and mean speed over
-    ``eval_episodes`` deterministic episodes of ``eval_env``. The weights of the evaluation with
-    the highest mean reward so far go to ``best_policy.safetensors``, its step and reward to
-    ``best.json`` (a resumed run keeps them).
+    ``eval_episodes`` deterministic episodes of ``eval_env``, seeded with ``eval_seed`` each time.
+    The weights of the evaluation with the highest mean reward so far go to
+    ``best_policy.safetensors``, its step and reward to ``best.json`` (a resumed run keeps them).
     """
 
-    def __init__(self, out: Path, eval_env, eval_freq: int, eval_episodes: int) -> None:
+    def __init__(self, out: Path, eval_env, eval_freq: int, eval_episodes: int, eval_seed: int) -> None:
         super().__init__()
-        self.out, self.eval_env = out, eval_env
+        self.out, self.eval_env, self.eval_seed = out, eval_env, eval_seed
         self.eval_freq, self.eval_episodes = eval_freq, eval_episodes
         self.last_mean_reward: float | None = None
         self.last_evaluated_at: int | None = None
@@ -231,6 +232,8 @@ class LearningCurve(BaseCallback):
             if local_vars["done"] and "episode" in info:
                 outcomes.append(info["episode"])
 
+        # Every evaluation starts from the same seed: the checkpoints are compared on the same episodes.
+        self.eval_env.seed(self.eval_seed)
         evaluate_policy(self.model, self.eval_env, self.eval_episodes, deterministic=True, callback=record)
         self.last_mean_reward = float(np.mean([o["r"] for o in outcomes]))
         row = (
@@ -465,7 +468,7 @@ def train(
         vec_env_cls=vec_cls, vec_env_kwargs=vec_kwargs, monitor_kwargs=monitor,
     )  # fmt: skip
     eval_env = make_vec_env(
-        make_env, n_envs=1, seed=seed + 10_000, env_kwargs=env_kwargs,
+        make_env, n_envs=1, seed=seed + EVAL_SEED_OFFSET, env_kwargs=env_kwargs,
         monitor_kwargs={"info_keywords": ("crashed", "mean_speed")},
     )  # fmt: skip
     model = ALGORITHMS[algo](
@@ -478,7 +481,7 @@ def train(
         _trim_csv(out / name, done)
     if (out / BEST_JSON).is_file() and json.loads((out / BEST_JSON).read_text())["timesteps"] > done:
         (out / BEST_JSON).unlink()  # an evaluation after the resume state: the resumed run repeats it
-    curve = LearningCurve(out, eval_env, eval_freq, eval_episodes)
+    curve = LearningCurve(out, eval_env, eval_freq, eval_episodes, eval_seed=seed + EVAL_SEED_OFFSET)
     callbacks = CallbackList([curve, ResumePoint(out, checkpoint_freq, record)])
     model.learn(
         total_timesteps=timesteps - done, callback=callbacks, progress_bar=progress_bar,

@@ -85,3 +85,13 @@ def test_resume_continues_the_counters_buffer_and_curves_of_a_run(tmp_path):
     assert config["timesteps"] == 240 and config["resumed"]
     with pytest.raises(ValueError, match="has trained 240 steps already"):
         train(FAST, "dqn", 240, 1, 0, tmp_path, env_config={"duration": 5}, resume=True, **kwargs)
+
+
+def test_every_evaluation_meets_the_same_episodes(tmp_path):
+    from agents.train import EVALUATIONS
+
+    # No learning before 1000 steps: one policy, so the same episodes give the same rows.
+    train(FAST, "dqn", 90, 1, 0, tmp_path, env_config={"duration": 4}, eval_freq=30, eval_episodes=2,
+          progress_bar=False, hyperparameters={"learning_starts": 1000, "buffer_size": 500})  # fmt: skip
+    rows = [line.split(",")[1:] for line in (tmp_path / EVALUATIONS).read_text().splitlines()[1:]]
+    assert len(rows) == 3 and rows[0] == rows[1] == rows[2]
