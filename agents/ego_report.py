@@ -212,6 +212,32 @@ def check_targets(runs: list[Run], policies: dict, reference: str = "idm") -> li
     return targets
 
 
+def _plain_crash_probability(document: dict) -> float:
+    return document["plain"]["crash_probability"]["value"]
+
+
+def _cut_in_crash_probability(document: dict) -> float:
+    cells = document["cells"]
+    return sum(c["crashes"] for c in cells) / sum(c["episodes"] for c in cells)
+
+
+# What each setup's policy is for decides its best seed: ordinary traffic, or cut-ins of every label.
+SHIP_CRITERIA = {
+    "highway": ("the lowest crash probability in plain traffic", _plain_crash_probability),
+    "transfusor": ("the lowest crash probability over all the cut-ins", _cut_in_crash_probability),
+}
+
+
+def best_seeds(runs: list[Run], policies: dict) -> dict[str, tuple[Run, str]]:
+    """Per setup, the run to ship and why (:data:`SHIP_CRITERIA`)."""
+    chosen = {}
+    for setup, (why, score) in SHIP_CRITERIA.items():
+        candidates = [run for run in runs if run.setup == setup and run.name in policies]
+        if candidates:
+            chosen[setup] = (min(candidates, key=lambda run: score(policies[run.name])), why)
+    return chosen
+
+
 def targets_table(targets: list[Target]) -> str:
     lines = ["| target | measured | |", "|---|---|---|"]
     lines += [f"| {t.name} | {t.measured} | {'met' if t.met else 'missed'} |" for t in targets]
@@ -256,7 +282,9 @@ def main(argv: list[str] | None = None) -> int:
     if policies:
         print("## benchmark (held-out seeds)\n\n" + benchmark_table(policies) + "\n")
         print("## mean ± standard deviation over seeds\n\n" + spread_table(runs, policies) + "\n")
-        print("## targets\n\n" + targets_table(targets))
+        print("## targets\n\n" + targets_table(targets) + "\n")
+        for setup, (run, why) in best_seeds(runs, policies).items():
+            print(f"best {setup} run, by {why}: {run.name}")
     return 0
 
 

@@ -70,3 +70,24 @@ def test_documents_of_different_grids_are_not_merged():
     assert set(merge_policies([first, second])) == {"a", "b"}
     with pytest.raises(ValueError, match="different grids, seeds or suites"):
         merge_policies([first, {**second, "grid": {**grid, "seed": 0}}])
+
+
+def test_the_shipped_seed_is_the_best_at_its_setups_job(tmp_path):
+    from agents.ego_report import best_seeds
+
+    runs = [
+        Run(setup, seed, tmp_path / f"{setup}_seed{seed}")
+        for setup in ("highway", "transfusor")
+        for seed in (0, 1)
+    ]
+
+    def doc(plain, crashes):
+        return {
+            "plain": {"crash_probability": interval(plain, 0, 1)},
+            "cells": [{"crashes": crashes, "episodes": 10}],
+        }
+
+    policies = {"highway_seed0": doc(0.2, 1), "highway_seed1": doc(0.1, 9),
+                "transfusor_seed0": doc(0.1, 5), "transfusor_seed1": doc(0.5, 2)}  # fmt: skip
+    chosen = best_seeds(runs, policies)
+    assert chosen["highway"][0].name == "highway_seed1" and chosen["transfusor"][0].name == "transfusor_seed1"
