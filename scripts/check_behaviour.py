@@ -35,7 +35,7 @@ def digest(data: bytes) -> str:
 
 
 # Where a checkout and the work folder lie differs between two records: strings name them by role.
-PLACES: dict[str, str] = {str(Path(__file__).resolve().parents[1]): "<checkout>"}
+PLACES: dict[str, str] = {}
 
 
 def without_places(text: str) -> str:
@@ -170,6 +170,9 @@ def record(out: Path, work: Path | None) -> None:
         work = Path(work or temporary)
         work.mkdir(parents=True, exist_ok=True)
         PLACES[str(work.resolve())] = "<work>"
+        import transfusor_env  # the checkout recorded: the one Python imports, wherever this script lies
+
+        PLACES[str(Path(transfusor_env.__file__).resolve().parents[1])] = "<checkout>"
         parts = {}
         for name, step in (
             ("data", lambda: record_data(work)),
