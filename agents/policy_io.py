@@ -111,7 +111,7 @@ def shipped_policies() -> dict[str, Path]:
 
 
 def resolve_policy(folder_or_name: str | Path) -> Path:
-    """A policy folder, or the folder of a shipped policy name such as 'ego_dqn_transfusor'.
+    """A policy folder, or the folder of a shipped policy name such as 'ego_transfusor'.
 
     A bare shipped name is the shipped policy even when the working folder holds a folder of that
     name (a warning then says to write ./NAME): the rule of

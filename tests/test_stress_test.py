@@ -98,7 +98,7 @@ def test_reference_drivers_and_shipped_policies_resolve_and_act():
     obs, _ = env.reset(seed=0)
     assert resolve_policy_name("idm") == "idm" and isinstance(reference_driver("idm", env), IDMDriver)
     assert isinstance(reference_driver("constant", env), ConstantDriver)
-    action = make_actor(resolve_policy_name("ego_dqn_transfusor"), env)(obs)
+    action = make_actor(resolve_policy_name("ego_transfusor"), env)(obs)
     assert action in range(5)
     # IDM ignores the cutter until highway-env's neighbour search puts it in the ego's lane, then
     # (20 m ahead, closing at 5 m/s) asks to slow down.
