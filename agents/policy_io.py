@@ -39,6 +39,11 @@ def describe_space(space: gym.Space) -> dict:
     raise ValueError(f"unsupported space {space}: only Box observations and Discrete/Box actions")
 
 
+def policy_state(model: BaseAlgorithm) -> dict:
+    """The policy's state dict as contiguous CPU tensors, as safetensors stores them."""
+    return {name: tensor.detach().cpu().contiguous() for name, tensor in model.policy.state_dict().items()}
+
+
 def save_policy(
     model: BaseAlgorithm, folder: str | Path, algo: str, policy_kwargs: dict, training: dict
 ) -> Path:
@@ -52,7 +57,7 @@ def save_policy(
     """
     folder = Path(folder)
     check_policy_kwargs(policy_kwargs, "policy_kwargs")
-    state = {name: tensor.detach().cpu().contiguous() for name, tensor in model.policy.state_dict().items()}
+    state = policy_state(model)
     weights_id = uuid.uuid4().hex
     config = {
         "format_version": FORMAT_VERSION,

@@ -45,7 +45,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-from agents.policy_io import ALGORITHMS, save_policy
+from agents.policy_io import ALGORITHMS, policy_state, save_policy
 from transfusor_env.files import atomic_write_text, replace_together
 
 HYPERPARAMS = Path(__file__).resolve().parent / "hyperparams"
@@ -245,7 +245,7 @@ class LearningCurve(BaseCallback):
         if self.best is None or self.last_mean_reward > self.best["mean_reward"]:
             self.best = {"timesteps": self.num_timesteps, "mean_reward": self.last_mean_reward,
                          "crash_rate": row[2], "mean_speed": row[3]}  # fmt: skip
-            state = {k: v.detach().cpu().contiguous() for k, v in self.model.policy.state_dict().items()}
+            state = policy_state(self.model)
             best = dict(self.best)
             replace_together({
                 self.out / BEST_WEIGHTS: lambda path: save_file(state, path),
@@ -311,7 +311,7 @@ def save_training_state(model: BaseAlgorithm, folder: Path, record: dict) -> Non
     :param folder: where to write it (replaced as a whole)
     :param record: what the run is (algo, env, seed, target timesteps, cumulative wall time...)
     """
-    weights = {f"policy.{k}": v.detach().cpu().contiguous() for k, v in model.policy.state_dict().items()}
+    weights = {f"policy.{name}": tensor for name, tensor in policy_state(model).items()}
     optimizer, param_groups = _optimizer_tensors(model.policy.optimizer)
     counters = {
         "num_timesteps": int(model.num_timesteps), "n_updates": int(model._n_updates),
