@@ -374,3 +374,30 @@ def test_the_checkpoint_from_checkpoint_loads_is_marked_default(splits):
     assert report.models[DEFAULT_CHECKPOINT].default is True
     assert report.to_dict()["models"][DEFAULT_CHECKPOINT]["default"] is True
     assert report.targets  # about the default model
+
+
+class _SpeedScaledSampler:
+    """Starts every trajectory at ``factor`` times the asked speed (a stand-in for a model)."""
+
+    speed_conditioned = True
+
+    def __init__(self, factor: float) -> None:
+        self.factor = factor
+
+    def sample(self, labels, initial_speed, seed):
+        positions = np.zeros((len(labels), 15, 2), dtype=np.float32)
+        positions[:, :, 0] = np.outer(initial_speed * self.factor * 0.4, np.arange(1, 16))
+        return positions
+
+
+def test_speed_following_measures_the_initial_speed_against_the_asked_one():
+    from transfusor_env.evaluation.protocol import speed_following
+    from transfusor_env.evaluation.targets import TARGET_SPEED_FOLLOWING
+
+    protocol = Protocol(following_speeds=(3.0, 45.0), following_per_class=2)
+    exact = speed_following(_SpeedScaledSampler(1.0), protocol)
+    assert exact.speeds == [3.0, 45.0] and max(exact.median_relative_error) < 1e-6
+    slow = speed_following(_SpeedScaledSampler(0.9), protocol)
+    assert slow.median_relative_error == pytest.approx([0.1, 0.1], abs=1e-6)
+    assert slow.worst_median > TARGET_SPEED_FOLLOWING
+    assert set(slow.to_dict()) >= {"speeds", "median_relative_error", "worst_median_relative_error"}

@@ -146,7 +146,7 @@ def test_two_builders_at_once_both_get_the_corpus(tmp_path, monkeypatch):
     assert errors == [] and len(results) == 2
     assert len(calls) == 1  # the second one waited for the first and reused its corpus
     assert len(LaneChangeDataset.load(results[1]["all"])) == 8
-    assert sorted(p.name for p in folder.iterdir()) == ["all.npz", "test.npz", "train.npz"]
+    assert sorted(p.name for p in folder.iterdir()) == ["all.npz", "corpus.json", "test.npz", "train.npz"]
 
 
 def test_corrupt_cached_corpus_is_rebuilt_with_a_warning(tmp_path, monkeypatch):
@@ -162,6 +162,13 @@ def test_corrupt_cached_corpus_is_rebuilt_with_a_warning(tmp_path, monkeypatch):
         warnings.simplefilter("error")
         corpus.build_default_corpus(tmp_path / "default-corpus")  # a good cache: no build, no warning
     assert len(calls) == 2
+    stamp = tmp_path / "default-corpus" / corpus.STAMP_FILE
+    stamp.write_text(
+        stamp.read_text().replace(f'"corpus_version": {corpus.CORPUS_VERSION}', '"corpus_version": 1')
+    )
+    with pytest.warns(UserWarning, match="built by another version.*rebuilding it"):
+        corpus.build_default_corpus(tmp_path / "default-corpus")  # an earlier generator's cache
+    assert len(calls) == 3
 
 
 def test_extract_refuses_to_overwrite_its_input(recording, capsys):

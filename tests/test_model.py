@@ -337,13 +337,19 @@ def test_cli_train_and_sample(tmp_path):
                 "--epochs",
                 "1",
                 "--speed-conditioned",
+                "--sampler",
+                "sde-dpmsolver++",
+                "--keep-snapshots",
                 "--no-progress",
             ]
         )
         == 0
     )
-    training = read_config(out)["training"]
+    config = read_config(out)
+    training = config["training"]
     assert training["data"]["trajectories"] == n and training["epochs"] == 1
+    assert config["sampling"] == {"sampler": "sde-dpmsolver++", "steps": 10, "guidance": 2.0}
+    assert read_config(out / "snapshots" / "epoch_0001")["training"]["epochs"] == 1
     assert (
         main(
             [

@@ -103,3 +103,29 @@ def test_lane_change_model_matches_table1_speed_ratios():
         assert np.mean(ratios < mean - std) == pytest.approx(row["less"] / row["count"], abs=0.03)
         assert np.mean(ratios > mean + std) == pytest.approx(row["over"] / row["count"], abs=0.03)
         assert profile.count == row["count"]
+
+
+def _speed_swing(recording) -> float:
+    """Median over lane keepers of (fastest - slowest) / mean speed."""
+    keepers = recording.tracks_meta.index[recording.tracks_meta["numLaneChanges"] == 0]
+    speed = recording.tracks[recording.tracks["id"].isin(keepers)].groupby("id")["xVelocity"]
+    return ((speed.max().abs() - speed.min().abs()).abs() / speed.mean().abs()).median()
+
+
+def test_congested_recordings_hold_slow_lane_changes_in_stop_and_go_traffic(tmp_path, corpus):
+    settings = replace(DEFAULT_SETTINGS, recordings=1, congested_share=1.0)
+    write_corpus(tmp_path, settings, seed=2)
+    data = extract_lane_changes(tmp_path)
+    planned = sum(round(p.count / 60) for p in PROFILES.values())
+    assert len(data) == planned  # a single recording holds them all, congested or not
+    initial_speed = data.positions[:, 0, 0] / 0.4
+    assert np.median(initial_speed) == pytest.approx(settings.congested_speed[0], rel=0.3)
+    assert np.mean((initial_speed >= 3) & (initial_speed <= 15)) > 0.8
+    recording = next(read_recordings(tmp_path))
+    # stop-and-go: the lane keepers' speeds swing by a third or more, against a few % in free flow
+    assert _speed_swing(recording) > 0.3
+    assert _speed_swing(next(read_recordings(corpus))) < 0.1
+    tracks = recording.tracks.sort_values(["frame", "laneId", "x_center"])
+    same_lane = (tracks["frame"].diff() == 0) & (tracks["laneId"].diff() == 0)
+    gap = tracks["x_center"].diff() - (tracks["width"] + tracks["width"].shift()) / 2
+    assert gap[same_lane].min() > 0

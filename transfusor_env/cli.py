@@ -124,6 +124,11 @@ def _run_stats(args: argparse.Namespace) -> int:
 # --- model commands ------------------------------------------------------------------------
 
 
+# generation.schedule.SAMPLERS, spelt out so that the CLI does not import the generation package
+# for every command (tests/test_cli.py checks that the two agree).
+TRAIN_SAMPLERS = ("ddpm", "ddim", "dpmsolver++", "sde-dpmsolver++")
+
+
 def _add_train(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser("train", help="train the Transfusor or the CVAE baseline")
     parser.add_argument("--data", required=True, help="lane-change dataset npz (training split)")
@@ -156,7 +161,18 @@ def _add_train(commands: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--schedule", choices=("linear", "cosine"), default="linear", help="beta schedule of the diffusion"
     )
+    parser.add_argument(
+        "--sampler",
+        choices=TRAIN_SAMPLERS,
+        default="dpmsolver++",
+        help="the checkpoint's default sampler (10 steps, or ddpm's all; guidance 2)",
+    )
     parser.add_argument("--checkpoint-every", type=int, default=25, help="epochs between checkpoints")
+    parser.add_argument(
+        "--keep-snapshots",
+        action="store_true",
+        help="keep a copy of every periodic checkpoint in OUT/snapshots/epoch_NNNN",
+    )
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out")
     parser.add_argument(
@@ -187,6 +203,8 @@ def _run_train(args: argparse.Namespace) -> int:
         seed=args.seed,
         class_balance=args.class_balance,
         checkpoint_every=args.checkpoint_every,
+        keep_snapshots=args.keep_snapshots,
+        sampling={"sampler": args.sampler, "steps": 100 if args.sampler == "ddpm" else 10, "guidance": 2.0},
         gate=args.gate,
         schedule=args.schedule,
     )

@@ -9,6 +9,7 @@ work. A cached split that does not load (e.g. a truncated file) is rebuilt, with
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import tempfile
@@ -20,8 +21,14 @@ from filelock import FileLock
 from transfusor_env.data.dataset import LaneChangeDataset
 from transfusor_env.data.extract import extract_lane_changes
 from transfusor_env.data.synthetic import DEFAULT_SETTINGS, write_corpus
+from transfusor_env.files import atomic_write_text
 
 DEFAULT_SEED = 0
+# Raised whenever the generator or its settings change what the default corpus holds, so that a
+# cache built by an earlier version is rebuilt, not taken for the current corpus (2: congested
+# recordings). The build stamps its folder with it.
+CORPUS_VERSION = 2
+STAMP_FILE = "corpus.json"
 TEST_FRACTION = 0.2
 SPLIT_SEED = 0
 SPLITS = ("all", "train", "test")
@@ -36,8 +43,24 @@ def split_paths(folder: Path) -> dict[str, Path]:
     return {split: folder / f"{split}.npz" for split in SPLITS}
 
 
-def _cache_problem(paths: dict[str, Path]) -> str | None:
-    """Why the cached splits cannot be used, or None when every one of them loads."""
+def _stamp() -> dict:
+    return {
+        "corpus_version": CORPUS_VERSION,
+        "seed": DEFAULT_SEED,
+        "test_fraction": TEST_FRACTION,
+        "split_seed": SPLIT_SEED,
+    }
+
+
+def _cache_problem(folder: Path, paths: dict[str, Path]) -> str | None:
+    """Why the cached splits cannot be used, or None when they are this version's and all load."""
+    stamp = folder / STAMP_FILE
+    try:
+        built = json.loads(stamp.read_text())
+    except (OSError, ValueError):
+        built = None
+    if built != _stamp():
+        return f"{stamp} does not say it is corpus version {CORPUS_VERSION}: built by another version"
     for path in paths.values():
         try:
             LaneChangeDataset.load(path)
@@ -49,7 +72,7 @@ def _cache_problem(paths: dict[str, Path]) -> str | None:
 def _usable(folder: Path, paths: dict[str, Path], keep_recordings: bool) -> bool:
     return (
         all(path.is_file() for path in paths.values())
-        and _cache_problem(paths) is None
+        and _cache_problem(folder, paths) is None
         and (not keep_recordings or (folder / "highd").is_dir())
     )
 
@@ -72,6 +95,8 @@ def _build(folder: Path, keep_recordings: bool) -> None:
             os.replace(recordings, folder / "highd")
         for split, path in split_paths(folder).items():
             os.replace(built[split], path)
+        # Last: a build cut short leaves no stamp, so the next call builds again.
+        atomic_write_text(folder / STAMP_FILE, json.dumps(_stamp(), indent=2) + "\n")
     finally:
         shutil.rmtree(private, ignore_errors=True)
 
@@ -92,7 +117,7 @@ def build_default_corpus(folder: str | Path | None = None, keep_recordings: bool
         if _usable(folder, paths, keep_recordings):
             return paths
         if any(path.exists() for path in paths.values()):
-            problem = _cache_problem(paths)
+            problem = _cache_problem(folder, paths)
             if problem is not None:
                 warnings.warn(
                     f"the cached default corpus in {folder} is unusable ({problem}); rebuilding it",

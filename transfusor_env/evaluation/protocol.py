@@ -53,12 +53,28 @@ from transfusor_env.evaluation.results import (
     ModelResult,
     ReferenceCheck,
     SpeedBand,
+    SpeedFollowing,
 )
 from transfusor_env.evaluation.targets import targets
 from transfusor_env.labels import LABELS, TIME_STEP
 from transfusor_env.paper import TABLE2, TABLE2_NOTE
 
 DEFAULT_GUIDANCE_WEIGHTS: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
+# m/s: the asked initial speeds of the speed-following check, from a jam to a fast lane.
+SPEED_FOLLOWING_SPEEDS: tuple[float, ...] = (
+    3.0,
+    5.0,
+    7.5,
+    10.0,
+    12.5,
+    15.0,
+    20.0,
+    25.0,
+    30.0,
+    35.0,
+    40.0,
+    45.0,
+)
 
 
 def paper_rows(model: str) -> list[dict]:
@@ -89,6 +105,8 @@ class Protocol:
     :param curve_thresholds: ADE thresholds of the coverage curves, in metres
     :param guidance_weights: classifier-free guidance weights of the sweep (diffusion models)
     :param chunk: generated trajectories per ADE block (bounds memory)
+    :param following_speeds: m/s, asked initial speeds of the speed-following check
+    :param following_per_class: trajectories per class and asked speed in that check
     """
 
     seed: int = 0
@@ -97,10 +115,16 @@ class Protocol:
     curve_thresholds: tuple[float, ...] = CURVE_THRESHOLDS
     guidance_weights: tuple[float, ...] = DEFAULT_GUIDANCE_WEIGHTS
     chunk: int = 256
+    following_speeds: tuple[float, ...] = SPEED_FOLLOWING_SPEEDS
+    following_per_class: int = 10
 
     def __post_init__(self) -> None:
         if self.min_per_class < 1:
             raise ValueError(f"min_per_class must be >= 1, got {self.min_per_class}")
+        if self.following_per_class < 1:
+            raise ValueError(f"following_per_class must be >= 1, got {self.following_per_class}")
+        if any(not s > 0 for s in self.following_speeds):
+            raise ValueError(f"following_speeds must be > 0 m/s, got {self.following_speeds}")
         for name in ("thresholds", "curve_thresholds"):
             values = getattr(self, name)
             if not values or any(not t > 0 for t in values):
@@ -307,6 +331,28 @@ def guidance_sweep(
     )
 
 
+def speed_following(sampler, protocol: Protocol) -> SpeedFollowing:
+    """How closely a speed-conditioned sampler's initial speed follows the asked one, every class alike.
+
+    :param sampler: a speed-conditioned :class:`transfusor_env.generation.sampler.TrajectorySampler`
+    :param protocol: the protocol (asked speeds, trajectories per class, seed)
+    """
+    if not sampler.speed_conditioned:
+        raise ValueError("speed following needs a speed-conditioned checkpoint")
+    speeds = np.asarray(protocol.following_speeds, dtype=np.float64)
+    per_speed = protocol.following_per_class * len(LABELS)
+    classes = np.tile(np.repeat(np.arange(len(LABELS)), protocol.following_per_class), len(speeds))
+    asked = np.repeat(speeds, per_speed)
+    positions = sampler.sample([LABELS[c] for c in classes], initial_speed=asked, seed=protocol.seed)
+    error = np.abs(positions[:, 0, 0] / TIME_STEP / asked - 1).reshape(len(speeds), per_speed)
+    return SpeedFollowing(
+        speeds=speeds.tolist(),
+        per_class=protocol.following_per_class,
+        median_relative_error=np.median(error, axis=1).tolist(),
+        p90_relative_error=np.percentile(error, 90, axis=1).tolist(),
+    )
+
+
 def evaluate_sampler(
     sampler,
     reference: LaneChangeDataset,
@@ -335,6 +381,7 @@ def evaluate_sampler(
         sampling=dict(sampler.checkpoint.config.get("sampling", {})) if sampler.is_diffusion else {},
         built_in_guidance=sampler.built_in_guidance,
         measures=_measure(positions, classes, reference, train, protocol),
+        speed_following=speed_following(sampler, protocol) if sampler.speed_conditioned else None,
     )
     # A distilled student has its guidance built in: there is no weight to sweep.
     if sweep and sampler.is_diffusion and sampler.built_in_guidance is None and protocol.guidance_weights:

@@ -145,6 +145,27 @@ def _speed_band_table(report: EvaluationReport) -> list[str]:
     return lines
 
 
+def _speed_following_table(report: EvaluationReport) -> list[str]:
+    """Per asked initial speed, the median error of each speed-conditioned model's initial speed."""
+    following = {name: r.speed_following for name, r in report.models.items() if r.speed_following}
+    if not following:
+        return []
+    speeds = next(iter(following.values())).speeds
+    lines = [
+        "",
+        "**Speed following** (median |generated / asked - 1| of the initial speed, every class "
+        "alike, at each asked speed in m/s)",
+        "",
+        "| model | " + " | ".join(f"{speed:g}" for speed in speeds) + " |",
+        "|---|" + "---:|" * len(speeds),
+    ]
+    for name, result in following.items():
+        lines.append(
+            f"| {name} | " + " | ".join(f"{error:.1%}" for error in result.median_relative_error) + " |"
+        )
+    return lines
+
+
 def _realism_notes(report: EvaluationReport) -> list[str]:
     own = report.ceiling.reference_controllability
     return [
@@ -227,6 +248,7 @@ def format_markdown(report: EvaluationReport) -> str:
     lines += _table2_notes(report)
     lines += _realism_table(report)
     lines += _speed_band_table(report)
+    lines += _speed_following_table(report)
     lines += _realism_notes(report)
     lines += _curve_table(report)
     lines += _sweep_tables(report)

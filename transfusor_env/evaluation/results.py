@@ -217,6 +217,33 @@ class GuidanceSweep:
         return asdict(self)
 
 
+@dataclass(frozen=True)
+class SpeedFollowing:
+    """How closely a speed-conditioned model's initial speed follows the one it is asked for.
+
+    At each asked speed every class is sampled alike; the generated initial speed is the first
+    point over 0.4 s, as the dataset's.
+
+    :param speeds: m/s, the asked initial speeds
+    :param per_class: trajectories per class and speed
+    :param median_relative_error: per asked speed, median over its trajectories of
+        |generated / asked - 1|
+    :param p90_relative_error: the same, 90th percentile
+    """
+
+    speeds: list[float]
+    per_class: int
+    median_relative_error: list[float]
+    p90_relative_error: list[float]
+
+    @property
+    def worst_median(self) -> float:
+        return max(self.median_relative_error)
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "worst_median_relative_error": self.worst_median}
+
+
 @dataclass
 class ModelResult:
     """Everything measured for one checkpoint.
@@ -228,6 +255,7 @@ class ModelResult:
     :param built_in_guidance: the guidance a distilled student has built in, else None
     :param measures: what its trajectories score
     :param guidance_sweep: the sweep over guidance weights, where run
+    :param speed_following: how its initial speed follows the asked one (speed-conditioned models)
     :param seconds: wall time of its evaluation
     :param default: whether it is the checkpoint loaded by default (set by :func:`evaluate`)
     :param distilled: whether it was distilled from a teacher
@@ -241,6 +269,7 @@ class ModelResult:
     built_in_guidance: float | None
     measures: Measures
     guidance_sweep: GuidanceSweep | None = None
+    speed_following: SpeedFollowing | None = None
     seconds: float = 0.0
     default: bool | None = None
     distilled: bool = False
@@ -257,6 +286,8 @@ class ModelResult:
         }
         if self.guidance_sweep is not None:
             result["guidance_sweep"] = self.guidance_sweep.to_dict()
+        if self.speed_following is not None:
+            result["speed_following"] = self.speed_following.to_dict()
         result["seconds"] = self.seconds
         if self.default is not None:
             result["default"] = self.default

@@ -21,6 +21,7 @@ TARGET_TEACHER_GAP = 0.02  # coverage a distilled student may lose against its t
 TARGET_DIRECTION_ACCURACY = 0.99
 TARGET_AGGRESSIVENESS_ACCURACY = 0.95
 TARGET_FEASIBLE_SHARE = 0.99
+TARGET_SPEED_FOLLOWING = 0.05  # median relative error of the initial speed, at every asked speed
 
 # A coverage source: {"c1": {threshold key: value}, "c2": {...}}, as a row of a CoverageSummary.
 _Coverage = dict[str, dict[str, float | None]]
@@ -105,6 +106,17 @@ def _fixed_bars(ours: ModelResult) -> list[Target]:
             met=measures.feasibility.feasible_share >= TARGET_FEASIBLE_SHARE,
         ),
     ]
+    following = ours.speed_following
+    if following is not None:
+        low, high = min(following.speeds), max(following.speeds)
+        results.append(
+            Target(
+                target=f"speed following: median error <= {TARGET_SPEED_FOLLOWING:.0%} at every "
+                f"speed {low:g}-{high:g} m/s (worst)",
+                value=following.worst_median,
+                met=following.worst_median <= TARGET_SPEED_FOLLOWING,
+            )
+        )
     memorised = measures.memorisation
     if memorised is not None:
         results.append(

@@ -22,6 +22,7 @@ import json
 import math
 import os
 import platform
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -35,12 +36,19 @@ from torch.optim.swa_utils import AveragedModel
 from tqdm import tqdm
 
 from transfusor_env.files import atomic_write_text
-from transfusor_env.generation.checkpoint import CONFIG_FILE, Normalisation, build_model, save_checkpoint
+from transfusor_env.generation.checkpoint import (
+    CONFIG_FILE,
+    WEIGHTS_FILE,
+    Normalisation,
+    build_model,
+    save_checkpoint,
+)
 from transfusor_env.generation.models import MODEL_KINDS
 from transfusor_env.labels import LABELS, TIME_STEP
 
 STATE_WEIGHTS = "training_state.safetensors"
 STATE_JSON = "training_state.json"
+SNAPSHOTS = "snapshots"  # folder of the kept periodic checkpoints
 LOSS_LOG = "loss.csv"
 
 
@@ -65,6 +73,8 @@ class TrainOptions:
     :param class_balance: sampling weight of a trajectory is count(class) ** -class_balance:
         0 = uniform over trajectories (the paper), 1 = uniform over classes
     :param checkpoint_every: epochs between periodic checkpoints
+    :param keep_snapshots: also keep a copy of every periodic checkpoint in
+        ``out/snapshots/epoch_NNNN`` (to measure coverage against epochs)
     :param gate: gate of the condition-induced layers: ``"condition"`` or ``"x"``
     :param schedule: beta schedule of the diffusion: ``"linear"`` or ``"cosine"``
     :param precision: ``"float32"`` or ``"bfloat16"`` (CPU autocast of forward and backward)
@@ -86,6 +96,7 @@ class TrainOptions:
     seed: int = 0
     class_balance: float = 0.0
     checkpoint_every: int = 25
+    keep_snapshots: bool = False
     gate: str = "condition"
     schedule: str = "linear"
     precision: str = "float32"
@@ -528,6 +539,11 @@ class _TrainingRun:
             log.cut_back(self.saved_epoch or 0)  # the previous checkpoint stands
             raise
         self.saved_epoch = self.epoch
+        if options.keep_snapshots:
+            snapshot = self.out / SNAPSHOTS / f"epoch_{self.epoch:04d}"
+            snapshot.mkdir(parents=True, exist_ok=True)
+            for name in (CONFIG_FILE, WEIGHTS_FILE):
+                shutil.copy2(self.out / name, snapshot / name)
 
 
 def fit(

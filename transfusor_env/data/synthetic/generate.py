@@ -9,6 +9,7 @@ import numpy as np
 import pandas as pd
 
 from transfusor_env.data.highd import HIGHD_FILE, write_recording
+from transfusor_env.data.synthetic.motion import SpeedWave
 from transfusor_env.data.synthetic.road import Road
 from transfusor_env.data.synthetic.scenes import SceneBuilder, SceneMotion, simulate_followers
 from transfusor_env.data.synthetic.settings import DEFAULT_SETTINGS, CorpusSettings
@@ -17,13 +18,15 @@ from transfusor_env.data.synthetic.tracks import recording_tables
 HIGHD_RECORDINGS = 60  # recordings in highD; the profiles' counts are those of all of them
 
 
-def scene_grid(settings: CorpusSettings) -> np.ndarray:
-    """s, the scene-local time grid: every frame within ``scene_half_span`` of the CBT.
+def scene_grid(settings: CorpusSettings, congested: bool = False) -> np.ndarray:
+    """s, the scene-local time grid: every frame within the scene half span of the CBT.
 
     :param settings: the corpus settings
+    :param congested: whether the recording is congested (its slow vehicles need a longer span)
     """
     fps = settings.frame_rate
-    return np.arange(-settings.scene_half_span * fps, settings.scene_half_span * fps + 1) * (1.0 / fps)
+    span = settings.congested_scene_half_span if congested else settings.scene_half_span
+    return np.arange(-span * fps, span * fps + 1) * (1.0 / fps)
 
 
 def generate_recording(
@@ -32,6 +35,7 @@ def generate_recording(
     settings: CorpusSettings,
     rng: np.random.Generator,
     partial: np.ndarray | None = None,
+    congested: bool = False,
 ) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
     """(tracks, tracksMeta, recordingMeta) of one recording holding the given lane changes.
 
@@ -40,27 +44,31 @@ def generate_recording(
     :param settings: corpus settings
     :param rng: the random generator
     :param partial: per scene, True where its CBT lies too close to the view's edge for a 6 s window
+    :param congested: whether the recording is in congested, stop-and-go traffic
     """
-    grid = scene_grid(settings)
+    grid = scene_grid(settings, congested)
     road = Road.draw(settings, rng)
     if partial is None:
         partial = np.zeros(len(scenes), dtype=bool)
-    builder = SceneBuilder(road, grid, settings, rng)
+    wave = SpeedWave.draw(settings, rng) if congested else None
+    builder = SceneBuilder(road, grid, settings, rng, wave)
     for number, scene in enumerate(rng.permutation(len(scenes))):
         vehicle_type, direction = scenes[scene]
         builder.add_scene(number, vehicle_type, direction, bool(partial[scene]))
     motion = SceneMotion.stack(builder.vehicles)
     if builder.followers:
         simulate_followers(builder.followers, motion, grid, settings)
-    return recording_tables(recording_id, motion, road, grid, settings, rng)
+    scene_step = None if wave is None else wave.period
+    return recording_tables(recording_id, motion, road, grid, settings, rng, scene_step)
 
 
 def corpus_lane_changes(
     settings: CorpusSettings, rng: np.random.Generator
-) -> list[list[tuple[str, str, bool]]]:
-    """Per recording, the (vehicle_type, direction, partial) lane changes it holds.
+) -> tuple[list[list[tuple[str, str, bool]]], np.ndarray]:
+    """Per recording, the (vehicle_type, direction, partial) lane changes it holds, and which
+    recordings are congested (a congested one holds ``congested_change_rate`` times as many).
 
-    :param settings: the corpus settings (recordings, profiles' counts, partial share)
+    :param settings: the corpus settings (recordings, profiles' counts, partial share, congestion)
     :param rng: the random generator
     """
     scale = settings.recordings / HIGHD_RECORDINGS
@@ -70,7 +78,11 @@ def corpus_lane_changes(
         partial = round(count * settings.partial_share)
         changes += [(vehicle_type, direction, False)] * count + [(vehicle_type, direction, True)] * partial
     order = rng.permutation(len(changes))
-    return [[changes[i] for i in part] for part in np.array_split(order, settings.recordings)]
+    congested = np.zeros(settings.recordings, dtype=bool)
+    congested[rng.choice(settings.recordings, settings.congested_recordings, replace=False)] = True
+    weight = np.where(congested, settings.congested_change_rate, 1.0)
+    bounds = np.round(np.cumsum(weight)[:-1] / weight.sum() * len(changes)).astype(int)
+    return [[changes[i] for i in part] for part in np.split(order, bounds)], congested
 
 
 def _clear_folder(out: Path, overwrite: bool) -> None:
@@ -103,13 +115,14 @@ def write_corpus(
     _clear_folder(out, overwrite)
     # One stream plans the corpus, one more per recording: a recording does not depend on the others.
     root = np.random.SeedSequence(seed)
-    plan = corpus_lane_changes(settings, np.random.default_rng(root.spawn(1)[0]))
+    plan, congested = corpus_lane_changes(settings, np.random.default_rng(root.spawn(1)[0]))
     prefixes = []
-    for recording_id, (changes, sequence) in enumerate(
-        zip(plan, root.spawn(settings.recordings), strict=True), 1
+    for recording_id, (changes, is_congested, sequence) in enumerate(
+        zip(plan, congested, root.spawn(settings.recordings), strict=True), 1
     ):
         scenes = [(vehicle_type, direction) for vehicle_type, direction, _ in changes]
         partial = np.array([is_partial for *_, is_partial in changes], dtype=bool)
-        tables = generate_recording(recording_id, scenes, settings, np.random.default_rng(sequence), partial)
+        rng = np.random.default_rng(sequence)
+        tables = generate_recording(recording_id, scenes, settings, rng, partial, bool(is_congested))
         prefixes.append(write_recording(out / f"{recording_id:02d}", *tables))
     return prefixes

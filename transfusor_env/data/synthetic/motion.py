@@ -7,6 +7,8 @@ constant acceleration, except followers, which follow the Intelligent Driver Mod
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.special import expit, logit
 
@@ -24,6 +26,55 @@ MAX_SPEED_CHANGE_SHARE = 0.15
 IDM_EXPONENT = 4  # the IDM's acceleration exponent delta
 IDM_MIN_GAP = 0.5  # m: smaller gaps count as this much in the IDM's interaction term
 IDM_MAX_BRAKING = 8.0  # m/s^2
+
+
+@dataclass(frozen=True)
+class SpeedWave:
+    """A congested recording's stop-and-go wave: each vehicle drives at its mean speed times
+    ``w(t) = 1 + amplitude * sin(2 pi t / period + phase)``, t from its scene's CBT.
+
+    Every vehicle runs on the warped clock ``tau(t)``, the integral of w, and scenes start a whole
+    number of periods apart (``tau(t + period) = tau(t) + period``), so the whole recording runs
+    on one clock: vehicles that enter and leave a lane in order never meet in between. The wave
+    is in phase along the 420 m section (real waves travel upstream, over kilometres). A lane
+    change's lateral motion runs on the clock too, which keeps its ratio of lateral to
+    longitudinal speed.
+
+    :param amplitude: share of the mean speed, < 1
+    :param period: s, a whole number of frames
+    :param phase: rad, at every CBT
+    """
+
+    amplitude: float
+    period: float
+    phase: float
+
+    @classmethod
+    def draw(cls, settings: CorpusSettings, rng: np.random.Generator) -> SpeedWave:
+        """A wave whose CBTs fall near its mean speed (|sin phase| <= 1/2), not at a standstill.
+
+        :param settings: the corpus settings (amplitude and period ranges, frame rate)
+        :param rng: the random generator
+        """
+        amplitude = rng.uniform(*settings.stop_and_go_amplitude)
+        period = round(rng.uniform(*settings.stop_and_go_period) * settings.frame_rate) / settings.frame_rate
+        phase = rng.uniform(-np.pi / 6, np.pi / 6) + np.pi * rng.integers(2)
+        return cls(float(amplitude), float(period), float(phase))
+
+    def factor(self, t: np.ndarray) -> np.ndarray:
+        """w(t), the speed over the mean speed.
+
+        :param t: s, times relative to the CBT
+        """
+        return 1 + self.amplitude * np.sin(2 * np.pi * t / self.period + self.phase)
+
+    def clock(self, t: np.ndarray) -> np.ndarray:
+        """tau(t), s: the integral of w from the CBT to t.
+
+        :param t: s, times relative to the CBT
+        """
+        omega = 2 * np.pi / self.period
+        return t - self.amplitude / omega * (np.cos(omega * t + self.phase) - np.cos(self.phase))
 
 
 def changer_lateral(draws: ChangerDraws, shift: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -44,6 +95,19 @@ def changer_lateral(draws: ChangerDraws, shift: np.ndarray, t: np.ndarray) -> tu
     position = draws.start_offset[:, None] + distance[:, None] * step + sway
     velocity = distance[:, None] * step * (1 - step) / scale[:, None] + sway_rate
     return position, velocity
+
+
+def wave_motion(
+    s_at_zero: np.ndarray, speed: np.ndarray, wave: SpeedWave, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(position, speed) on grid t of vehicles at s_at_zero at t = 0 that ride a stop-and-go wave.
+
+    :param s_at_zero: m, position of each vehicle at t = 0
+    :param speed: m/s, mean speed of each
+    :param wave: the scene's wave
+    :param t: s, the time grid
+    """
+    return s_at_zero[:, None] + speed[:, None] * wave.clock(t), speed[:, None] * wave.factor(t)
 
 
 def kinematic(
@@ -112,14 +176,28 @@ def fixed_window_speed_ratio(
 ) -> np.ndarray:
     """Speed ratios of n lane changers of a profile over the fixed 6 s window, without writing files.
 
-    Used to fit the profiles; the full pipeline (files, extraction) is checked separately.
+    ``settings.congested_change_share`` of them change lanes in congested traffic, as in a corpus.
+    Used to fit the profiles; the full pipeline (files, extraction, stop-and-go waves) is checked
+    separately.
 
     :param profile: how they change lanes
     :param n: how many
     :param settings: the corpus settings
     :param rng: the random generator
     """
-    draws = sample_changers(profile, n, settings, rng)
+    congested = round(n * settings.congested_change_share)
+    return np.concatenate(
+        [
+            _window_speed_ratio(sample_changers(profile, n - congested, settings, rng), settings, rng),
+            _window_speed_ratio(sample_changers(profile, congested, settings, rng, True), settings, rng),
+        ]
+    )
+
+
+def _window_speed_ratio(
+    draws: ChangerDraws, settings: CorpusSettings, rng: np.random.Generator
+) -> np.ndarray:
+    n = len(draws.speed)
     lane_width = rng.uniform(*settings.lane_width, n)
     t = np.arange(-DEFAULT_HALF_WIDTH, DEFAULT_HALF_WIDTH + 1) / settings.frame_rate
     _, lateral_velocity = changer_lateral(draws, lane_width, t)

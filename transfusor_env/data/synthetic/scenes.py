@@ -15,14 +15,26 @@ from typing import NamedTuple
 import numpy as np
 
 from transfusor_env.data.highd import LOWER, UPPER
-from transfusor_env.data.synthetic.motion import changer_lateral, idm_follow, kinematic
+from transfusor_env.data.synthetic.motion import (
+    SpeedWave,
+    changer_lateral,
+    idm_follow,
+    kinematic,
+    wave_motion,
+)
 from transfusor_env.data.synthetic.road import Road
-from transfusor_env.data.synthetic.settings import MIN_SPEED, TRUCK_SPEED, CorpusSettings
+from transfusor_env.data.synthetic.settings import (
+    CONGESTED_SPEED_RANGE,
+    MIN_SPEED,
+    TRUCK_SPEED,
+    CorpusSettings,
+)
 from transfusor_env.data.synthetic.vehicles import Sway, sample_changers, sample_dimensions
 
 # Half of the partial lane changes lie near the view's entry, half near its exit.
 PARTIAL_NEAR_ENTRY_SHARE = 0.5
 MIN_LEADER_SPEED = 0.9 * MIN_SPEED  # m/s
+MIN_CONGESTED_LEADER_SPEED = 0.9 * CONGESTED_SPEED_RANGE[0]  # m/s, a mean speed
 
 
 @dataclass(frozen=True)
@@ -102,6 +114,7 @@ class _Scene:
     carriageway: int
     origin: int
     target: int
+    wave: SpeedWave | None  # a congested recording's stop-and-go wave
 
 
 @dataclass(frozen=True)
@@ -120,12 +133,14 @@ class SceneBuilder:
     :param grid: s, the scene grid around the CBT
     :param settings: the corpus settings
     :param rng: the random generator
+    :param wave: a congested recording's stop-and-go wave, which every scene rides; None in free flow
     """
 
     road: Road
     grid: np.ndarray
     settings: CorpusSettings
     rng: np.random.Generator
+    wave: SpeedWave | None = None
     vehicles: list[SceneVehicle] = field(default_factory=list)
     followers: list[FollowerPlan] = field(default_factory=list)
 
@@ -140,7 +155,7 @@ class SceneBuilder:
         settings, rng = self.settings, self.rng
         carriageway = UPPER if rng.random() < settings.upper_share else LOWER
         origin, target = _scene_lanes(vehicle_type, direction, self.road.n_lanes, rng)
-        scene = _Scene(number, vehicle_type, direction, carriageway, origin, target)
+        scene = _Scene(number, vehicle_type, direction, carriageway, origin, target, self.wave)
         changer = self._add_changer(scene, partial)
         leader = -1
         if rng.random() < settings.leader_share:
@@ -154,10 +169,17 @@ class SceneBuilder:
         # + to the driver's left: lane index grows toward the right.
         shift = abs(centres[scene.origin] - centres[scene.target])
         shift = shift if scene.direction == "left" else -shift
-        draws = sample_changers(settings.profiles[scene.vehicle_type, scene.direction], 1, settings, rng)
-        since_entry = self._time_in_view_before_cbt(settings.section_length / draws.speed[0], partial)
-        s, v = kinematic(draws.speed * since_entry, draws.speed, draws.acceleration, grid)
-        lateral, lateral_speed = changer_lateral(draws, np.array([shift]), grid)
+        profile = settings.profiles[scene.vehicle_type, scene.direction]
+        draws = sample_changers(profile, 1, settings, rng, congested=scene.wave is not None)
+        view_time = settings.section_length / draws.speed[0]
+        since_entry = self._time_in_view_before_cbt(view_time, partial, scene.wave)
+        if scene.wave is None:
+            s, v = kinematic(draws.speed * since_entry, draws.speed, draws.acceleration, grid)
+            lateral, lateral_speed = changer_lateral(draws, np.array([shift]), grid)
+        else:
+            s, v = wave_motion(draws.speed * since_entry, draws.speed, scene.wave, grid)
+            lateral, lateral_speed = changer_lateral(draws, np.array([shift]), scene.wave.clock(grid))
+            lateral_speed = lateral_speed * scene.wave.factor(grid)
         length, width = sample_dimensions(np.array([scene.vehicle_type]), rng)
         lanes = (scene.origin, scene.target)
         index = self._append(
@@ -165,14 +187,20 @@ class SceneBuilder:
         )
         return _Changer(index, draws.speed, s, length[0])
 
-    def _time_in_view_before_cbt(self, view_time: float, partial: bool) -> float:
-        """s from the changer's entry into the view to its CBT."""
+    def _time_in_view_before_cbt(self, view_time: float, partial: bool, wave: SpeedWave | None) -> float:
+        """s from the changer's entry into the view to its CBT, on the scene's clock.
+
+        A wave's clock runs between 1 - amplitude and 1 + amplitude times as fast as real time,
+        so the margins, which are real seconds, are widened or narrowed to hold whatever the wave.
+        """
         settings, rng = self.settings, self.rng
+        fastest, slowest = (1.0, 1.0) if wave is None else (1 + wave.amplitude, 1 - wave.amplitude)
         if not partial:
-            return rng.uniform(settings.window_margin, view_time - settings.window_margin)
-        if rng.random() < PARTIAL_NEAR_ENTRY_SHARE:
-            return rng.uniform(*settings.partial_margin)
-        return view_time - rng.uniform(*settings.partial_margin)
+            margin = settings.window_margin * fastest
+            return rng.uniform(margin, view_time - margin)
+        low, high = settings.partial_margin
+        edge = rng.uniform(low * fastest, high * slowest)
+        return edge if rng.random() < PARTIAL_NEAR_ENTRY_SHARE else view_time - edge
 
     def _add_leader(self, scene: _Scene, changer: _Changer) -> int:
         settings, rng, grid = self.settings, self.rng, self.grid
@@ -180,11 +208,16 @@ class SceneBuilder:
             ratio, lane = settings.leader_speed_ratio_left, scene.origin
         else:  # the vehicle the changer merges behind, in the target lane
             ratio, lane = settings.leader_speed_ratio_right, scene.target
-        speed = np.maximum(changer.speed * rng.uniform(*ratio), MIN_LEADER_SPEED)
+        slowest = MIN_LEADER_SPEED if scene.wave is None else MIN_CONGESTED_LEADER_SPEED
+        speed = np.maximum(changer.speed * rng.uniform(*ratio), slowest)
         vehicle_type, speed = self._context_vehicle(lane, speed, may_be_slower=scene.direction == "left")
         size = sample_dimensions(np.array([vehicle_type]), rng)
         gap = changer.speed * rng.uniform(*settings.leader_headway) + (changer.length + size[0][0]) / 2
-        s, v = kinematic(changer.longitudinal[:, len(grid) // 2] + gap, speed, np.zeros(1), grid)
+        s_at_cbt = changer.longitudinal[:, len(grid) // 2] + gap
+        if scene.wave is None:
+            s, v = kinematic(s_at_cbt, speed, np.zeros(1), grid)
+        else:
+            s, v = wave_motion(s_at_cbt, speed, scene.wave, grid)
         return self._append_lane_keeper(scene, vehicle_type, size, lane, (s, v))
 
     def _add_follower(self, scene: _Scene, changer: _Changer, leader_before_cbt: int) -> None:

@@ -12,7 +12,11 @@ from transfusor_env.data.synthetic.settings import CorpusSettings
 
 
 def schedule_scenes(
-    motion: SceneMotion, grid: np.ndarray, settings: CorpusSettings, rng: np.random.Generator
+    motion: SceneMotion,
+    grid: np.ndarray,
+    settings: CorpusSettings,
+    rng: np.random.Generator,
+    scene_step: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Global time of each scene's CBT so that every lane's vehicles enter and leave in order.
 
@@ -22,6 +26,8 @@ def schedule_scenes(
     :param grid: s, the scene grid
     :param settings: the corpus settings (section length, headway, scene gap)
     :param rng: the random generator
+    :param scene_step: s, scenes start on multiples of it (a congested recording's wave period);
+        None: of a frame
     """
     in_view = (motion.longitudinal >= 0) & (motion.longitudinal <= settings.section_length)
     if in_view[:, [0, -1]].any():
@@ -36,7 +42,7 @@ def schedule_scenes(
     last_exit: dict[tuple[int, int], float] = {}
     previous_start = {UPPER: 0.0, LOWER: 0.0}
     scene_time = np.zeros(scene.max() + 1)
-    frame = 1.0 / settings.frame_rate
+    step = scene_step or 1.0 / settings.frame_rate
     for number in range(scene.max() + 1):
         members = np.flatnonzero((scene == number) & has_view)
         side = int(carriageway[members[0]]) if members.size else UPPER
@@ -51,7 +57,7 @@ def schedule_scenes(
                         last_entry[key] + settings.headway - entry[vehicle],
                         last_exit[key] + settings.headway - exit_[vehicle],
                     )
-        start = np.ceil(start / frame) * frame
+        start = np.ceil(start / step) * step
         for vehicle in members:
             for lane in set(lanes[vehicle].tolist()):
                 key = (side, lane)

@@ -34,18 +34,23 @@ class LaneChangeProfile:
 
 
 SLOW_SPEED_LOG_SIGMA = 0.35
-MIN_SPEED = 8.0  # m/s: slower than this, highD's drivers rarely change lanes
+MIN_SPEED = 8.0  # m/s: in free-flowing recordings, slower than this drivers rarely change lanes
+CONGESTED_SPEED_RANGE = (3.0, 15.0)  # m/s: lane changes in a congested recording
 MAX_SPEED = 55.0  # m/s: the fastest lane changer
 TRUCK_SPEED = (23.5, 1.5)  # m/s, mean and std of a truck's own speed when it is a leader or follower
 
-# Fitted by scripts/fit_synthetic_profiles.py to the paper's Table 1 (fixed window), the fields of
+# Fitted by scripts/fit_synthetic_profiles.py to the paper's Table 1 (fixed window), with the
+# congested recordings' lane changes (CorpusSettings.congested_change_share) in the mix; the fields of
 # LaneChangeProfile after count: (speed_median, speed_log_sigma, slow_share, slow_speed_median,
-# duration_median, duration_log_sigma). The counts are Table 1's.
+# duration_median, duration_log_sigma). The counts are Table 1's. truck-left's slow_share is the
+# fit's 0.065 raised to 0.078: the full pipeline (benchmarks/bench_data.py) spreads its ratios less
+# than the fit's model does (std 0.0102 against 0.0124, at the tolerance's edge), its 17 or so
+# congested lane changes being a random draw.
 FITTED_PROFILES: dict[tuple[str, str], tuple[float, ...]] = {
-    ("car", "left"): (31.36, 0.094, 0.075, 16.33, 4.68, 0.404),
-    ("car", "right"): (32.01, 0.096, 0.099, 19.81, 4.29, 0.407),
-    ("truck", "left"): (25.79, 0.103, 0.066, 8.00, 4.59, 0.366),
-    ("truck", "right"): (24.20, 0.050, 0.000, 9.51, 4.00, 0.500),
+    ("car", "left"): (32.91, 0.108, 0.044, 16.24, 3.88, 0.503),
+    ("car", "right"): (32.63, 0.094, 0.082, 21.72, 4.03, 0.447),
+    ("truck", "left"): (26.16, 0.107, 0.078, 6.00, 4.64, 0.383),
+    ("truck", "right"): (21.53, 0.084, 0.000, 6.52, 6.50, 0.194),
 }
 PROFILES: dict[tuple[str, str], LaneChangeProfile] = {
     key: LaneChangeProfile(table1_count(*key), *fitted) for key, fitted in FITTED_PROFILES.items()
@@ -97,6 +102,16 @@ class CorpusSettings:
     :param idm_comfortable_deceleration: m/s^2, IDM comfortable deceleration
     :param scene_half_span: s, scene-local time grid covers -span..+span around the CBT (longer than
         the slowest vehicle's time in view)
+    :param congested_share: share of recordings in congested traffic: slow lanes with stop-and-go
+        waves, lane changes at 3-15 m/s (:data:`CONGESTED_SPEED_RANGE`)
+    :param congested_change_rate: lane changes in a congested recording relative to a free-flowing one
+    :param congested_speed: (median in m/s, log sigma) of a lane changer's speed at the CBT in a
+        congested recording, clipped to :data:`CONGESTED_SPEED_RANGE`
+    :param stop_and_go_amplitude: (low, high) of a congested scene's speed wave, a share of its
+        mean speed (near 1 is stop-and-go)
+    :param stop_and_go_period: s, (low, high) of the wave's period
+    :param congested_scene_half_span: s, scene_half_span of a congested recording (slow vehicles
+        stay long in view)
     :param profiles: the lane-change profile per (vehicle type, direction)
     """
 
@@ -134,6 +149,12 @@ class CorpusSettings:
     idm_max_acceleration: tuple[float, float] = (1.2, 0.6)
     idm_comfortable_deceleration: float = 2.0
     scene_half_span: float = 95.0
+    congested_share: float = 0.15
+    congested_change_rate: float = 0.25
+    congested_speed: tuple[float, float] = (8.0, 0.4)
+    stop_and_go_amplitude: tuple[float, float] = (0.3, 0.7)
+    stop_and_go_period: tuple[float, float] = (40.0, 90.0)
+    congested_scene_half_span: float = 480.0
     profiles: dict[tuple[str, str], LaneChangeProfile] = field(default_factory=lambda: dict(PROFILES))
 
     def __post_init__(self) -> None:
@@ -142,6 +163,26 @@ class CorpusSettings:
         missing = {(t, d) for t in VEHICLE_TYPES for d in DIRECTIONS} - set(self.profiles)
         if missing:
             raise ValueError(f"profiles lack {sorted(missing)}")
+        if not 0 <= self.congested_share <= 1:
+            raise ValueError(f"congested_share must be in [0, 1], got {self.congested_share}")
+        if not self.congested_change_rate > 0:
+            raise ValueError(f"congested_change_rate must be > 0, got {self.congested_change_rate}")
+        if not 0 <= self.stop_and_go_amplitude[0] <= self.stop_and_go_amplitude[1] < 1:
+            raise ValueError(
+                f"stop_and_go_amplitude must be 0 <= low <= high < 1 (speeds stay >= 0), "
+                f"got {self.stop_and_go_amplitude}"
+            )
+
+    @property
+    def congested_recordings(self) -> int:
+        """How many of the recordings are congested."""
+        return round(self.recordings * self.congested_share)
+
+    @property
+    def congested_change_share(self) -> float:
+        """Share of all lane changes that happen in congested recordings."""
+        congested = self.congested_recordings * self.congested_change_rate
+        return congested / (congested + self.recordings - self.congested_recordings)
 
 
 DEFAULT_SETTINGS = CorpusSettings()

@@ -58,6 +58,7 @@ def recording_tables(
     grid: np.ndarray,
     settings: CorpusSettings,
     rng: np.random.Generator,
+    scene_step: float | None = None,
 ) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
     """(tracks, tracksMeta, recordingMeta) of a recording's scenes.
 
@@ -67,8 +68,9 @@ def recording_tables(
     :param grid: s, the scene grid
     :param settings: the corpus settings
     :param rng: the random generator
+    :param scene_step: s, scenes start on multiples of it (see :func:`.schedule.schedule_scenes`)
     """
-    scene_time, in_view = schedule_scenes(motion, grid, settings, rng)
+    scene_time, in_view = schedule_scenes(motion, grid, settings, rng, scene_step)
     image = _image_motion(motion, road, settings)
     x_seen, y_seen, x_velocity_seen, y_velocity_seen = _measured(image, settings, rng)
 

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from transfusor_env.data.synthetic.settings import (
+    CONGESTED_SPEED_RANGE,
     MAX_SPEED,
     MIN_SPEED,
     SLOW_SPEED_LOG_SIGMA,
@@ -125,23 +126,38 @@ class ChangerDraws:
 
 
 def sample_changers(
-    profile: LaneChangeProfile, n: int, settings: CorpusSettings, rng: np.random.Generator
+    profile: LaneChangeProfile,
+    n: int,
+    settings: CorpusSettings,
+    rng: np.random.Generator,
+    congested: bool = False,
 ) -> ChangerDraws:
     """Speed, acceleration, duration, lane offsets and sway of n lane changers.
+
+    In congested traffic the speed comes from ``settings.congested_speed`` and the lateral motion
+    keeps the heading of a free-flowing change: its duration grows as profile.speed_median / speed
+    (which is what keeps the paper's narrow Table 1 spread of speed ratios with slow lane changes in it).
 
     :param profile: how they change lanes
     :param n: how many
     :param settings: the corpus settings
     :param rng: the random generator
+    :param congested: whether they change lanes in a congested recording
     """
-    slow = rng.random(n) < profile.slow_share
-    slow_speed = profile.slow_speed_median * np.exp(SLOW_SPEED_LOG_SIGMA * rng.standard_normal(n))
-    free_speed = profile.speed_median * np.exp(profile.speed_log_sigma * rng.standard_normal(n))
-    speed = np.clip(np.where(slow, slow_speed, free_speed), MIN_SPEED, MAX_SPEED)
+    duration = profile.duration_median * np.exp(profile.duration_log_sigma * rng.standard_normal(n))
+    if congested:
+        median, log_sigma = settings.congested_speed
+        speed = np.clip(median * np.exp(log_sigma * rng.standard_normal(n)), *CONGESTED_SPEED_RANGE)
+        duration = duration * profile.speed_median / speed
+    else:
+        slow = rng.random(n) < profile.slow_share
+        slow_speed = profile.slow_speed_median * np.exp(SLOW_SPEED_LOG_SIGMA * rng.standard_normal(n))
+        free_speed = profile.speed_median * np.exp(profile.speed_log_sigma * rng.standard_normal(n))
+        speed = np.clip(np.where(slow, slow_speed, free_speed), MIN_SPEED, MAX_SPEED)
     return ChangerDraws(
         speed=speed,
         acceleration=settings.acceleration_sigma * rng.standard_normal(n),
-        duration=profile.duration_median * np.exp(profile.duration_log_sigma * rng.standard_normal(n)),
+        duration=duration,
         start_offset=settings.lane_offset_sigma * rng.standard_normal(n),
         end_offset=settings.lane_offset_sigma * rng.standard_normal(n),
         sway=Sway.draw(n, settings, rng),
