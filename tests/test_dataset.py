@@ -65,6 +65,21 @@ def test_split_by_recording_keeps_recordings_apart_and_uses_train_thresholds():
     )
 
 
+def test_split_by_recording_puts_congested_recordings_on_both_sides():
+    data = make_dataset(n=400, recordings=20)
+    slow = np.isin(data.recording_id, [3, 9, 15])  # three congested recordings, at 6 m/s
+    positions = data.positions.copy()
+    positions[slow, :, 0] *= 0.5
+    data = LaneChangeDataset(
+        positions, data.vehicle_type, data.direction, data.speed_ratio,
+        data.recording_id, data.vehicle_id, data.cbt_frame, data.duration,
+    )  # fmt: skip
+    for seed in range(10):
+        train, test = data.split_by_recording(test_fraction=0.2, seed=seed)
+        assert (test.initial_speed < 20).any() and (train.initial_speed < 20).any()
+        assert len(np.unique(test.recording_id)) == 4  # 20 % of each kind: 1 of 3, 3 of 17
+
+
 def test_bad_inputs_are_clear(tmp_path):
     with pytest.raises(FileNotFoundError, match="does not exist"):
         LaneChangeDataset.load(tmp_path / "missing.npz")

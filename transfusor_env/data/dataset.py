@@ -21,6 +21,8 @@ from transfusor_env.labels import DIRECTIONS, LABELS, VEHICLE_TYPES, Label
 
 FORMAT_VERSION = 1
 WINDOW_KINDS = ("fixed", "dynamic")
+# m/s: a recording whose lane changes start slower than this (median) is congested traffic.
+CONGESTED_RECORDING_SPEED = 20.0
 _ARRAY_FIELDS = (
     "positions",
     "vehicle_type",
@@ -134,7 +136,12 @@ class LaneChangeDataset:
     def split_by_recording(
         self, test_fraction: float = 0.2, seed: int = 0
     ) -> tuple[LaneChangeDataset, LaneChangeDataset]:
-        """(train, test) with no recording on both sides; both labelled with train's thresholds."""
+        """(train, test) with no recording on both sides; both labelled with train's thresholds.
+
+        Stratified by traffic: congested recordings (their lane changes' median initial speed
+        below :data:`CONGESTED_RECORDING_SPEED`) and free-flowing ones each give ``test_fraction``
+        of their recordings to the test split, so both splits hold slow traffic when the data does.
+        """
         if not 0 < test_fraction < 1:
             raise ValueError(f"test_fraction must be in (0, 1), got {test_fraction}")
         recordings = np.unique(self.recording_id)
@@ -143,8 +150,16 @@ class LaneChangeDataset:
                 f"a split by recording needs at least 2 recordings, the data has {len(recordings)}"
             )
         rng = np.random.default_rng(seed)
-        n_test = min(max(1, round(test_fraction * len(recordings))), len(recordings) - 1)
-        test_recordings = rng.choice(recordings, size=n_test, replace=False)
+        speed = self.initial_speed
+        congested = np.array([np.median(speed[self.recording_id == r]) for r in recordings])
+        congested = congested < CONGESTED_RECORDING_SPEED
+        strata = [recordings[congested == kind] for kind in (False, True)]
+        if min(len(stratum) for stratum in strata) < 2:  # too few to split apart
+            strata = [recordings]
+        test_recordings = []
+        for stratum in strata:
+            n_test = min(max(1, round(test_fraction * len(stratum))), len(stratum) - 1)
+            test_recordings += rng.choice(stratum, size=n_test, replace=False).tolist()
         is_test = np.isin(self.recording_id, test_recordings)
         train = self.subset(~is_test)
         train = train.relabelled(
