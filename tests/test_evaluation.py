@@ -22,6 +22,7 @@ from transfusor_env.evaluation.coverage import (
 )
 from transfusor_env.evaluation.figures import FIGURE_FILES, write_figures
 from transfusor_env.evaluation.protocol import (
+    SPEED_FOLLOWING_SPEEDS,
     Protocol,
     evaluate,
     evaluate_sampler,
@@ -277,7 +278,10 @@ def test_evaluate_sampler_reports_na_for_classes_without_reference(splits):
     row = result.measures.coverage.rows[missing]
     assert row["n_reference"] == 0 and row["c1"]["1.0"] is None
     assert result.guidance_sweep.weights == [1.0, 2.0]
-    assert len(sampler.calls) == 2  # the default weight's samples are reused in the sweep
+    # The default weight's samples are reused in the sweep: one call for it, one for weight 2,
+    # one for the speed-following check.
+    assert len(sampler.calls) == 3
+    assert len(result.speed_following.speeds) == len(SPEED_FOLLOWING_SPEEDS)
     assert 0 <= result.measures.direction_accuracy <= 1 and result.measures.memorisation is not None
     assert "memorisation" in result.to_dict() and "default" not in result.to_dict()
     with pytest.raises(ValueError, match="no lane changes"):
@@ -293,12 +297,15 @@ def test_speed_bands_split_both_sides_by_their_own_initial_speed(splits):
         assert bands[name].n_reference == bands[name].n_generated > 0
         assert bands[name].c1["1.0"] == bands[name].c2["1.0"] == 1.0
         assert bands[name].direction_accuracy == 1.0
+        assert bands[name].wasserstein["peak_jerk"] == 0.0  # the reference itself: same distribution
     assert bands[">35"].n_reference == 0 and bands[">35"].c1["1.0"] is None
+    assert bands[">35"].wasserstein["peak_jerk"] is None
     assert bands["<15"].direction_accuracy is None
     # Generated trajectories 2 m to the side cover nothing, in every band.
     shifted = test.positions + np.array([0.0, 2.0])
     bands = speed_bands(shifted, test.labels, test, Protocol())
     assert all(band.c1["1.0"] in (0.0, None) for band in bands)
+    assert bands[2].wasserstein["lateral_displacement"] == pytest.approx(2.0)  # each moved 2 m sideways
     # Generated trajectories all at 30 m/s: only the 25-35 band has generated ones.
     slow = test.positions.copy()
     slow[..., 0] = 30.0 * TIME

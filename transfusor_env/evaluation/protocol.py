@@ -38,6 +38,7 @@ from transfusor_env.evaluation.coverage import (
     threshold_key,
 )
 from transfusor_env.evaluation.realism import (
+    FEATURES,
     controllability,
     data_controllability,
     feasibility,
@@ -198,6 +199,11 @@ SPEED_BANDS: tuple[tuple[str, float, float], ...] = (
 )
 
 
+def _class_mean(values: list[float | None]) -> float | None:
+    present = [value for value in values if value is not None]
+    return float(np.mean(present)) if present else None
+
+
 def speed_bands(
     positions: np.ndarray, classes: np.ndarray, reference: LaneChangeDataset, protocol: Protocol
 ) -> list[SpeedBand]:
@@ -228,6 +234,12 @@ def speed_bands(
         control = None
         if in_generated.any():
             control = controllability(positions[in_generated], classes[in_generated], reference.thresholds)
+        w1 = wasserstein_by_class(
+            positions[in_generated],
+            classes[in_generated],
+            reference.positions[in_reference],
+            reference.labels[in_reference],
+        )
         bands.append(
             SpeedBand(
                 band=name,
@@ -237,6 +249,7 @@ def speed_bands(
                 c2={key: mean["c2"] for key, mean in means.items()},
                 direction_accuracy=None if control is None else control.direction_accuracy,
                 aggressiveness_accuracy=None if control is None else control.aggressiveness_accuracy,
+                wasserstein={feature: _class_mean([row[feature] for row in w1]) for feature in FEATURES},
             )
         )
     return bands

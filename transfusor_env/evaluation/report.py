@@ -126,8 +126,9 @@ def _speed_band_table(report: EvaluationReport) -> list[str]:
     """Per initial-speed band, coverage and control of each source."""
     lines = [
         "",
-        f"**Per initial-speed band** (class-mean c1 / c2 at {TARGET_THRESHOLD} m, direction and "
-        "aggressiveness accuracy; each side banded by its own initial speed; n_ref / n_gen trajectories)",
+        f"**Per initial-speed band** (class-mean c1 / c2 at {TARGET_THRESHOLD} m; direction and "
+        "aggressiveness accuracy; class-mean W1 of peak jerk (m/s^3) and of peak lateral acceleration "
+        "(m/s^2); each side banded by its own initial speed; n_ref / n_gen trajectories)",
         "",
         "| model | " + " | ".join(f"{band} m/s" for band, _, _ in SPEED_BANDS) + " |",
         "|---|" + "---:|" * len(SPEED_BANDS),
@@ -136,7 +137,9 @@ def _speed_band_table(report: EvaluationReport) -> list[str]:
     for name, measures in _measured(report).items():
         cells = [
             f"{_cell(band.c1[TARGET_THRESHOLD])} / {_cell(band.c2[TARGET_THRESHOLD])}, "
-            f"{_cell(band.direction_accuracy)} / {_cell(band.aggressiveness_accuracy)} "
+            f"{_cell(band.direction_accuracy)} / {_cell(band.aggressiveness_accuracy)}, "
+            f"{_cell(band.wasserstein['peak_jerk'])} / "
+            f"{_cell(band.wasserstein['peak_lateral_acceleration'])} "
             f"({band.n_reference} / {band.n_generated})"
             for band in measures.speed_bands
         ]

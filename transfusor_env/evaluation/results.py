@@ -132,6 +132,8 @@ class SpeedBand:
     :param c2: per threshold key, class-mean c2
     :param direction_accuracy: None where no generated trajectory lies in the band
     :param aggressiveness_accuracy: likewise
+    :param wasserstein: per realism feature, the class-mean Wasserstein-1 to the band's reference
+        (None: no class has trajectories on both sides)
     """
 
     band: str
@@ -141,6 +143,7 @@ class SpeedBand:
     c2: dict[str, float | None]
     direction_accuracy: float | None
     aggressiveness_accuracy: float | None
+    wasserstein: dict[str, float | None]
 
     def to_dict(self) -> dict:
         return asdict(self)
