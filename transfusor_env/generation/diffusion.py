@@ -14,45 +14,12 @@ The paper's x_K is the initial noise and x_0 the result.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-
 import torch
 from torch import nn
 
-from transfusor_env.generation.schedule import SAMPLERS, SCHEDULES, SamplerPlan, alphas_cumprod, make_plan
+from transfusor_env.generation.schedule import SAMPLERS, SCHEDULES, DiffusionConfig, SamplerPlan, Schedule
 
 __all__ = ["SAMPLERS", "SCHEDULES", "Diffusion", "DiffusionConfig"]
-
-
-@dataclass(frozen=True)
-class DiffusionConfig:
-    """The forward process and the training-time guidance dropout.
-
-    :param num_steps: K, the number of diffusion steps
-    :param schedule: ``"linear"`` (the paper) or ``"cosine"``
-    :param beta_start: first beta of the linear schedule
-    :param beta_end: last beta of the linear schedule
-    :param class_dropout: probability of replacing the class by "no class" in training (CFG)
-    """
-
-    num_steps: int = 100
-    schedule: str = "linear"
-    beta_start: float = 1e-4
-    beta_end: float = 0.05
-    class_dropout: float = 0.1
-
-    def __post_init__(self) -> None:
-        if self.num_steps < 2:
-            raise ValueError(f"num_steps must be >= 2, got {self.num_steps}")
-        if self.schedule not in SCHEDULES:
-            raise ValueError(f"unknown schedule {self.schedule!r}; valid choices: {', '.join(SCHEDULES)}")
-        if not 0 < self.beta_start < self.beta_end < 1:
-            raise ValueError(f"need 0 < beta_start < beta_end < 1, got {self.beta_start}, {self.beta_end}")
-        if not 0 <= self.class_dropout < 1:
-            raise ValueError(f"class_dropout must be in [0, 1), got {self.class_dropout}")
-
-    def to_json(self) -> dict:
-        return asdict(self)
 
 
 class Diffusion:
@@ -66,10 +33,8 @@ class Diffusion:
 
     def __init__(self, config: DiffusionConfig | None = None) -> None:
         self.config = config or DiffusionConfig()
-        self.alphas_cumprod = alphas_cumprod(
-            self.config.num_steps, self.config.schedule, self.config.beta_start, self.config.beta_end
-        )
-        self._plans: dict[tuple[str, int | None], SamplerPlan] = {}
+        self.schedule = Schedule(self.config)
+        self.alphas_cumprod = torch.from_numpy(self.schedule.alphas_cumprod)
 
     def plan(self, sampler: str, steps: int | None = None) -> SamplerPlan:
         """The coefficients of a sampler at a step count, computed on first use and kept.
@@ -77,10 +42,7 @@ class Diffusion:
         :param sampler: one of SAMPLERS
         :param steps: model calls (all samplers but ddpm, which always takes K)
         """
-        key = (sampler, None if sampler == "ddpm" else steps)
-        if key not in self._plans:
-            self._plans[key] = make_plan(self.alphas_cumprod, sampler, steps)
-        return self._plans[key]
+        return self.schedule.plan(sampler, steps)
 
     def loss(
         self,
@@ -165,25 +127,10 @@ class Diffusion:
         :param precision: ``"float32"`` or ``"bfloat16"`` (CPU autocast of the denoiser)
         :param initial_noise: (batch, tokens, channels) x_K; None draws it from ``generator``
         """
-        if sampler not in SAMPLERS:
-            raise ValueError(f"unknown sampler {sampler!r}; valid choices: {', '.join(SAMPLERS)}")
         if precision not in ("float32", "bfloat16"):
             raise ValueError(f"unknown precision {precision!r}; valid choices: float32, bfloat16")
+        plan = self.schedule.sampling_plan(sampler, steps, record_steps)
         num_steps = self.config.num_steps
-        if sampler == "ddpm":
-            if steps not in (None, num_steps):
-                raise ValueError(f"the ddpm sampler takes all {num_steps} steps, got steps={steps}")
-            steps = num_steps
-        elif steps is None:
-            steps = 10
-        if not 1 <= int(steps) <= num_steps:
-            raise ValueError(f"steps must be in 1..{num_steps}, got {steps}")
-        bad = [k for k in record_steps if not 0 <= k <= num_steps]
-        if bad:
-            raise ValueError(f"record_steps {bad} outside 0..{num_steps}")
-        if record_steps and sampler != "ddpm":
-            raise ValueError("record_steps needs the ddpm sampler, which visits every step")
-        plan = self.plan(sampler, steps)
         batch = class_index.shape[0]
         tokens, channels = model.config.tokens, model.config.channels
         if initial_noise is None:

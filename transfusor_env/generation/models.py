@@ -21,8 +21,8 @@ import torch
 from torch import nn
 
 from transfusor_env.generation.diffusion import Diffusion, DiffusionConfig
+from transfusor_env.model.configs import ArchitectureConfig
 from transfusor_env.model.cvae import CVAE, CVAEConfig
-from transfusor_env.model.layers import ArchitectureConfig
 from transfusor_env.model.transfusor import Transfusor, TransfusorConfig
 
 

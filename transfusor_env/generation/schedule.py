@@ -1,5 +1,8 @@
 """The noise schedule and the samplers' per-step coefficients, computed once per sampler.
 
+numpy only: the torch sampling loop (``diffusion.py``) and the numpy one (``numpy_diffusion.py``)
+share :class:`DiffusionConfig` (the forward process) and :class:`Schedule` (its plans).
+
 Three samplers of an epsilon-predicting denoiser, each reduced to the same update, so that one
 loop runs them all:
 
@@ -27,17 +30,16 @@ Step indexing: timestep t = 0..K-1 is the paper's step k = t + 1; the model sees
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
-import torch
 
 SCHEDULES = ("linear", "cosine")
 SAMPLERS = ("ddpm", "ddim", "dpmsolver++", "sde-dpmsolver++")
 
 
-def alphas_cumprod(num_steps: int, schedule: str, beta_start: float, beta_end: float) -> torch.Tensor:
-    """(K,) float32 cumulative products of 1 - beta_k.
+def alphas_cumprod(num_steps: int, schedule: str, beta_start: float, beta_end: float) -> np.ndarray:
+    """(K,) float32 cumulative products of 1 - beta_k, bit for bit torch's (and so diffusers').
 
     :param num_steps: K, the number of diffusion steps
     :param schedule: ``"linear"`` (betas from beta_start to beta_end) or ``"cosine"`` (Nichol
@@ -46,22 +48,66 @@ def alphas_cumprod(num_steps: int, schedule: str, beta_start: float, beta_end: f
     :param beta_end: last beta of the linear schedule
     """
     if schedule == "linear":
-        betas = torch.linspace(beta_start, beta_end, num_steps, dtype=torch.float32)
+        betas = _linspace_float32(beta_start, beta_end, num_steps)
     elif schedule == "cosine":
 
         def alpha_bar(t: float) -> float:
             return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
 
-        betas = torch.tensor(
+        betas = np.array(
             [
                 min(1 - alpha_bar((i + 1) / num_steps) / alpha_bar(i / num_steps), 0.999)
                 for i in range(num_steps)
             ],
-            dtype=torch.float32,
+            dtype=np.float32,
         )
     else:
         raise ValueError(f"unknown schedule {schedule!r}; valid choices: {', '.join(SCHEDULES)}")
-    return torch.cumprod(1.0 - betas, dim=0)
+    # Accumulated in float64 and rounded once, as torch.cumprod does for float32 on the CPU.
+    return np.cumprod((np.float32(1.0) - betas).astype(np.float64)).astype(np.float32)
+
+
+def _linspace_float32(start: float, end: float, num: int) -> np.ndarray:
+    """torch.linspace(start, end, num, dtype=torch.float32), bit for bit: the shipped checkpoints
+    were trained on torch's schedule. Its CPU kernel steps from both ends with a float32 step and a
+    fused multiply-add (one rounding)."""
+    start32, end32 = np.float32(start), np.float32(end)
+    step = np.float64((end32 - start32) / np.float32(max(num - 1, 1)))
+    index = np.arange(num)
+    from_start = np.float64(start32) + step * index
+    from_end = np.float64(end32) - step * (num - 1 - index)
+    return np.where(index < num // 2, from_start, from_end).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class DiffusionConfig:
+    """The forward process and the training-time guidance dropout.
+
+    :param num_steps: K, the number of diffusion steps
+    :param schedule: ``"linear"`` (the paper) or ``"cosine"``
+    :param beta_start: first beta of the linear schedule
+    :param beta_end: last beta of the linear schedule
+    :param class_dropout: probability of replacing the class by "no class" in training (CFG)
+    """
+
+    num_steps: int = 100
+    schedule: str = "linear"
+    beta_start: float = 1e-4
+    beta_end: float = 0.05
+    class_dropout: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.num_steps < 2:
+            raise ValueError(f"num_steps must be >= 2, got {self.num_steps}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"unknown schedule {self.schedule!r}; valid choices: {', '.join(SCHEDULES)}")
+        if not 0 < self.beta_start < self.beta_end < 1:
+            raise ValueError(f"need 0 < beta_start < beta_end < 1, got {self.beta_start}, {self.beta_end}")
+        if not 0 <= self.class_dropout < 1:
+            raise ValueError(f"class_dropout must be in [0, 1), got {self.class_dropout}")
+
+    def to_json(self) -> dict:
+        return asdict(self)
 
 
 @dataclass(frozen=True)
@@ -105,7 +151,7 @@ def trailing_timesteps(num_steps: int, steps: int) -> np.ndarray:
     return np.round(np.arange(num_steps, 0, -num_steps / steps)).astype(np.int64) - 1
 
 
-def make_plan(alpha_bar: torch.Tensor, sampler: str, steps: int | None = None) -> SamplerPlan:
+def make_plan(alpha_bar: np.ndarray, sampler: str, steps: int | None = None) -> SamplerPlan:
     """Coefficients of a sampler over a schedule (float64 arithmetic, float32 schedule).
 
     :param alpha_bar: (K,) cumulative products of 1 - beta
@@ -113,7 +159,7 @@ def make_plan(alpha_bar: torch.Tensor, sampler: str, steps: int | None = None) -
         ``"sde-dpmsolver++"``
     :param steps: model calls of the samplers but ddpm (1..K)
     """
-    ab = alpha_bar.double().numpy()
+    ab = np.asarray(alpha_bar, dtype=np.float64)
     num_steps = len(ab)
     if sampler == "ddpm":
         if steps not in (None, num_steps):
@@ -184,3 +230,58 @@ def _plan(sampler, timesteps, ab_t, keep, denoised, previous, fresh) -> SamplerP
         previous=floats(previous),
         fresh=floats(fresh),
     )
+
+
+class Schedule:
+    """A forward process's schedule and its samplers' plans, each computed on first use and kept.
+
+    What the torch loop (:class:`~transfusor_env.generation.diffusion.Diffusion`) and the numpy one
+    (:class:`~transfusor_env.generation.numpy_diffusion.NumpyDiffusion`) share.
+
+    :param config: the forward process
+    """
+
+    def __init__(self, config: DiffusionConfig) -> None:
+        self.config = config
+        self.alphas_cumprod = alphas_cumprod(
+            config.num_steps, config.schedule, config.beta_start, config.beta_end
+        )
+        self._plans: dict[tuple[str, int | None], SamplerPlan] = {}
+
+    def plan(self, sampler: str, steps: int | None = None) -> SamplerPlan:
+        """The coefficients of a sampler at a step count, computed on first use and kept.
+
+        :param sampler: one of SAMPLERS
+        :param steps: model calls (all samplers but ddpm, which always takes K)
+        """
+        key = (sampler, None if sampler == "ddpm" else steps)
+        if key not in self._plans:
+            self._plans[key] = make_plan(self.alphas_cumprod, sampler, steps)
+        return self._plans[key]
+
+    def sampling_plan(
+        self, sampler: str, steps: int | None, record_steps: tuple[int, ...] = ()
+    ) -> SamplerPlan:
+        """The plan of one sampling call, its arguments checked as both sampling loops take them.
+
+        :param sampler: one of SAMPLERS
+        :param steps: model calls (default 10); ddpm always takes K
+        :param record_steps: paper steps k whose x_k to return; the ddpm sampler only
+        """
+        if sampler not in SAMPLERS:
+            raise ValueError(f"unknown sampler {sampler!r}; valid choices: {', '.join(SAMPLERS)}")
+        num_steps = self.config.num_steps
+        if sampler == "ddpm":
+            if steps not in (None, num_steps):
+                raise ValueError(f"the ddpm sampler takes all {num_steps} steps, got steps={steps}")
+            steps = num_steps
+        elif steps is None:
+            steps = 10
+        if not 1 <= int(steps) <= num_steps:
+            raise ValueError(f"steps must be in 1..{num_steps}, got {steps}")
+        bad = [k for k in record_steps if not 0 <= k <= num_steps]
+        if bad:
+            raise ValueError(f"record_steps {bad} outside 0..{num_steps}")
+        if record_steps and sampler != "ddpm":
+            raise ValueError("record_steps needs the ddpm sampler, which visits every step")
+        return self.plan(sampler, steps)

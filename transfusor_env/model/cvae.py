@@ -9,71 +9,17 @@ with the class.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import nn
 
+from transfusor_env.model.configs import CVAEConfig
 from transfusor_env.model.layers import (
-    ArchitectureConfig,
     ConditionInducedLinear,
     positional_encoding,
     transformer_encoder,
 )
 
 PAPER_PARAMETER_COUNT = 1_918_084
-
-
-@dataclass(frozen=True)
-class CVAEConfig(ArchitectureConfig):
-    """Hyper-parameters of the CVAE.
-
-    :param tokens: points per trajectory
-    :param channels: values per point
-    :param width: Transformer width
-    :param heads: attention heads
-    :param layers: Transformer blocks in the encoder and again in the decoder
-    :param feedforward: hidden size of each block's feed-forward layer
-    :param latent_dim: size of the latent variable
-    :param hidden_dim: hidden size of the MLPs between the token sequence and the latent
-    :param class_dim: size of the class embedding
-    :param speed_dim: size of the initial-speed embedding; 0 for a labels-only model
-    :param num_classes: number of lane-change classes
-    :param gate: gate of the condition-induced layers: ``"condition"`` or ``"x"``
-    :param kl_weight: weight of the KL term in the loss
-    """
-
-    tokens: int = 15
-    channels: int = 2
-    width: int = 128
-    heads: int = 4
-    layers: int = 2
-    feedforward: int = 768
-    latent_dim: int = 32
-    hidden_dim: int = 192
-    class_dim: int = 64
-    speed_dim: int = 0
-    num_classes: int = 12
-    gate: str = "condition"
-    kl_weight: float = 1e-3
-
-    POSITIVE_FIELDS = (
-        "tokens",
-        "channels",
-        "width",
-        "heads",
-        "layers",
-        "feedforward",
-        "latent_dim",
-        "hidden_dim",
-        "class_dim",
-        "num_classes",
-    )
-
-    def __post_init__(self) -> None:
-        self.check_architecture()
-        if self.speed_dim < 0 or self.kl_weight < 0:
-            raise ValueError("CVAEConfig.speed_dim and kl_weight must be >= 0")
 
 
 class CVAE(nn.Module):

@@ -4,39 +4,11 @@ sinusoidal embeddings."""
 from __future__ import annotations
 
 import math
-from dataclasses import asdict
 
 import torch
 from torch import nn
 
-GATES = ("condition", "x")
-
-
-class ArchitectureConfig:
-    """What the model configs share: validation of sizes, heads and gate; speed flag; JSON form.
-
-    Subclasses are frozen dataclasses with ``width``, ``heads``, ``gate`` and ``speed_dim``
-    fields and list their size fields, which must be >= 1, in ``POSITIVE_FIELDS``.
-    """
-
-    POSITIVE_FIELDS: tuple[str, ...] = ()
-
-    def check_architecture(self) -> None:
-        name = type(self).__name__
-        for field in self.POSITIVE_FIELDS:
-            if int(getattr(self, field)) < 1:
-                raise ValueError(f"{name}.{field} must be >= 1, got {getattr(self, field)}")
-        if self.width % self.heads:
-            raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
-        if self.gate not in GATES:
-            raise ValueError(f"unknown gate {self.gate!r}; valid choices: {', '.join(GATES)}")
-
-    @property
-    def speed_conditioned(self) -> bool:
-        return self.speed_dim > 0
-
-    def to_json(self) -> dict:
-        return asdict(self)
+from transfusor_env.model.configs import GATES
 
 
 class ConditionInducedLinear(nn.Module):

@@ -7,13 +7,11 @@ classifier-free-guidance path) and, optionally, the normalised initial speed.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import nn
 
+from transfusor_env.model.configs import TransfusorConfig
 from transfusor_env.model.layers import (
-    ArchitectureConfig,
     ConditionInducedLinear,
     SinusoidalMLPEmbedding,
     positional_encoding,
@@ -21,53 +19,6 @@ from transfusor_env.model.layers import (
 )
 
 PAPER_PARAMETER_COUNT = 1_100_164
-
-
-@dataclass(frozen=True)
-class TransfusorConfig(ArchitectureConfig):
-    """Hyper-parameters of the denoiser.
-
-    :param tokens: points per trajectory
-    :param channels: values per point (x and y increments)
-    :param width: Transformer width
-    :param heads: attention heads
-    :param layers: Transformer blocks
-    :param feedforward: hidden size of each block's feed-forward layer
-    :param class_dim: size of the class embedding
-    :param step_dim: size of the diffusion-step embedding
-    :param speed_dim: size of the initial-speed embedding; 0 for a labels-only model
-    :param num_classes: number of lane-change classes (one more table entry means "no class")
-    :param gate: gate of the condition-induced layers: ``"condition"`` or ``"x"``
-    """
-
-    tokens: int = 15
-    channels: int = 2
-    width: int = 128
-    heads: int = 4
-    layers: int = 4
-    feedforward: int = 768
-    class_dim: int = 64
-    step_dim: int = 64
-    speed_dim: int = 0
-    num_classes: int = 12
-    gate: str = "condition"
-
-    POSITIVE_FIELDS = (
-        "tokens",
-        "channels",
-        "width",
-        "heads",
-        "layers",
-        "feedforward",
-        "class_dim",
-        "step_dim",
-        "num_classes",
-    )
-
-    def __post_init__(self) -> None:
-        self.check_architecture()
-        if self.speed_dim < 0:
-            raise ValueError(f"TransfusorConfig.speed_dim must be >= 0, got {self.speed_dim}")
 
 
 class Transfusor(nn.Module):
