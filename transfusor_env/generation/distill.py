@@ -327,7 +327,7 @@ def distil(
     if len(dataset) == 0:
         raise ValueError(f"dataset {data} has no lane changes")
     normalisation = checkpoint.normalisation
-    x_all, s_all = normalisation.normalise(dataset.increments.astype(np.float32))
+    x_all, s_all = map(torch.from_numpy, normalisation.normalise(dataset.increments.astype(np.float32)))
     if not checkpoint.model.config.speed_conditioned:
         s_all = None
     c_all = torch.from_numpy(dataset.labels.astype(np.int64))

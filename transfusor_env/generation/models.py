@@ -8,7 +8,8 @@ condition (class, optionally initial speed). Training and the sampler use only t
 whether the sampler settings (sampler, steps, guidance) apply is the class's ``is_diffusion``.
 
 The ``kind`` string of a checkpoint's ``config.json`` maps to its class here, in
-:data:`MODEL_KINDS`, and nowhere else.
+:data:`MODEL_KINDS`; its config dataclass and whether it is a diffusion model come from the
+torch-free :data:`~transfusor_env.generation.checkpoint_files.KINDS`, which reads configs.
 """
 
 from __future__ import annotations
@@ -20,10 +21,11 @@ from typing import ClassVar
 import torch
 from torch import nn
 
+from transfusor_env.generation.checkpoint_files import KINDS
 from transfusor_env.generation.diffusion import Diffusion, DiffusionConfig
 from transfusor_env.model.configs import ArchitectureConfig
-from transfusor_env.model.cvae import CVAE, CVAEConfig
-from transfusor_env.model.transfusor import Transfusor, TransfusorConfig
+from transfusor_env.model.cvae import CVAE
+from transfusor_env.model.transfusor import Transfusor
 
 
 @dataclass(frozen=True)
@@ -122,8 +124,8 @@ class DiffusionModel(GenerativeModel):
 
     kind = "transfusor"
     network_class = Transfusor
-    config_class = TransfusorConfig
-    is_diffusion = True
+    config_class = KINDS[kind].config_class
+    is_diffusion = KINDS[kind].is_diffusion
 
     def __init__(self, network: Transfusor, diffusion: DiffusionConfig | None = None) -> None:
         super().__init__(network)
@@ -169,8 +171,8 @@ class CVAEModel(GenerativeModel):
 
     kind = "cvae"
     network_class = CVAE
-    config_class = CVAEConfig
-    is_diffusion = False
+    config_class = KINDS[kind].config_class
+    is_diffusion = KINDS[kind].is_diffusion
 
     def __init__(self, network: CVAE, diffusion: DiffusionConfig | None = None) -> None:
         super().__init__(network)

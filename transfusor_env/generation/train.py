@@ -365,7 +365,7 @@ class _TrainingRun:
         self.options, self.normalisation, self.out, self.command = options, normalisation, out, command
         torch.manual_seed(options.seed)  # the network's initial weights
         self.generator = torch.Generator().manual_seed(options.seed)  # batches and loss noise
-        self.x_all, self.s_all = normalisation.normalise(increments)
+        self.x_all, self.s_all = map(torch.from_numpy, normalisation.normalise(increments))
         self.c_all = torch.from_numpy(labels)
         self.data_info = data_info or {"trajectories": len(self.x_all)}
         network = build_model(options.model, options.model_hyperparameters())
