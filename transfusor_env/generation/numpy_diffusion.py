@@ -1,0 +1,121 @@
+"""Sampling the numpy denoiser: the torch loop (:meth:`~transfusor_env.generation.diffusion.Diffusion.sample`)
+without torch.
+
+The same plans (:class:`~transfusor_env.generation.schedule.Schedule`), the same update and the
+same classifier-free guidance (guidance 1 is one conditional pass, 0 one unconditional pass,
+otherwise the conditional and unconditional passes run as one batch); the initial and the fresh
+noise come from a ``numpy.random.Generator`` (float32 ``standard_normal``), so a seed gives other
+samples than on the torch loop, which draws from a ``torch.Generator``, but the same ones on every
+numpy run. Float32 only: bfloat16 autocast is the torch loop's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from transfusor_env.generation.schedule import DiffusionConfig, Schedule
+from transfusor_env.model.numpy_transfusor import NumpyTransfusor
+
+
+class NumpyDiffusion:
+    """The samplers of one numpy denoiser.
+
+    The denoiser's step terms are computed once per timestep and kept, so repeated sampling calls
+    spend their time in the network's x-dependent part only.
+
+    :param model: the denoiser
+    :param config: the forward process it was trained with
+    """
+
+    def __init__(self, model: NumpyTransfusor, config: DiffusionConfig) -> None:
+        self.model = model
+        self.config = config
+        self.schedule = Schedule(config)
+        self._step_terms: dict[int, np.ndarray] = {}
+
+    def step_terms(self, timestep: int) -> np.ndarray:
+        """(terms,) the denoiser's step terms at a timestep, computed on first use and kept."""
+        if timestep not in self._step_terms:
+            self._step_terms[timestep] = self.model.step_terms(np.array([timestep]))[0]
+        return self._step_terms[timestep]
+
+    def guided_terms(self, class_index: np.ndarray, speed: np.ndarray | None, guidance: float) -> np.ndarray:
+        """The condition terms of the passes a guidance weight needs: (batch, terms) for guidance 1
+        (conditional) or 0 (unconditional), else (2 * batch, terms), conditional rows first."""
+        null = np.full_like(class_index, self.model.null_class)
+        if guidance == 1.0:
+            return self.model.condition_terms(class_index, speed)
+        if guidance == 0.0:
+            return self.model.condition_terms(null, speed)
+        both_speeds = None if speed is None else np.concatenate([speed, speed])
+        return self.model.condition_terms(np.concatenate([class_index, null]), both_speeds)
+
+    def guided_noise(self, x: np.ndarray, terms: np.ndarray, guidance: float) -> np.ndarray:
+        """Classifier-free-guided noise ``eps_u + guidance * (eps_c - eps_u)``.
+
+        :param x: (batch, tokens, channels) float32 current sample
+        :param terms: :meth:`guided_terms` plus the step terms
+        :param guidance: the weight :meth:`guided_terms` was given
+        """
+        if len(terms) == len(x):
+            return self.model.denoise(x, terms)
+        conditional, unconditional = np.split(self.model.denoise(np.concatenate([x, x]), terms), 2)
+        conditional -= unconditional
+        conditional *= np.float32(guidance)
+        conditional += unconditional
+        return conditional
+
+    def sample(
+        self,
+        class_index: np.ndarray,
+        speed: np.ndarray | None = None,
+        *,
+        sampler: str = "dpmsolver++",
+        steps: int | None = None,
+        guidance: float = 1.0,
+        rng: np.random.Generator | None = None,
+        record_steps: tuple[int, ...] = (),
+        initial_noise: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+        """Generate normalised increments; returns ``(x_0, {k: x_k for k in record_steps})``, float32.
+
+        :param class_index: (batch,) class indices; ``model.null_class`` for "no class"
+        :param speed: (batch,) normalised initial speed for a speed-conditioned model
+        :param sampler: ``"ddpm"`` (the paper's, all K steps), ``"ddim"``, ``"dpmsolver++"`` or
+            ``"sde-dpmsolver++"``
+        :param steps: model calls (default 10); ddpm always takes K
+        :param guidance: classifier-free guidance scale (1 = conditional only)
+        :param rng: source of the initial and the fresh noise (None: fresh randomness)
+        :param record_steps: paper steps k (K = initial noise, 0 = result) whose x_k to return;
+            only the ddpm sampler visits every step, so only it accepts them
+        :param initial_noise: (batch, tokens, channels) x_K; None draws it from ``rng``
+        """
+        plan = self.schedule.sampling_plan(sampler, steps, record_steps)
+        class_index = np.asarray(class_index, dtype=np.int64)
+        shape = (len(class_index), self.model.config.tokens, self.model.config.channels)
+        rng = np.random.default_rng() if rng is None else rng
+        if initial_noise is None:
+            x = rng.standard_normal(shape, dtype=np.float32)
+        elif np.shape(initial_noise) != shape:
+            raise ValueError(f"initial_noise has shape {tuple(np.shape(initial_noise))}, expected {shape}")
+        else:
+            x = np.array(initial_noise, dtype=np.float32)
+        num_steps = self.config.num_steps
+        recorded = {num_steps: x.copy()} if num_steps in record_steps else {}
+        terms = self.guided_terms(class_index, speed, guidance)
+        denoised_before = None
+        for i, t in enumerate(plan.timesteps):
+            noise = self.guided_noise(x, terms + self.step_terms(t), guidance)
+            denoised = (x - plan.noise[i] * noise) / plan.signal[i]
+            update = plan.denoised[i] * denoised
+            if plan.keep[i]:
+                update += plan.keep[i] * x
+            if plan.previous[i]:
+                update += plan.previous[i] * denoised_before
+            if plan.fresh[i]:
+                update += plan.fresh[i] * rng.standard_normal(shape, dtype=np.float32)
+            x, denoised_before = update, denoised
+            if t in record_steps:
+                # after the step at timestep t the sample is the paper's x_t
+                recorded[t] = x.copy()
+        return x, recorded
