@@ -238,7 +238,7 @@ def _run_sample(args: argparse.Namespace) -> int:
     import numpy as np
 
     from transfusor_env.files import atomic_savefig, staged
-    from transfusor_env.generation.checkpoint import check_guidance
+    from transfusor_env.generation.checkpoint_files import check_guidance
     from transfusor_env.generation.sampler import TrajectorySampler
     from transfusor_env.labels import Label
     from transfusor_env.limits import MAX_SAMPLES
@@ -361,7 +361,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     from transfusor_env.evaluation.protocol import DEFAULT_GUIDANCE_WEIGHTS, Protocol, evaluate
     from transfusor_env.evaluation.report import format_csv, format_markdown
     from transfusor_env.files import atomic_write_text
-    from transfusor_env.generation.checkpoint import SHIPPED, check_guidance
+    from transfusor_env.generation.checkpoint_files import SHIPPED, check_guidance
 
     _set_threads(args.threads)
     # Arguments first: a bad one must not wait for the default corpus to be built.

@@ -182,7 +182,7 @@ class SamplerSettings(Section):
     )
     speed_bin_width: float = setting(2.0, "m/s, width of the bank's initial-speed bins", number_in(0.1, 20))
     threads: int = setting(
-        1, "torch CPU threads of the sampler (1 suits vectorised environments)", count_in()
+        1, "CPU threads of the sampler (1 suits vectorised environments)", count_in()
     )
 
 
@@ -249,7 +249,7 @@ class TransfusorSettings(Section):
     def _check_checkpoint(self) -> None:
         """The checkpoint is a diffusion checkpoint that accepts the sampler settings, within the
         limits the sampler applies itself (read from its config.json: no weights are loaded)."""
-        from transfusor_env.generation.checkpoint import check_sampling, read_config
+        from transfusor_env.generation.checkpoint_files import check_sampling, read_config
 
         where = f'{self.PATH}["checkpoint"]'
         try:

@@ -15,7 +15,6 @@ torch-free :data:`~transfusor_env.generation.checkpoint_files.KINDS`, which read
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
 from typing import ClassVar
 
 import torch
@@ -23,28 +22,10 @@ from torch import nn
 
 from transfusor_env.generation.checkpoint_files import KINDS
 from transfusor_env.generation.diffusion import Diffusion, DiffusionConfig
+from transfusor_env.generation.schedule import SamplingOptions
 from transfusor_env.model.configs import ArchitectureConfig
 from transfusor_env.model.cvae import CVAE
 from transfusor_env.model.transfusor import Transfusor
-
-
-@dataclass(frozen=True)
-class SamplingOptions:
-    """How to generate one batch; ``None`` leaves a setting to the checkpoint's default.
-
-    :param sampler: ``"dpmsolver++"``, ``"ddim"``, ``"sde-dpmsolver++"`` or ``"ddpm"``
-        (diffusion only)
-    :param steps: model calls of the fast sampler (diffusion only)
-    :param guidance: classifier-free guidance scale (diffusion only)
-    :param precision: ``"float32"`` or ``"bfloat16"`` (CPU autocast of the network)
-    :param record_steps: paper steps k whose x_k to return as well (the ddpm sampler only)
-    """
-
-    sampler: str | None = None
-    steps: int | None = None
-    guidance: float | None = None
-    precision: str = "float32"
-    record_steps: tuple[int, ...] = ()
 
 
 class GenerativeModel(ABC):

@@ -11,27 +11,65 @@ numpy run. Float32 only: bfloat16 autocast is the torch loop's.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 
 from transfusor_env.generation.schedule import DiffusionConfig, Schedule
 from transfusor_env.model.numpy_transfusor import NumpyTransfusor
+
+# Rows of a model batch per worker: small enough that a chunk's activations stay in the CPU's cache.
+CHUNK = 64
 
 
 class NumpyDiffusion:
     """The samplers of one numpy denoiser.
 
     The denoiser's step terms are computed once per timestep and kept, so repeated sampling calls
-    spend their time in the network's x-dependent part only.
+    spend their time in the network's x-dependent part only. With ``threads`` > 1 a large model
+    batch is split in chunks of :data:`CHUNK` rows that as many worker threads run at once, each
+    on a one-thread BLAS: numpy's element-wise operations (norms, softmax, activations) use one
+    thread, so splitting the batch, not BLAS's threads, is what makes them run in parallel.
 
     :param model: the denoiser
     :param config: the forward process it was trained with
+    :param threads: worker threads for large batches (1: the calling thread only)
     """
 
-    def __init__(self, model: NumpyTransfusor, config: DiffusionConfig) -> None:
+    def __init__(self, model: NumpyTransfusor, config: DiffusionConfig, threads: int = 1) -> None:
         self.model = model
         self.config = config
         self.schedule = Schedule(config)
         self._step_terms: dict[int, np.ndarray] = {}
+        self._pool: ThreadPoolExecutor | None = None
+        self.threads = threads
+
+    @property
+    def threads(self) -> int:
+        """Worker threads for large batches."""
+        return self._threads
+
+    @threads.setter
+    def threads(self, threads: int) -> None:
+        if int(threads) < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
+        self._threads = int(threads)
+        if self._pool is not None:
+            self._pool.shutdown()
+        self._pool = ThreadPoolExecutor(self._threads) if self._threads > 1 else None
+
+    def denoise(self, x: np.ndarray, terms: np.ndarray) -> np.ndarray:
+        """The denoiser on a batch, in parallel chunks when it is large (see the class)."""
+        if self._pool is None or len(x) < 2 * CHUNK:
+            return self.model.denoise(x, terms)
+        from threadpoolctl import threadpool_limits
+
+        starts = range(0, len(x), CHUNK)
+        with threadpool_limits(limits=1, user_api="blas"):
+            parts = self._pool.map(
+                lambda i: self.model.denoise(x[i : i + CHUNK], terms[i : i + CHUNK]), starts
+            )
+            return np.concatenate(list(parts))
 
     def step_terms(self, timestep: int) -> np.ndarray:
         """(terms,) the denoiser's step terms at a timestep, computed on first use and kept."""
@@ -58,8 +96,8 @@ class NumpyDiffusion:
         :param guidance: the weight :meth:`guided_terms` was given
         """
         if len(terms) == len(x):
-            return self.model.denoise(x, terms)
-        conditional, unconditional = np.split(self.model.denoise(np.concatenate([x, x]), terms), 2)
+            return self.denoise(x, terms)
+        conditional, unconditional = np.split(self.denoise(np.concatenate([x, x]), terms), 2)
         conditional -= unconditional
         conditional *= np.float32(guidance)
         conditional += unconditional

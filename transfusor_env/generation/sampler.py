@@ -9,6 +9,13 @@ is given; when it is ``None`` each trajectory's speed is drawn (seeded) from its
 training distribution of initial speeds, stored in the checkpoint as quantiles, so that the
 labels-only call works with every checkpoint. A labels-only checkpoint cannot follow a speed:
 passing one is an error, not silently ignored. Speeds must lie in 0..70 m/s.
+
+Backends: ``"numpy"`` (the default for transfusor checkpoints) runs the numpy denoiser
+(:mod:`~transfusor_env.model.numpy_transfusor`, :mod:`~transfusor_env.generation.numpy_diffusion`)
+and imports no torch, so the environments sample without it; ``"torch"`` runs the torch network
+(the CVAE's only backend; also bfloat16). Torch is still what trains and distils the models. The
+same seed gives the same samples on one backend; the two backends draw their noise from different
+generators (numpy's and torch's), so a seed gives other samples on each.
 """
 
 from __future__ import annotations
@@ -16,17 +23,27 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from dataclasses import replace
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
-import torch
 
-from transfusor_env.generation.checkpoint import Checkpoint, check_guidance, load_checkpoint
-from transfusor_env.generation.diffusion import SAMPLERS, Diffusion
-from transfusor_env.generation.models import SamplingOptions
+from transfusor_env.generation.checkpoint_files import (
+    KINDS,
+    NumpyCheckpoint,
+    check_guidance,
+    load_numpy_checkpoint,
+    read_config,
+)
+from transfusor_env.generation.numpy_diffusion import NumpyDiffusion
+from transfusor_env.generation.schedule import SAMPLERS, SamplingOptions
 from transfusor_env.labels import LABELS, TIME_STEP, Label
 
+if TYPE_CHECKING:  # the torch backend's types, imported only when it is used
+    from transfusor_env.generation.checkpoint import Checkpoint
+
 MAX_SPEED = 70.0  # m/s; 252 km/h, beyond any highway lane change
+BACKENDS = ("numpy", "torch")
+PRECISIONS = ("float32", "bfloat16")
 
 
 def _parse_label(label: str | Label) -> int:
@@ -79,22 +96,95 @@ class Generated(NamedTuple):
     intermediates: dict[int, np.ndarray]
 
 
+class _NumpyRuntime:
+    """The numpy backend: the numpy denoiser and its sampling loop; noise from numpy Generators."""
+
+    def __init__(self, checkpoint: NumpyCheckpoint) -> None:
+        self.diffusion = NumpyDiffusion(checkpoint.model, checkpoint.diffusion)
+        self.noise_shape = (checkpoint.model.config.tokens, checkpoint.model.config.channels)
+
+    def set_num_threads(self, num_threads: int) -> None:
+        # numpy's matmuls run on its BLAS, whose threads threadpoolctl sets in-process; large
+        # batches run in as many chunks at once (NumpyDiffusion).
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(limits=num_threads, user_api="blas")
+        self.diffusion.threads = num_threads
+
+    def stream(self, seed: int) -> np.random.Generator:
+        return np.random.default_rng(seed)
+
+    def noise(self, stream: np.random.Generator, n: int) -> np.ndarray:
+        return stream.standard_normal((n, *self.noise_shape), dtype=np.float32)
+
+    def generate(self, noise, classes, speed, options: SamplingOptions, stream) -> tuple[np.ndarray, dict]:
+        return self.diffusion.sample(
+            classes,
+            speed,
+            sampler=options.sampler,
+            steps=options.steps,
+            guidance=options.guidance,
+            rng=stream,
+            record_steps=options.record_steps,
+            initial_noise=noise,
+        )
+
+
+class _TorchRuntime:
+    """The torch backend: the checkpoint's torch network; noise from torch Generators."""
+
+    def __init__(self, checkpoint: Checkpoint) -> None:
+        import torch
+
+        self.torch = torch
+        self.generative = checkpoint.generative
+        self.diffusion = self.generative.diffusion if self.generative.is_diffusion else None
+        self.noise_shape = self.generative.noise_shape()
+
+    def set_num_threads(self, num_threads: int) -> None:
+        self.torch.set_num_threads(num_threads)
+
+    def stream(self, seed: int):
+        return self.torch.Generator().manual_seed(seed)
+
+    def noise(self, stream, n: int):
+        return self.torch.randn((n, *self.noise_shape), generator=stream)
+
+    def generate(self, noise, classes, speed, options: SamplingOptions, stream) -> tuple[np.ndarray, dict]:
+        torch = self.torch
+        with torch.inference_mode():
+            x, recorded = self.generative.generate(
+                noise,
+                torch.from_numpy(classes),
+                None if speed is None else torch.from_numpy(speed),
+                options,
+                stream,
+            )
+        return x.float().numpy(), {k: v.float().numpy() for k, v in recorded.items()}
+
+
 class TrajectorySampler:
     """Generates lane changes from a checkpoint.
 
-    :param checkpoint: a loaded checkpoint
-    :param num_threads: torch CPU threads; None leaves torch's setting alone
+    :param checkpoint: a loaded checkpoint: a
+        :class:`~transfusor_env.generation.checkpoint_files.NumpyCheckpoint` runs on the numpy
+        backend, a torch :class:`~transfusor_env.generation.checkpoint.Checkpoint` on the torch one
+    :param num_threads: CPU threads of the backend (numpy's BLAS through threadpoolctl, or
+        torch's); None leaves the setting alone. Either is process-wide.
     """
 
-    def __init__(self, checkpoint: Checkpoint, num_threads: int | None = None) -> None:
+    def __init__(self, checkpoint: NumpyCheckpoint | Checkpoint, num_threads: int | None = None) -> None:
         self.checkpoint = checkpoint
-        self.generative = checkpoint.generative
-        self.model = checkpoint.model.eval()
+        self.backend = "numpy" if isinstance(checkpoint, NumpyCheckpoint) else "torch"
+        self._runtime = _NumpyRuntime(checkpoint) if self.backend == "numpy" else _TorchRuntime(checkpoint)
+        # The network: the numpy denoiser, or the torch denoiser or CVAE (in eval mode).
+        self.model = checkpoint.model if self.backend == "numpy" else checkpoint.model.eval()
         self.kind = checkpoint.kind
         self.normalisation = checkpoint.normalisation
-        self.is_diffusion = self.generative.is_diffusion
-        # The diffusion process, for callers that drive the denoiser step by step.
-        self.diffusion: Diffusion | None = self.generative.diffusion if self.is_diffusion else None
+        self.is_diffusion = KINDS[self.kind].is_diffusion
+        # The diffusion process, for callers that drive the denoiser step by step: a NumpyDiffusion
+        # on the numpy backend, a Diffusion on the torch one.
+        self.diffusion = self._runtime.diffusion
         defaults = checkpoint.config.get("sampling", {})
         self.default_sampler = defaults.get("sampler", "dpmsolver++")
         self.default_steps = defaults.get("steps", 10)
@@ -104,23 +194,40 @@ class TrajectorySampler:
         distillation = checkpoint.config.get("training", {}).get("distillation") or {}
         self.built_in_guidance: float | None = distillation.get("guidance")
         self.speed_conditioned = bool(self.model.config.speed_conditioned)
-        self._mean = torch.tensor(self.normalisation.increment_mean, dtype=torch.float32)
-        self._std = torch.tensor(self.normalisation.increment_std, dtype=torch.float32)
+        self._mean = np.float32(self.normalisation.increment_mean)
+        self._std = np.float32(self.normalisation.increment_std)
         if num_threads is not None:
-            if int(num_threads) < 1:
-                raise ValueError(f"num_threads must be >= 1, got {num_threads}")
-            torch.set_num_threads(int(num_threads))
+            self.set_num_threads(num_threads)
 
     @classmethod
     def from_checkpoint(
-        cls, path: str | os.PathLike | None = None, num_threads: int | None = None
+        cls, path: str | os.PathLike | None = None, num_threads: int | None = None, backend: str | None = None
     ) -> TrajectorySampler:
         """Load a checkpoint folder or a shipped name; None loads the shipped ``transfusor``.
 
         :param path: checkpoint folder, shipped name (see checkpoint.SHIPPED) or None
-        :param num_threads: torch CPU threads; None leaves torch's setting alone
+        :param num_threads: CPU threads of the backend; None leaves the setting alone
+        :param backend: ``"numpy"`` (transfusor checkpoints; imports no torch) or ``"torch"``;
+            None: numpy for a transfusor checkpoint, torch for a CVAE
         """
+        if backend is not None and backend not in BACKENDS:
+            raise ValueError(f"unknown backend {backend!r}; valid choices: {', '.join(BACKENDS)}")
+        if backend is None:
+            backend = "numpy" if KINDS[read_config(path)["kind"]].is_diffusion else "torch"
+        if backend == "numpy":
+            return cls(load_numpy_checkpoint(path), num_threads=num_threads)
+        from transfusor_env.generation.checkpoint import load_checkpoint
+
         return cls(load_checkpoint(path), num_threads=num_threads)
+
+    def set_num_threads(self, num_threads: int) -> None:
+        """Set the backend's CPU threads (process-wide).
+
+        :param num_threads: threads, >= 1
+        """
+        if int(num_threads) < 1:
+            raise ValueError(f"num_threads must be >= 1, got {num_threads}")
+        self._runtime.set_num_threads(int(num_threads))
 
     @property
     def labels(self) -> tuple[str, ...]:
@@ -152,15 +259,15 @@ class TrajectorySampler:
         :param n: number of trajectories for a single class string (default 1)
         :param initial_speed: m/s, one value or one per trajectory; speed-conditioned
             checkpoints only (None draws it from the class's training distribution)
-        :param seed: same seed, same samples (the stochastic samplers, ddpm and sde-dpmsolver++,
-            also need the same batch_size);
-            None is fresh randomness
+        :param seed: same seed, same samples on the same backend (the stochastic samplers, ddpm
+            and sde-dpmsolver++, also need the same batch_size); None is fresh randomness
         :param steps: model calls of the fast sampler (default from the checkpoint, 10)
         :param guidance: classifier-free guidance scale (1 = conditional model only)
         :param sampler: ``"dpmsolver++"``, ``"ddim"``, ``"sde-dpmsolver++"`` or ``"ddpm"`` (the
             paper's); default: the checkpoint's
         :param batch_size: trajectories per model batch
-        :param precision: ``"float32"`` or ``"bfloat16"`` (faster on CPUs with AMX/AVX512-BF16)
+        :param precision: ``"float32"`` or ``"bfloat16"`` (the torch backend only; faster on CPUs
+            with AMX/AVX512-BF16)
         """
         options = SamplingOptions(sampler=sampler, steps=steps, guidance=guidance, precision=precision)
         return self._generate(labels, n, initial_speed, seed, options, batch_size).positions
@@ -190,12 +297,21 @@ class TrajectorySampler:
         )
         return self._generate(labels, n, initial_speed, seed, options, batch_size=4096).intermediates
 
-    def _to_positions(self, increments: torch.Tensor) -> np.ndarray:
-        metres = increments.float() * self._std + self._mean
-        return torch.cumsum(metres, dim=1).numpy().astype(np.float32)
+    def _to_positions(self, increments: np.ndarray) -> np.ndarray:
+        metres = np.asarray(increments, dtype=np.float32) * self._std + self._mean
+        return np.cumsum(metres, axis=1, dtype=np.float32)
 
     def _with_defaults(self, options: SamplingOptions) -> SamplingOptions:
         """The options with the checkpoint's defaults filled in, checked."""
+        if options.precision not in PRECISIONS:
+            raise ValueError(
+                f"unknown precision {options.precision!r}; valid choices: {', '.join(PRECISIONS)}"
+            )
+        if options.precision == "bfloat16" and self.backend != "torch":
+            raise ValueError(
+                "precision='bfloat16' needs the torch backend: "
+                "TrajectorySampler.from_checkpoint(..., backend='torch')"
+            )
         if not self.is_diffusion:
             if options.steps is not None or options.guidance is not None or options.sampler is not None:
                 raise ValueError("steps, guidance and sampler apply to diffusion checkpoints only")
@@ -238,30 +354,26 @@ class TrajectorySampler:
         rng = np.random.default_rng(seed)
         if self.speed_conditioned and speed is None:
             speed = self._draw_speeds(classes, rng)
-        generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        stream = self._runtime.stream(int(rng.integers(2**62)))
         options = self._with_defaults(options)
-        class_tensor = torch.from_numpy(classes)
-        speed_tensor = None
         if speed is not None:
-            speed_tensor = torch.from_numpy(
-                (speed - self.normalisation.speed_mean) / self.normalisation.speed_std
-            ).float()
+            speed = ((speed - self.normalisation.speed_mean) / self.normalisation.speed_std).astype(
+                np.float32
+            )
         # All the initial noise is drawn at once, so a deterministic sampler (dpmsolver++, ddim,
         # the CVAE) gives the same trajectories whatever the batch size.
-        noise = torch.randn((len(classes), *self.generative.noise_shape()), generator=generator)
+        noise = self._runtime.noise(stream, len(classes))
         outputs, recorded = [], {}
-        with torch.inference_mode():
-            for start in range(0, len(classes), int(batch_size)):
-                part = slice(start, start + int(batch_size))
-                part_speed = None if speed_tensor is None else speed_tensor[part]
-                x, steps_part = self.generative.generate(
-                    noise[part], class_tensor[part], part_speed, options, generator
-                )
-                outputs.append(x)
-                for k, value in steps_part.items():
-                    recorded.setdefault(k, []).append(value)
-        positions = self._to_positions(torch.cat(outputs))
-        return Generated(positions, {k: self._to_positions(torch.cat(v)) for k, v in recorded.items()})
+        for start in range(0, len(classes), int(batch_size)):
+            part = slice(start, start + int(batch_size))
+            x, steps_part = self._runtime.generate(
+                noise[part], classes[part], None if speed is None else speed[part], options, stream
+            )
+            outputs.append(x)
+            for k, value in steps_part.items():
+                recorded.setdefault(k, []).append(value)
+        positions = self._to_positions(np.concatenate(outputs))
+        return Generated(positions, {k: self._to_positions(np.concatenate(v)) for k, v in recorded.items()})
 
     def bank(
         self,

@@ -111,6 +111,25 @@ class DiffusionConfig:
 
 
 @dataclass(frozen=True)
+class SamplingOptions:
+    """How to generate one batch; ``None`` leaves a setting to the checkpoint's default.
+
+    :param sampler: ``"dpmsolver++"``, ``"ddim"``, ``"sde-dpmsolver++"`` or ``"ddpm"``
+        (diffusion only)
+    :param steps: model calls of the fast sampler (diffusion only)
+    :param guidance: classifier-free guidance scale (diffusion only)
+    :param precision: ``"float32"`` or ``"bfloat16"`` (CPU autocast of the network)
+    :param record_steps: paper steps k whose x_k to return as well (the ddpm sampler only)
+    """
+
+    sampler: str | None = None
+    steps: int | None = None
+    guidance: float | None = None
+    precision: str = "float32"
+    record_steps: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
 class SamplerPlan:
     """The model's timesteps and the update coefficients of one sampler at one step count.
 
