@@ -129,10 +129,15 @@ def test_bad_options_and_cli_errors(teacher, tmp_path, capsys):
     assert "--threads must be >= 1, got 0" in capsys.readouterr().err
 
 
-def test_the_shipped_student_takes_two_single_passes_and_follows_the_speed():
-    student = TrajectorySampler.from_checkpoint("transfusor_distilled")
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_the_shipped_student_takes_two_single_passes_and_follows_the_speed(backend):
+    student = TrajectorySampler.from_checkpoint("transfusor_distilled", backend=backend)
     batches = []
-    student.model.register_forward_hook(lambda module, inputs, output: batches.append(len(inputs[0])))
+    if backend == "torch":
+        student.model.register_forward_hook(lambda module, inputs, output: batches.append(len(inputs[0])))
+    else:
+        denoise = student.model.denoise
+        student.model.denoise = lambda x, terms: batches.append(len(x)) or denoise(x, terms)
     samples = student.sample("car-right-normal", n=3, initial_speed=[15.0, 25.0, 35.0], seed=0)
     assert batches == [3, 3]  # 2 DDIM steps, no unconditional pass
     np.testing.assert_allclose(samples[:, 0, 0] / 0.4, [15.0, 25.0, 35.0], rtol=0.1)
