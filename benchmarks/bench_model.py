@@ -1,10 +1,12 @@
 """Speed of the Transfusor on this machine; prints one JSON document.
 
 Measures training throughput (trajectories/s through forward + backward + Adam, batch 128);
-for each shipped checkpoint at its own sampler settings, sampling throughput in batches of 1024,
-the latency of one trajectory and of the environment's bank refill (4 trajectories, one thread),
-side by side in alternating rounds; and reads the recorded training wall time of each shipped
-checkpoint. The targets are the default checkpoint's (the one from_checkpoint() loads).
+for each shipped checkpoint at its own sampler settings and on each backend (numpy, the run
+time's default, and torch; the CVAE has torch only), sampling throughput in batches of 1024
+(``--threads``), the latency of one trajectory and of the environment's bank refill (4
+trajectories, one thread), side by side in alternating rounds, with the numpy/torch ratios; and
+reads the recorded training wall time of each shipped checkpoint. The targets are the default
+checkpoint's on the default backend (what from_checkpoint() loads).
 
     python benchmarks/bench_model.py [--threads 2] [--quick]
 """
@@ -26,7 +28,7 @@ from transfusor_env.generation.checkpoint import (
     shipped_path,
 )
 from transfusor_env.generation.models import MODEL_KINDS
-from transfusor_env.generation.sampler import TrajectorySampler
+from transfusor_env.generation.sampler import BACKENDS, TrajectorySampler
 from transfusor_env.generation.train import machine_info
 from transfusor_env.model import parameter_count
 
@@ -34,6 +36,9 @@ TARGET_THROUGHPUT = 1000.0  # trajectories/s of the default sampler in batches, 
 TARGET_LATENCY_MS = 10.0  # one trajectory, one thread
 TARGET_REFILL_MS = 15.0  # the environment's bank refill (4 trajectories), one thread
 BATCH = 1024
+LATENCY = "one_trajectory_ms_threads1"
+REFILL = "bank_refill_of_4_ms_threads1"
+THROUGHPUT = f"trajectories_per_s_batch{BATCH}"  # at --threads
 
 
 def training_throughput(kind: str, speed: bool, steps: int, batch: int = 128) -> float:
@@ -78,34 +83,46 @@ def call_ms(sampler: TrajectorySampler, n: int, repeats: int) -> float:
     return 1000 * float(np.median(times))
 
 
-def sampler_speeds(names: list[str], rounds: int, repeats: int, threads: int) -> dict:
-    """Throughput (batch, ``threads``), latency and refill (one thread) per checkpoint, in
-    alternating rounds so that a busy machine slows every checkpoint alike; medians of rounds."""
-    samplers = {name: TrajectorySampler.from_checkpoint(name) for name in names}
+def sampler_speeds(runs: list[tuple[str, str]], rounds: int, repeats: int, threads: int) -> dict:
+    """Throughput (batch, ``threads``), latency and refill (one thread) per (checkpoint, backend),
+    in alternating rounds so that a busy machine slows every one alike; medians of rounds."""
+    samplers = {run: TrajectorySampler.from_checkpoint(run[0], backend=run[1]) for run in runs}
     for sampler in samplers.values():  # warm-up
         sampler.sample("car-left-normal", n=64, seed=0)
-    measured = {name: {"throughput": [], "latency": [], "refill": []} for name in names}
+    measured = {run: {"throughput": [], "latency": [], "refill": []} for run in runs}
     for _ in range(rounds):
-        for name, sampler in samplers.items():
-            torch.set_num_threads(threads)
-            measured[name]["throughput"].append(sampling_throughput(sampler, BATCH))
-            torch.set_num_threads(1)
-            measured[name]["latency"].append(call_ms(sampler, 1, repeats))
-            measured[name]["refill"].append(call_ms(sampler, 4, repeats))
-    return {
-        name: {
-            "settings": samplers[name].checkpoint.config.get("sampling", {}),
-            f"trajectories_per_s_batch{BATCH}_threads{threads}": round(float(np.median(m["throughput"]))),
-            "one_trajectory_ms_threads1": round(float(np.median(m["latency"])), 2),
-            "bank_refill_of_4_ms_threads1": round(float(np.median(m["refill"])), 2),
+        for run, sampler in samplers.items():
+            sampler.set_num_threads(threads)
+            measured[run]["throughput"].append(sampling_throughput(sampler, BATCH))
+            sampler.set_num_threads(1)
+            measured[run]["latency"].append(call_ms(sampler, 1, repeats))
+            measured[run]["refill"].append(call_ms(sampler, 4, repeats))
+    report: dict = {}
+    for (name, backend), m in measured.items():
+        entry = report.setdefault(
+            name, {"settings": samplers[name, backend].checkpoint.config.get("sampling", {})}
+        )
+        entry[backend] = {
+            THROUGHPUT: round(float(np.median(m["throughput"]))),
+            LATENCY: round(float(np.median(m["latency"])), 2),
+            REFILL: round(float(np.median(m["refill"])), 2),
         }
-        for name, m in measured.items()
-    }
+    for entry in report.values():
+        if "numpy" in entry and "torch" in entry:
+            numpy, torch_ = entry["numpy"], entry["torch"]
+            entry["numpy_speed-up_over_torch"] = {
+                THROUGHPUT: round(numpy[THROUGHPUT] / torch_[THROUGHPUT], 2),
+                LATENCY: round(torch_[LATENCY] / numpy[LATENCY], 2),
+                REFILL: round(torch_[REFILL] / numpy[REFILL], 2),
+            }
+    return report
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    parser.add_argument(
+        "--threads", type=int, default=2, help="CPU threads of training and of the batch throughput"
+    )
     parser.add_argument("--quick", action="store_true", help="fewer repeats (a smoke test)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -121,24 +138,23 @@ def main() -> None:
         "transfusor": round(training_throughput("transfusor", False, train_steps)),
         "cvae": round(training_throughput("cvae", False, train_steps)),
     }
-    names = list(dict.fromkeys([DEFAULT_CHECKPOINT, *SHIPPED]))
-    names.remove("transfusor_paper")  # the same network as transfusor, slower settings
+    # transfusor_paper: the same network as transfusor, slower settings
+    runs = [(name, backend) for name in (DEFAULT_CHECKPOINT, "transfusor_distilled") for backend in BACKENDS]
     speeds = sampler_speeds(
-        names, rounds=1 if args.quick else 3, repeats=5 if args.quick else 20, threads=args.threads
+        [*runs, ("cvae", "torch")],
+        rounds=1 if args.quick else 3,
+        repeats=5 if args.quick else 20,
+        threads=args.threads,
     )
     report["sampling"] = speeds
-    default = speeds[DEFAULT_CHECKPOINT]
+    default = speeds[DEFAULT_CHECKPOINT][BACKENDS[0]]
+    throughput = default[THROUGHPUT]
     report["targets"] = {
-        f"default ({DEFAULT_CHECKPOINT}) >= {TARGET_THROUGHPUT:g} trajectories/s, batch {BATCH}, "
-        f"{args.threads} threads": default[f"trajectories_per_s_batch{BATCH}_threads{args.threads}"]
-        >= TARGET_THROUGHPUT,
-        f"default <= {TARGET_LATENCY_MS:g} ms for one trajectory, 1 thread": default[
-            "one_trajectory_ms_threads1"
-        ]
+        f"default ({DEFAULT_CHECKPOINT}, {BACKENDS[0]}) >= {TARGET_THROUGHPUT:g} trajectories/s, "
+        f"batch {BATCH}, {args.threads} threads": throughput >= TARGET_THROUGHPUT,
+        f"default <= {TARGET_LATENCY_MS:g} ms for one trajectory, 1 thread": default[LATENCY]
         <= TARGET_LATENCY_MS,
-        f"default <= {TARGET_REFILL_MS:g} ms for a bank refill of 4, 1 thread": default[
-            "bank_refill_of_4_ms_threads1"
-        ]
+        f"default <= {TARGET_REFILL_MS:g} ms for a bank refill of 4, 1 thread": default[REFILL]
         <= TARGET_REFILL_MS,
     }
     walls = {}

@@ -116,7 +116,8 @@ def main() -> None:
     report["data ceiling (training split)"] = summary(
         train.positions[chosen], train.labels[chosen], reference
     )
-    sampler = TrajectorySampler.from_checkpoint(args.checkpoint)
+    # torch: it drives the torch denoiser step by step, and the README's figures are torch's stream
+    sampler = TrajectorySampler.from_checkpoint(args.checkpoint, backend="torch")
     results = {}
     for name in args.variants:
         label, options = VARIANTS[name]
@@ -132,7 +133,7 @@ def main() -> None:
             sampler, classes, speeds, 10
         )
     for extra in args.extra:
-        other = TrajectorySampler.from_checkpoint(extra)
+        other = TrajectorySampler.from_checkpoint(extra, backend="torch")
         positions = other.sample(labels, initial_speed=speeds if other.speed_conditioned else None, seed=0)
         report[extra] = summary(positions, classes, reference)
     print(json.dumps(report, indent=2))

@@ -18,18 +18,19 @@ import numpy as np
 from transfusor_env.generation.schedule import DiffusionConfig, Schedule
 from transfusor_env.model.numpy_transfusor import NumpyTransfusor
 
-# Rows of a model batch per worker: small enough that a chunk's activations stay in the CPU's cache.
-CHUNK = 64
+# Rows of a model batch run at once: few enough that a chunk's activations stay in the CPU's caches
+# (measured: chunks of 32 run a batch of 512 in 0.6 of the time one batch of 512 takes, one thread).
+CHUNK = 32
 
 
 class NumpyDiffusion:
     """The samplers of one numpy denoiser.
 
     The denoiser's step terms are computed once per timestep and kept, so repeated sampling calls
-    spend their time in the network's x-dependent part only. With ``threads`` > 1 a large model
-    batch is split in chunks of :data:`CHUNK` rows that as many worker threads run at once, each
-    on a one-thread BLAS: numpy's element-wise operations (norms, softmax, activations) use one
-    thread, so splitting the batch, not BLAS's threads, is what makes them run in parallel.
+    spend their time in the network's x-dependent part only. A large model batch runs in chunks of
+    :data:`CHUNK` rows; with ``threads`` > 1, as many worker threads run chunks at once, each on a
+    one-thread BLAS: numpy's element-wise operations (norms, softmax, activations) use one thread,
+    so splitting the batch, not BLAS's threads, is what makes them run in parallel.
 
     :param model: the denoiser
     :param config: the forward process it was trained with
@@ -59,17 +60,20 @@ class NumpyDiffusion:
         self._pool = ThreadPoolExecutor(self._threads) if self._threads > 1 else None
 
     def denoise(self, x: np.ndarray, terms: np.ndarray) -> np.ndarray:
-        """The denoiser on a batch, in parallel chunks when it is large (see the class)."""
-        if self._pool is None or len(x) < 2 * CHUNK:
+        """The denoiser on a batch, in chunks when it is large (see the class)."""
+        if len(x) <= CHUNK:
             return self.model.denoise(x, terms)
+        starts = range(0, len(x), CHUNK)
+
+        def chunk(start: int) -> np.ndarray:
+            return self.model.denoise(x[start : start + CHUNK], terms[start : start + CHUNK])
+
+        if self._pool is None:
+            return np.concatenate([chunk(start) for start in starts])
         from threadpoolctl import threadpool_limits
 
-        starts = range(0, len(x), CHUNK)
         with threadpool_limits(limits=1, user_api="blas"):
-            parts = self._pool.map(
-                lambda i: self.model.denoise(x[i : i + CHUNK], terms[i : i + CHUNK]), starts
-            )
-            return np.concatenate(list(parts))
+            return np.concatenate(list(self._pool.map(chunk, starts)))
 
     def step_terms(self, timestep: int) -> np.ndarray:
         """(terms,) the denoiser's step terms at a timestep, computed on first use and kept."""

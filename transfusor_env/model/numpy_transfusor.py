@@ -99,11 +99,35 @@ def _silu(x: np.ndarray) -> np.ndarray:
 
 
 def _layer_norm(h: np.ndarray, weight: np.ndarray, bias: np.ndarray) -> np.ndarray:
-    h = h - h.mean(axis=-1, keepdims=True)
-    h *= 1.0 / np.sqrt(np.square(h).mean(axis=-1, keepdims=True) + np.float32(LAYER_NORM_EPS))
+    """Layer norm of (rows, width), in place: ``h`` is a temporary of the caller's."""
+    scale = np.float32(1.0 / h.shape[-1])
+    mean = np.add.reduce(h, axis=-1, keepdims=True)
+    mean *= scale
+    h -= mean
+    variance = np.add.reduce(np.square(h), axis=-1, keepdims=True)
+    variance *= scale
+    variance += np.float32(LAYER_NORM_EPS)
+    h /= np.sqrt(variance, out=variance)
     h *= weight
     h += bias
     return h
+
+
+def _softmax(scores: np.ndarray) -> np.ndarray:
+    """Softmax over the last axis, in place.
+
+    Without subtracting each row's maximum first, which on the 15-wide rows costs as much as the
+    exponential: that changes no result unless a row overflows or underflows, which the row
+    sums show, and then it is done.
+    """
+    exponentials = np.exp(scores)
+    totals = np.add.reduce(exponentials, axis=-1, keepdims=True)
+    if not np.isfinite(totals).all() or totals.min() < np.float32(1e-30):
+        scores -= scores.max(axis=-1, keepdims=True)
+        exponentials = np.exp(scores, out=scores)
+        totals = np.add.reduce(exponentials, axis=-1, keepdims=True)
+    exponentials /= totals
+    return exponentials
 
 
 class NumpyTransfusor:
@@ -221,10 +245,7 @@ class NumpyTransfusor:
             qkv = h @ qkv_w
             qkv += qkv_b
             q, k, v = qkv.reshape(batch, tokens, 3, heads, width // heads).transpose(2, 0, 3, 1, 4)
-            scores = q @ k.transpose(0, 1, 3, 2)
-            scores -= scores.max(axis=-1, keepdims=True)
-            np.exp(scores, out=scores)
-            scores /= scores.sum(axis=-1, keepdims=True)
+            scores = _softmax(q @ k.transpose(0, 1, 3, 2))
             attended = (scores @ v).transpose(0, 2, 1, 3).reshape(rows, width)
             attended = attended @ out_w
             attended += out_b
