@@ -14,7 +14,8 @@ Prints one JSON document (and writes it with --out):
   this tree against the tree of ``--before`` (the last commit before the accelerated core),
   alternating (target: >= 2x);
 - ``first_reset_s`` (target <= 3 s after imports) and ``peak_rss_mb`` of 100 steps per env in a
-  fresh process (target: <= 300 MB above highway-env's).
+  fresh process (target: <= 250 MB above highway-env's), and whether that process imported torch
+  (the run time samples with the numpy backend and should not).
 
 Usage: python benchmarks/bench_env.py [--steps 40] [--fast-steps 300] [--rounds 4]
        [--scaling-steps 60] [--parity-seeds 10] [--parity-steps 200] [--dqn-steps 2000]
@@ -56,7 +57,6 @@ FIRST_RESET = """
 import time, sys
 start = time.perf_counter()
 import gymnasium as gym, highway_env, transfusor_env
-{preload}
 imported = time.perf_counter()
 env = gym.make("TransfusorHighway-v0")
 env.reset(seed=0)
@@ -66,6 +66,7 @@ print(time.perf_counter() - imported, imported - start)
 # Peak RSS from /proc (VmHWM): getrusage's ru_maxrss survives exec, so a child would report the
 # benchmark's own peak.
 MEMORY = """
+import sys
 import gymnasium as gym, highway_env, transfusor_env
 env = gym.make({env_id!r}, config={config!r})
 env.reset(seed=0)
@@ -74,7 +75,7 @@ for step in range(100):
     if terminated or truncated:
         env.reset()
 status = open("/proc/self/status").read()
-print(int(status.split("VmHWM:")[1].split()[0]) / 1024)
+print(int(status.split("VmHWM:")[1].split()[0]) / 1024, int("torch" in sys.modules))
 """
 
 DQN = """
@@ -147,8 +148,7 @@ def scaling_section(args) -> dict:
             max(2, args.rounds // 2),
         )
     growth = {
-        name: round(table[20][name] / table[100][name], 2)
-        for name in (base, ours, f"{ours} enabled=False")
+        name: round(table[20][name] / table[100][name], 2) for name in (base, ours, f"{ours} enabled=False")
     }
     return {
         "by_vehicles": table,
@@ -296,12 +296,11 @@ def main() -> int:
     if "dqn" not in skip:
         report["dqn_training"] = dqn_section(args)
     if "reset" not in skip:
-        after_imports = run_python(FIRST_RESET.format(preload="import torch"))[0]
-        cold_reset, cold_imports = run_python(FIRST_RESET.format(preload=""))
+        # The environment samples on the numpy backend: its first reset imports no torch.
+        after_imports, imports = run_python(FIRST_RESET)
         report["first_reset_s"] = {
             "after_imports": round(after_imports, 2),
-            "cold_including_torch_import": round(cold_reset, 2),
-            "imports_before_make": round(cold_imports, 2),
+            "imports_before_make": round(imports, 2),
         }
     if "memory" not in skip:
         runs = {
@@ -309,9 +308,11 @@ def main() -> int:
             "TransfusorHighway-v0": ("TransfusorHighway-v0", {}),
             "TransfusorHighway-v0 enabled=False": ("TransfusorHighway-v0", DISABLED),
         }
-        memory = {name: run_python(MEMORY.format(env_id=e, config=c))[0] for name, (e, c) in runs.items()}
+        measured = {name: run_python(MEMORY.format(env_id=e, config=c)) for name, (e, c) in runs.items()}
+        memory = {name: rss for name, (rss, _) in measured.items()}
         report["peak_rss_mb"] = {k: round(v, 1) for k, v in memory.items()}
         report["rss_above_highway_env_mb"] = round(memory["TransfusorHighway-v0"] - memory["highway-v0"], 1)
+        report["imported_torch"] = {name: bool(torch) for name, (_, torch) in measured.items()}
     text = json.dumps(report, indent=2)
     print(text)
     if args.out is not None:
