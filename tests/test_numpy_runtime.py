@@ -237,3 +237,13 @@ def test_the_environment_and_the_sampler_import_no_torch():
     )
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip().splitlines()[-1] == "False"
+
+
+def test_softmax_survives_rows_that_would_overflow_or_underflow():
+    from transfusor_env.model.numpy_transfusor import _softmax
+
+    rng = np.random.default_rng(0)
+    for offset in (0.0, 200.0, -200.0):  # plain, exp overflows, every exp underflows
+        scores = (rng.standard_normal((2, 3, 15, 15)) * 5 + offset).astype(np.float32)
+        expected = torch.softmax(torch.from_numpy(scores), dim=-1).numpy()
+        np.testing.assert_allclose(_softmax(scores.copy()), expected, rtol=1e-5, atol=1e-7)

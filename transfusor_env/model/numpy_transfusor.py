@@ -25,6 +25,7 @@ import numpy as np
 from transfusor_env.model.configs import TransfusorConfig
 
 LAYER_NORM_EPS = 1e-5  # torch.nn.TransformerEncoderLayer's default
+EXP_SAFE = 80.0  # float32 exp overflows above 88.7
 FUSED = ("fusion", "reduce1", "reduce2")  # the condition-induced layers, input to output
 
 
@@ -117,16 +118,18 @@ def _softmax(scores: np.ndarray) -> np.ndarray:
     """Softmax over the last axis, in place.
 
     Without subtracting each row's maximum first, which on the 15-wide rows costs as much as the
-    exponential: that changes no result unless a row overflows or underflows, which the row
-    sums show, and then it is done.
+    exponential: that changes no result unless a row would overflow (the whole array's maximum,
+    a cheap reduction, says so) or underflow (its sum says so), and then it is done.
     """
-    exponentials = np.exp(scores)
-    totals = np.add.reduce(exponentials, axis=-1, keepdims=True)
-    if not np.isfinite(totals).all() or totals.min() < np.float32(1e-30):
-        scores -= scores.max(axis=-1, keepdims=True)
-        exponentials = np.exp(scores, out=scores)
+    if scores.max() < EXP_SAFE:
+        exponentials = np.exp(scores)
         totals = np.add.reduce(exponentials, axis=-1, keepdims=True)
-    exponentials /= totals
+        if totals.min() >= np.float32(1e-30):
+            exponentials /= totals
+            return exponentials
+    scores -= scores.max(axis=-1, keepdims=True)
+    exponentials = np.exp(scores, out=scores)
+    exponentials /= np.add.reduce(exponentials, axis=-1, keepdims=True)
     return exponentials
 
 
@@ -168,11 +171,12 @@ class NumpyTransfusor:
         self._class_weight = np.ascontiguousarray(condition_weight[: config.class_dim])
         self._step_weight = np.ascontiguousarray(condition_weight[step_rows])
         self._speed_weight = np.ascontiguousarray(condition_weight[step_rows.stop :])
+        condition_gate = config.gate == "condition"
         outputs = [w.shape[1] for w, _ in self._layers]
-        edges = np.cumsum([0, *outputs, *outputs]) if config.gate == "condition" else np.cumsum([0, *outputs])
-        self._gate_width = int(edges[len(FUSED)]) if config.gate == "condition" else 0
-        spans = [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True)]
-        self._gate_spans = spans[: len(FUSED)] if config.gate == "condition" else None
+        edges = np.cumsum([0, *outputs, *outputs] if condition_gate else [0, *outputs])
+        spans = [slice(int(start), int(stop)) for start, stop in zip(edges[:-1], edges[1:], strict=True)]
+        self._gate_spans = spans[: len(FUSED)] if condition_gate else None
+        self._gate_width = spans[len(FUSED) - 1].stop if condition_gate else 0
         self._bias_spans = spans[-len(FUSED) :]
         scale = np.ones(3 * config.width, dtype=np.float32)
         scale[: config.width] = 1.0 / math.sqrt(config.width // config.heads)  # q: the 1/sqrt(d) folded in
@@ -233,8 +237,7 @@ class NumpyTransfusor:
             gates = _sigmoid(terms[:, : self._gate_width])
         h = x.reshape(rows, channels) @ self._input[0]
         h += self._input[1]
-        for layer, (w, b) in enumerate(self._layers[:1]):
-            h = self._fuse(layer, h, w, b, terms, gates, batch)
+        h = self._fuse(0, h, terms, gates, batch)
         h = (h.reshape(batch, tokens, -1) + self._position).reshape(rows, -1)
         heads = self.config.heads
         width = self.config.width
@@ -258,14 +261,12 @@ class NumpyTransfusor:
             out += f2_b
             out += h
             h = _layer_norm(out, n2_w, n2_b)
-        for layer, (w, b) in enumerate(self._layers[1:], start=1):
-            h = self._fuse(layer, h, w, b, terms, gates, batch)
-            if layer == 1:
-                h = _silu(h)
-        return h.reshape(batch, tokens, channels)
+        h = _silu(self._fuse(1, h, terms, gates, batch))
+        return self._fuse(2, h, terms, gates, batch).reshape(batch, tokens, channels)
 
-    def _fuse(self, layer, h, weight, bias, terms, gates, batch) -> np.ndarray:
-        """A condition-induced layer on (batch * tokens, in) rows."""
+    def _fuse(self, layer: int, h: np.ndarray, terms: np.ndarray, gates, batch: int) -> np.ndarray:
+        """The condition-induced layer ``FUSED[layer]`` on (batch * tokens, in) rows."""
+        weight, bias = self._layers[layer]
         out = h @ weight
         out += bias
         out = out.reshape(batch, -1, weight.shape[1])
