@@ -24,9 +24,12 @@ def test_default_is_the_speed_conditioned_transfusor():
 def test_shipped_configs_record_how_they_were_trained():
     for name in SHIPPED:
         training = read_config(name)["training"]
-        # Training within 30 minutes; a distilled student's rounds within 45 (on top of its teacher's).
-        budget = 45 * 60 if "distillation" in training else 30 * 60
-        assert training["finished"] and training["wall_time_s"] < budget
+        # Trained on a recorded time budget and within it (a distilled student: a budget per round),
+        # allowing for the epoch or iteration under way when the budget ran out.
+        rounds = len((training.get("distillation") or {}).get("rounds", [])) or 1
+        minutes = training["options"]["minutes"]
+        assert training["finished"] and minutes is not None, name
+        assert training["wall_time_s"] <= rounds * minutes * 60 + 60, name
         # A distilled student records its distillation rounds where a trained model has epochs.
         for key in (
             "command",

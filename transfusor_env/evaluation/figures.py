@@ -262,12 +262,9 @@ def write_figures(
 
     label = str(Label.parse(label))
     out = Path(out)
-    # Load the checkpoints first: a bad one fails before any figure is drawn. On the torch
-    # backend, whose random stream drew the published figures.
-    diffusion_sampler = (
-        None if transfusor is None else TrajectorySampler.from_checkpoint(transfusor, backend="torch")
-    )
-    cvae_sampler = TrajectorySampler.from_checkpoint(cvae, backend="torch") if cvae is not None else None
+    # Load the checkpoints first: a bad one fails before any figure is drawn.
+    diffusion_sampler = None if transfusor is None else TrajectorySampler.from_checkpoint(transfusor)
+    cvae_sampler = TrajectorySampler.from_checkpoint(cvae) if cvae is not None else None
     if diffusion_sampler is not None and diffusion_sampler.kind == "cvae":
         raise ValueError(f"{transfusor} is a CVAE checkpoint; figures 6 and 8 need a diffusion one")
     written = {

@@ -481,10 +481,10 @@ def evaluate(
     protocol = protocol or Protocol()
     if not checkpoints:
         raise ValueError("give at least one checkpoint folder or shipped name")
-    # Load every checkpoint first, so that a bad one fails before minutes of evaluation. On the
-    # torch backend: the published evaluation figures were drawn from torch's random stream.
+    # Load every checkpoint first, so that a bad one fails before minutes of evaluation. Each on
+    # its default backend: what the environments and from_checkpoint() users sample.
     samplers = {
-        name: TrajectorySampler.from_checkpoint(path, backend="torch")
+        name: TrajectorySampler.from_checkpoint(path)
         for name, path in zip(model_names(checkpoints), checkpoints, strict=True)
     }
     report = EvaluationReport(
