@@ -27,11 +27,13 @@ from transfusor_env.generation.sampler import TrajectorySampler
 THRESHOLD = "1.0"
 
 
-def evaluate_snapshot(checkpoint: str, sampler_name: str, test, protocol: Protocol) -> dict:
+def evaluate_snapshot(checkpoint: str, sampler_name: str, steps: int, test, protocol: Protocol) -> dict:
     """Mean c1/c2 at 1.0 m, control and realism of one snapshot sampled with one sampler."""
     sampler = TrajectorySampler.from_checkpoint(checkpoint)
-    # The snapshot keeps its weights and guidance; only the sampling algorithm changes.
+    # The snapshot keeps its weights and guidance; only the sampling algorithm (and, but for
+    # ddpm, which takes all K, its step count) changes.
     sampler.default_sampler = sampler_name
+    sampler.default_steps = steps
     result = evaluate_sampler(sampler, test, None, protocol, sweep=False)
     return {
         "checkpoint": checkpoint,
@@ -61,7 +63,7 @@ def plot(results: list[dict], ceiling: dict, references: list[dict], path: Path)
         for reference in references:
             axis.scatter([reference["epochs"]], [reference[key]], marker="*", s=140, zorder=3,
                          color=colours[reference["sampler"]],
-                         label=f"shipped ({reference['sampler']}, 15-min budget)")  # fmt: skip
+                         label=f"shipped ({reference['sampler']})")  # fmt: skip
         axis.axhline(ceiling[key], color="gray", linestyle="--", label="data ceiling")
         axis.set(xlabel="epochs", title=f"mean {key} at ADE {THRESHOLD} m", ylim=(0, 1))
     axes[0].legend(fontsize=8)
@@ -77,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reference", default="transfusor_paper", help="a shipped checkpoint to mark")
     parser.add_argument("--json", required=True, help="results file (read first: known results are kept)")
     parser.add_argument("--figure", default=None, help="coverage-vs-epochs plot")
+    parser.add_argument("--steps", type=int, default=10, help="steps of the samplers but ddpm")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -90,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         for sampler_name in args.samplers:
             if (checkpoint, sampler_name) in known:
                 continue
-            row = evaluate_snapshot(checkpoint, sampler_name, test, protocol)
+            row = evaluate_snapshot(checkpoint, sampler_name, args.steps, test, protocol)
             document["references" if checkpoint == args.reference else "results"].append(row)
             print(json.dumps(row), flush=True)
             atomic_write_text(path, json.dumps(document, indent=2) + "\n")
