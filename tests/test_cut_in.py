@@ -123,3 +123,17 @@ def test_scenario_mix_and_ranges_are_drawn_from_the_environments_generator():
 def test_bad_scenario_is_a_clear_error(scenario, message):
     with pytest.raises(ValueError, match=message):
         make(**scenario)
+
+
+@pytest.mark.parametrize(("ego_speed", "relative_speed"), [(25.0, -20.0), (8.0, -5.0)])
+def test_every_label_cuts_in_from_slow_traffic(ego_speed, relative_speed):
+    """The grid's slowest cutter (5 m/s) and a jam's (3 m/s): a gentle lane change there moves a few
+    centimetres in its sampled 6 s, and the tail completes it; none is refused as degenerate."""
+    for label in CUT_IN_LABELS:
+        env = make(label=label, ego_speed=ego_speed, relative_speed=relative_speed, gap=20.0)
+        for seed in range(3):
+            env.reset(seed=seed)
+            cutter = env.unwrapped.cutter
+            assert cutter.speed == pytest.approx(ego_speed + relative_speed)
+            if label != "highway-env":
+                assert cutter.manoeuvre.target_lane_index == env.unwrapped.vehicle.lane_index

@@ -170,11 +170,14 @@ class LaneChangePlanner:
 
         A speed-conditioned draw is within half a speed bin of it already; a labels-only
         checkpoint's trajectory keeps its shape and takes the vehicle's speed. Degenerate samples
-        (not moving forward, or not moving 0.3 m toward the label's side) are refused.
+        (not moving forward, or ending no further toward the label's side than they began) are
+        refused. A sample that moves only a little toward it is kept: in slow traffic a gentle
+        lane change covers a few centimetres in its 6 s (car-right-less at 3 m/s: 4 cm, median),
+        and :func:`~transfusor_env.envs.vehicles.complete_lane_change` carries it to the lane.
         """
         sampled_speed = trajectory[0, 0] / TIME_STEP
         toward = trajectory[-1, 1] * (1 if direction == "left" else -1)
-        if sampled_speed <= 0.5 or toward < 0.3 or speed <= 0.5:
+        if sampled_speed <= 0.5 or toward <= 0.0 or speed <= 0.5:
             return None
         scaled = trajectory.copy()
         scaled[:, 0] *= speed / sampled_speed
