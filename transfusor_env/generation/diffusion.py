@@ -132,13 +132,11 @@ class Diffusion:
         plan = self.schedule.sampling_plan(sampler, steps, record_steps)
         num_steps = self.config.num_steps
         batch = class_index.shape[0]
-        tokens, channels = model.config.tokens, model.config.channels
+        shape = (batch, model.config.tokens, model.config.channels)
         if initial_noise is None:
-            x = torch.randn((batch, tokens, channels), generator=generator)
-        elif initial_noise.shape != (batch, tokens, channels):
-            raise ValueError(
-                f"initial_noise has shape {tuple(initial_noise.shape)}, expected {(batch, tokens, channels)}"
-            )
+            x = torch.randn(shape, generator=generator)
+        elif initial_noise.shape != shape:
+            raise ValueError(f"initial_noise has shape {tuple(initial_noise.shape)}, expected {shape}")
         else:
             x = initial_noise.float()
         recorded = {num_steps: x.clone()} if num_steps in record_steps else {}
@@ -147,15 +145,9 @@ class Diffusion:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bfloat16"):
             for i, t in enumerate(plan.timesteps):
                 noise = self.guided_noise(model, x, steps_tensor[t], class_index, speed, guidance).float()
-                denoised = (x - plan.noise[i] * noise) / plan.signal[i]
-                update = plan.denoised[i] * denoised
-                if plan.keep[i]:
-                    update = update + plan.keep[i] * x
-                if plan.previous[i]:
-                    update = update + plan.previous[i] * denoised_before
-                if plan.fresh[i]:
-                    update = update + plan.fresh[i] * torch.randn(x.shape, generator=generator)
-                x, denoised_before = update, denoised
+                x, denoised_before = plan.update(
+                    i, x, noise, denoised_before, lambda: torch.randn(shape, generator=generator)
+                )
                 if t in record_steps:
                     # after the step at timestep t the sample is the paper's x_t
                     recorded[t] = x.clone()

@@ -1,8 +1,9 @@
 """Sampling the numpy denoiser: the torch loop (:meth:`~transfusor_env.generation.diffusion.Diffusion.sample`)
 without torch.
 
-The same plans (:class:`~transfusor_env.generation.schedule.Schedule`), the same update and the
-same classifier-free guidance (guidance 1 is one conditional pass, 0 one unconditional pass,
+The same plans (:class:`~transfusor_env.generation.schedule.Schedule`), the same update (one
+method of the plan, :meth:`~transfusor_env.generation.schedule.SamplerPlan.update`, serves both
+loops) and the same classifier-free guidance (guidance 1 is one conditional pass, 0 one unconditional pass,
 otherwise the conditional and unconditional passes run as one batch); the initial and the fresh
 noise come from a ``numpy.random.Generator`` (float32 ``standard_normal``), so a seed gives other
 samples than on the torch loop, which draws from a ``torch.Generator``, but the same ones on every
@@ -148,15 +149,9 @@ class NumpyDiffusion:
         denoised_before = None
         for i, t in enumerate(plan.timesteps):
             noise = self.guided_noise(x, terms + self.step_terms(t), guidance)
-            denoised = (x - plan.noise[i] * noise) / plan.signal[i]
-            update = plan.denoised[i] * denoised
-            if plan.keep[i]:
-                update += plan.keep[i] * x
-            if plan.previous[i]:
-                update += plan.previous[i] * denoised_before
-            if plan.fresh[i]:
-                update += plan.fresh[i] * rng.standard_normal(shape, dtype=np.float32)
-            x, denoised_before = update, denoised
+            x, denoised_before = plan.update(
+                i, x, noise, denoised_before, lambda: rng.standard_normal(shape, dtype=np.float32)
+            )
             if t in record_steps:
                 # after the step at timestep t the sample is the paper's x_t
                 recorded[t] = x.copy()

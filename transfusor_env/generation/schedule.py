@@ -30,6 +30,7 @@ Step indexing: timestep t = 0..K-1 is the paper's step k = t + 1; the model sees
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -154,6 +155,26 @@ class SamplerPlan:
 
     def __len__(self) -> int:
         return len(self.timesteps)
+
+    def update(self, i: int, x, noise, denoised_before, fresh_noise: Callable[[], object]) -> tuple:
+        """(the sample after call i, call i's denoised estimate), on arrays of either backend.
+
+        :param i: the call's index in the plan
+        :param x: the current sample (numpy array or torch tensor)
+        :param noise: the (guided) noise the denoiser predicted for it
+        :param denoised_before: the previous call's denoised estimate (None at the first call)
+        :param fresh_noise: draws standard normal noise of x's shape, called only where the
+            sampler adds some
+        """
+        denoised = (x - self.noise[i] * noise) / self.signal[i]
+        update = self.denoised[i] * denoised
+        if self.keep[i]:
+            update = update + self.keep[i] * x
+        if self.previous[i]:
+            update = update + self.previous[i] * denoised_before
+        if self.fresh[i]:
+            update = update + self.fresh[i] * fresh_noise()
+        return update, denoised
 
 
 def max_steps(sampler: str, num_steps: int) -> int:
