@@ -11,7 +11,7 @@ from diffusers import DDIMScheduler, DDPMScheduler, DPMSolverMultistepScheduler
 from tiny_models import TINY
 
 from transfusor_env.generation.diffusion import Diffusion, DiffusionConfig
-from transfusor_env.generation.schedule import SAMPLERS, make_plan
+from transfusor_env.generation.schedule import make_plan
 from transfusor_env.model import Transfusor, TransfusorConfig
 
 
@@ -106,9 +106,3 @@ def test_plans_are_computed_once_and_validated():
         assert len(set(plan.timesteps)) == 99 and all(np.isfinite(plan.denoised + plan.previous))
     with pytest.raises(ValueError, match="all 100 steps"):
         make_plan(diffusion.alphas_cumprod, "ddpm", 10)
-
-
-def test_the_cli_spells_the_samplers_as_the_schedule_does():
-    from transfusor_env.cli import TRAIN_SAMPLERS
-
-    assert sorted(TRAIN_SAMPLERS) == sorted(SAMPLERS)

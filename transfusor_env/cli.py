@@ -8,6 +8,8 @@ import sys
 import zipfile
 from collections.abc import Sequence
 
+from transfusor_env.generation.schedule import SAMPLERS
+
 
 def _print_json(document: object) -> None:
     json.dump(document, sys.stdout, indent=2)
@@ -124,11 +126,6 @@ def _run_stats(args: argparse.Namespace) -> int:
 # --- model commands ------------------------------------------------------------------------
 
 
-# generation.schedule.SAMPLERS, spelt out so that the CLI does not import the generation package
-# for every command (tests/test_cli.py checks that the two agree).
-TRAIN_SAMPLERS = ("ddpm", "ddim", "dpmsolver++", "sde-dpmsolver++")
-
-
 def _add_train(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser("train", help="train the Transfusor or the CVAE baseline")
     parser.add_argument("--data", required=True, help="lane-change dataset npz (training split)")
@@ -163,7 +160,7 @@ def _add_train(commands: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--sampler",
-        choices=TRAIN_SAMPLERS,
+        choices=SAMPLERS,
         default="dpmsolver++",
         help="the checkpoint's default sampler (10 steps, or ddpm's all; guidance 2)",
     )
