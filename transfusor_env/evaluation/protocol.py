@@ -39,6 +39,7 @@ from transfusor_env.evaluation.coverage import (
 )
 from transfusor_env.evaluation.realism import (
     FEATURES,
+    class_mean,
     controllability,
     data_controllability,
     feasibility,
@@ -199,11 +200,6 @@ SPEED_BANDS: tuple[tuple[str, float, float], ...] = (
 )
 
 
-def _class_mean(values: list[float | None]) -> float | None:
-    present = [value for value in values if value is not None]
-    return float(np.mean(present)) if present else None
-
-
 def speed_bands(
     positions: np.ndarray, classes: np.ndarray, reference: LaneChangeDataset, protocol: Protocol
 ) -> list[SpeedBand]:
@@ -249,7 +245,7 @@ def speed_bands(
                 c2={key: mean["c2"] for key, mean in means.items()},
                 direction_accuracy=None if control is None else control.direction_accuracy,
                 aggressiveness_accuracy=None if control is None else control.aggressiveness_accuracy,
-                wasserstein={feature: _class_mean([row[feature] for row in w1]) for feature in FEATURES},
+                wasserstein={feature: class_mean([row[feature] for row in w1]) for feature in FEATURES},
             )
         )
     return bands

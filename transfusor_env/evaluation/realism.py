@@ -97,6 +97,15 @@ def features(positions: np.ndarray, time_step: float = TIME_STEP) -> dict[str, n
     }
 
 
+def class_mean(values: Sequence[float | None]) -> float | None:
+    """The mean over the classes that have a value (None, "n/a", where none has).
+
+    :param values: one value per class, None where the class has none
+    """
+    present = [value for value in values if value is not None]
+    return float(np.mean(present)) if present else None
+
+
 def wasserstein_by_class(
     generated: np.ndarray,
     generated_labels: Sequence[str | int] | np.ndarray,

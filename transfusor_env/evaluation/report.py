@@ -5,10 +5,8 @@ from __future__ import annotations
 import csv
 import io
 
-import numpy as np
-
 from transfusor_env.evaluation.protocol import SPEED_BANDS
-from transfusor_env.evaluation.realism import FEATURES
+from transfusor_env.evaluation.realism import FEATURES, class_mean
 from transfusor_env.evaluation.results import CoverageSummary, EvaluationReport, Measures
 from transfusor_env.evaluation.targets import TARGET_THRESHOLD
 from transfusor_env.labels import LABELS, Label
@@ -21,8 +19,8 @@ def _cell(value: float | None) -> str:
 
 
 def _cell_mean(values: list[float | None], digits: int = 3) -> str:
-    present = [v for v in values if v is not None]
-    return f"{np.mean(present):.{digits}f}" if present else "n/a"
+    mean = class_mean(values)
+    return "n/a" if mean is None else f"{mean:.{digits}f}"
 
 
 def _coverages(report: EvaluationReport) -> dict[str, CoverageSummary]:
