@@ -114,7 +114,6 @@ class _Scene:
     carriageway: int
     origin: int
     target: int
-    wave: SpeedWave | None  # a congested recording's stop-and-go wave
 
 
 @dataclass(frozen=True)
@@ -155,7 +154,7 @@ class SceneBuilder:
         settings, rng = self.settings, self.rng
         carriageway = UPPER if rng.random() < settings.upper_share else LOWER
         origin, target = _scene_lanes(vehicle_type, direction, self.road.n_lanes, rng)
-        scene = _Scene(number, vehicle_type, direction, carriageway, origin, target, self.wave)
+        scene = _Scene(number, vehicle_type, direction, carriageway, origin, target)
         changer = self._add_changer(scene, partial)
         leader = -1
         if rng.random() < settings.leader_share:
@@ -170,16 +169,16 @@ class SceneBuilder:
         shift = abs(centres[scene.origin] - centres[scene.target])
         shift = shift if scene.direction == "left" else -shift
         profile = settings.profiles[scene.vehicle_type, scene.direction]
-        draws = sample_changers(profile, 1, settings, rng, congested=scene.wave is not None)
+        draws = sample_changers(profile, 1, settings, rng, congested=self.wave is not None)
         view_time = settings.section_length / draws.speed[0]
-        since_entry = self._time_in_view_before_cbt(view_time, partial, scene.wave)
-        if scene.wave is None:
+        since_entry = self._time_in_view_before_cbt(view_time, partial)
+        if self.wave is None:
             s, v = kinematic(draws.speed * since_entry, draws.speed, draws.acceleration, grid)
             lateral, lateral_speed = changer_lateral(draws, np.array([shift]), grid)
         else:
-            s, v = wave_motion(draws.speed * since_entry, draws.speed, scene.wave, grid)
-            lateral, lateral_speed = changer_lateral(draws, np.array([shift]), scene.wave.clock(grid))
-            lateral_speed = lateral_speed * scene.wave.factor(grid)
+            s, v = wave_motion(draws.speed * since_entry, draws.speed, self.wave, grid)
+            lateral, lateral_speed = changer_lateral(draws, np.array([shift]), self.wave.clock(grid))
+            lateral_speed = lateral_speed * self.wave.factor(grid)
         length, width = sample_dimensions(np.array([scene.vehicle_type]), rng)
         lanes = (scene.origin, scene.target)
         index = self._append(
@@ -187,13 +186,14 @@ class SceneBuilder:
         )
         return _Changer(index, draws.speed, s, length[0])
 
-    def _time_in_view_before_cbt(self, view_time: float, partial: bool, wave: SpeedWave | None) -> float:
+    def _time_in_view_before_cbt(self, view_time: float, partial: bool) -> float:
         """s from the changer's entry into the view to its CBT, on the scene's clock.
 
         A wave's clock runs between 1 - amplitude and 1 + amplitude times as fast as real time,
         so the margins, which are real seconds, are widened or narrowed to hold whatever the wave.
         """
         settings, rng = self.settings, self.rng
+        wave = self.wave
         fastest, slowest = (1.0, 1.0) if wave is None else (1 + wave.amplitude, 1 - wave.amplitude)
         if not partial:
             margin = settings.window_margin * fastest
@@ -208,16 +208,16 @@ class SceneBuilder:
             ratio, lane = settings.leader_speed_ratio_left, scene.origin
         else:  # the vehicle the changer merges behind, in the target lane
             ratio, lane = settings.leader_speed_ratio_right, scene.target
-        slowest = MIN_LEADER_SPEED if scene.wave is None else MIN_CONGESTED_LEADER_SPEED
+        slowest = MIN_LEADER_SPEED if self.wave is None else MIN_CONGESTED_LEADER_SPEED
         speed = np.maximum(changer.speed * rng.uniform(*ratio), slowest)
         vehicle_type, speed = self._context_vehicle(lane, speed, may_be_slower=scene.direction == "left")
         size = sample_dimensions(np.array([vehicle_type]), rng)
         gap = changer.speed * rng.uniform(*settings.leader_headway) + (changer.length + size[0][0]) / 2
         s_at_cbt = changer.longitudinal[:, len(grid) // 2] + gap
-        if scene.wave is None:
+        if self.wave is None:
             s, v = kinematic(s_at_cbt, speed, np.zeros(1), grid)
         else:
-            s, v = wave_motion(s_at_cbt, speed, scene.wave, grid)
+            s, v = wave_motion(s_at_cbt, speed, self.wave, grid)
         return self._append_lane_keeper(scene, vehicle_type, size, lane, (s, v))
 
     def _add_follower(self, scene: _Scene, changer: _Changer, leader_before_cbt: int) -> None:
