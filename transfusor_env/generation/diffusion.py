@@ -17,7 +17,14 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from transfusor_env.generation.schedule import SAMPLERS, SCHEDULES, DiffusionConfig, SamplerPlan, Schedule
+from transfusor_env.generation.schedule import (
+    SAMPLERS,
+    SCHEDULES,
+    DiffusionConfig,
+    SamplerPlan,
+    Schedule,
+    check_precision,
+)
 
 __all__ = ["SAMPLERS", "SCHEDULES", "Diffusion", "DiffusionConfig"]
 
@@ -127,8 +134,7 @@ class Diffusion:
         :param precision: ``"float32"`` or ``"bfloat16"`` (CPU autocast of the denoiser)
         :param initial_noise: (batch, tokens, channels) x_K; None draws it from ``generator``
         """
-        if precision not in ("float32", "bfloat16"):
-            raise ValueError(f"unknown precision {precision!r}; valid choices: float32, bfloat16")
+        check_precision(precision)
         plan = self.schedule.sampling_plan(sampler, steps, record_steps)
         num_steps = self.config.num_steps
         batch = class_index.shape[0]

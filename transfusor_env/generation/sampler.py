@@ -35,7 +35,7 @@ from transfusor_env.generation.checkpoint_files import (
     read_config,
 )
 from transfusor_env.generation.numpy_diffusion import NumpyDiffusion
-from transfusor_env.generation.schedule import SAMPLERS, SamplingOptions
+from transfusor_env.generation.schedule import SAMPLERS, SamplingOptions, check_precision
 from transfusor_env.labels import LABELS, TIME_STEP, Label
 
 if TYPE_CHECKING:  # the torch backend's types, imported only when it is used
@@ -43,7 +43,6 @@ if TYPE_CHECKING:  # the torch backend's types, imported only when it is used
 
 MAX_SPEED = 70.0  # m/s; 252 km/h, beyond any highway lane change
 BACKENDS = ("numpy", "torch")
-PRECISIONS = ("float32", "bfloat16")
 
 
 def _parse_label(label: str | Label) -> int:
@@ -303,10 +302,7 @@ class TrajectorySampler:
 
     def _with_defaults(self, options: SamplingOptions) -> SamplingOptions:
         """The options with the checkpoint's defaults filled in, checked."""
-        if options.precision not in PRECISIONS:
-            raise ValueError(
-                f"unknown precision {options.precision!r}; valid choices: {', '.join(PRECISIONS)}"
-            )
+        check_precision(options.precision)
         if options.precision == "bfloat16" and self.backend != "torch":
             raise ValueError(
                 "precision='bfloat16' needs the torch backend: "

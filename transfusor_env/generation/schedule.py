@@ -37,6 +37,16 @@ import numpy as np
 
 SCHEDULES = ("linear", "cosine")
 SAMPLERS = ("ddpm", "ddim", "dpmsolver++", "sde-dpmsolver++")
+PRECISIONS = ("float32", "bfloat16")
+
+
+def check_precision(precision: str) -> None:
+    """A clear error for a precision other than PRECISIONS (training, sampling and the samplers).
+
+    :param precision: ``"float32"`` or ``"bfloat16"``
+    """
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {precision!r}; valid choices: {', '.join(PRECISIONS)}")
 
 
 def alphas_cumprod(num_steps: int, schedule: str, beta_start: float, beta_end: float) -> np.ndarray:

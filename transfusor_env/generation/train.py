@@ -44,6 +44,7 @@ from transfusor_env.generation.checkpoint import (
     save_checkpoint,
 )
 from transfusor_env.generation.models import MODEL_KINDS
+from transfusor_env.generation.schedule import check_precision
 from transfusor_env.labels import LABELS, TIME_STEP
 
 STATE_WEIGHTS = "training_state.safetensors"
@@ -118,8 +119,7 @@ class TrainOptions:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if not 0 <= self.class_balance <= 1:
             raise ValueError(f"class_balance must be in [0, 1], got {self.class_balance}")
-        if self.precision not in ("float32", "bfloat16"):
-            raise ValueError(f"unknown precision {self.precision!r}; valid: float32, bfloat16")
+        check_precision(self.precision)
 
     def model_hyperparameters(self) -> dict:
         hyperparameters = {"gate": self.gate, "num_classes": len(LABELS)}
