@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -202,6 +203,35 @@ def test_same_seed_same_samples_and_batching(tiny_checkpoints):
     )
 
 
+def test_the_checkpoint_sets_the_grid_of_its_dpm_solver_samplers(tiny_checkpoints, tmp_path):
+    linspace = TrajectorySampler.from_checkpoint(tiny_checkpoints["plain"])
+    karras_folder = tmp_path / "karras"
+    shutil.copytree(tiny_checkpoints["plain"], karras_folder)
+    config = json.loads((karras_folder / "config.json").read_text())
+    config["sampling"] = {"sampler": "sde-dpmsolver++", "steps": 6, "guidance": 2.0, "spacing": "karras"}
+    (karras_folder / "config.json").write_text(json.dumps(config))
+    karras = TrajectorySampler.from_checkpoint(karras_folder)
+    settings = {"sampler": "sde-dpmsolver++", "steps": 6, "guidance": 2.0, "seed": 1}
+    expected = linspace.sample("car-left-over", n=4, spacing="karras", **settings)
+    np.testing.assert_array_equal(karras.sample("car-left-over", n=4, seed=1), expected)
+    assert not np.allclose(karras.sample("car-left-over", n=4, spacing="linspace", **settings), expected)
+    # ddim and ddpm keep their own grids under a karras default; asking for karras there is an error
+    np.testing.assert_array_equal(
+        karras.sample("car-left-over", n=2, sampler="ddim", seed=0),
+        linspace.sample("car-left-over", n=2, sampler="ddim", steps=6, guidance=2.0, seed=0),
+    )
+    with pytest.raises(ValueError, match="ddim has its own grid"):
+        karras.sample("car-left-over", n=2, sampler="ddim", spacing="karras")
+    with pytest.raises(ValueError, match="valid choices: linspace, karras"):
+        karras.sample("car-left-over", n=2, spacing="uniform")
+    with pytest.raises(ValueError, match="spacing apply to diffusion checkpoints only"):
+        TrajectorySampler.from_checkpoint(tiny_checkpoints["cvae"]).sample("car-left-over", spacing="karras")
+    config["sampling"] = {"sampler": "ddim", "spacing": "karras"}
+    (karras_folder / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match="sampling.spacing: spacing 'karras' applies to the dpmsolver"):
+        TrajectorySampler.from_checkpoint(karras_folder)
+
+
 def test_sampler_input_errors(tiny_checkpoints):
     plain = TrajectorySampler.from_checkpoint(tiny_checkpoints["plain"])
     speed = TrajectorySampler.from_checkpoint(tiny_checkpoints["speed"])
@@ -339,6 +369,8 @@ def test_cli_train_and_sample(tmp_path):
                 "--speed-conditioned",
                 "--sampler",
                 "sde-dpmsolver++",
+                "--spacing",
+                "karras",
                 "--keep-snapshots",
                 "--no-progress",
             ]
@@ -348,7 +380,8 @@ def test_cli_train_and_sample(tmp_path):
     config = read_config(out)
     training = config["training"]
     assert training["data"]["trajectories"] == n and training["epochs"] == 1
-    assert config["sampling"] == {"sampler": "sde-dpmsolver++", "steps": 10, "guidance": 2.0}
+    expected_sampling = {"sampler": "sde-dpmsolver++", "steps": 10, "guidance": 2.0, "spacing": "karras"}
+    assert config["sampling"] == expected_sampling
     assert read_config(out / "snapshots" / "epoch_0001")["training"]["epochs"] == 1
     assert (
         main(
@@ -364,6 +397,10 @@ def test_cli_train_and_sample(tmp_path):
                 "30",
                 "--steps",
                 "3",
+                "--sampler",
+                "dpmsolver++",
+                "--spacing",
+                "linspace",
                 "--out",
                 str(tmp_path / "t.npz"),
                 "--plot",

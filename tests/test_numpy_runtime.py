@@ -94,9 +94,11 @@ def test_numpy_denoiser_equals_torch_on_the_shipped_checkpoint(shipped):
         np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("sampler", SAMPLERS)
+@pytest.mark.parametrize(
+    ("sampler", "spacing"), [(s, "linspace") for s in SAMPLERS] + [("sde-dpmsolver++", "karras")]
+)
 @pytest.mark.parametrize("guidance", [1.0, 2.0, 0.0])
-def test_numpy_loop_equals_the_torch_loop_on_the_same_noise(shipped, sampler, guidance):
+def test_numpy_loop_equals_the_torch_loop_on_the_same_noise(shipped, sampler, spacing, guidance):
     torch_checkpoint, numpy_checkpoint = shipped
     diffusion = Diffusion(torch_checkpoint.diffusion)
     numpy_diffusion = NumpyDiffusion(numpy_checkpoint.model, numpy_checkpoint.diffusion)
@@ -111,6 +113,7 @@ def test_numpy_loop_equals_the_torch_loop_on_the_same_noise(shipped, sampler, gu
         sampler=sampler,
         steps=steps,
         guidance=guidance,
+        spacing=spacing,
         generator=torch.Generator().manual_seed(9),
         record_steps=record,
         initial_noise=initial,
@@ -121,6 +124,7 @@ def test_numpy_loop_equals_the_torch_loop_on_the_same_noise(shipped, sampler, gu
         sampler=sampler,
         steps=steps,
         guidance=guidance,
+        spacing=spacing,
         rng=ReplayedNoise(9),
         record_steps=record,
         initial_noise=initial.numpy(),

@@ -15,7 +15,7 @@ from transfusor_env.generation.schedule import make_plan
 from transfusor_env.model import Transfusor, TransfusorConfig
 
 
-def diffusers_scheduler(sampler: str, config: DiffusionConfig):
+def diffusers_scheduler(sampler: str, config: DiffusionConfig, spacing: str = "linspace"):
     common = {
         "num_train_timesteps": config.num_steps,
         "beta_schedule": {"linear": "linear", "cosine": "squaredcos_cap_v2"}[config.schedule],
@@ -27,7 +27,9 @@ def diffusers_scheduler(sampler: str, config: DiffusionConfig):
         return DDPMScheduler(**common, variance_type="fixed_large", clip_sample=False)
     if sampler == "ddim":
         return DDIMScheduler(**common, clip_sample=False, set_alpha_to_one=True, timestep_spacing="trailing")
-    return DPMSolverMultistepScheduler(**common, algorithm_type=sampler, solver_order=2)
+    return DPMSolverMultistepScheduler(
+        **common, algorithm_type=sampler, solver_order=2, use_karras_sigmas=spacing == "karras"
+    )
 
 
 def diffusers_sample(model, scheduler, steps, x, class_index, generator):
@@ -53,18 +55,21 @@ def test_schedule_matches_diffusers(schedule):
 
 
 @pytest.mark.parametrize(
-    ("sampler", "steps"),
+    ("sampler", "steps", "spacing"),
     [
-        ("dpmsolver++", 10),
-        ("dpmsolver++", 4),
-        ("dpmsolver++", 20),
-        ("sde-dpmsolver++", 10),
-        ("ddim", 4),
-        ("ddim", 10),
-        ("ddpm", 100),
+        ("dpmsolver++", 10, "linspace"),
+        ("dpmsolver++", 4, "linspace"),
+        ("dpmsolver++", 20, "linspace"),
+        ("sde-dpmsolver++", 10, "linspace"),
+        ("dpmsolver++", 10, "karras"),
+        ("dpmsolver++", 30, "karras"),  # rounded timesteps repeat at the low end
+        ("sde-dpmsolver++", 10, "karras"),
+        ("ddim", 4, "linspace"),
+        ("ddim", 10, "linspace"),
+        ("ddpm", 100, "linspace"),
     ],
 )
-def test_samplers_match_diffusers_on_the_same_noise(tiny_denoiser, sampler, steps):
+def test_samplers_match_diffusers_on_the_same_noise(tiny_denoiser, sampler, steps, spacing):
     config = DiffusionConfig()
     diffusion = Diffusion(config)
     classes = torch.arange(12) % 12
@@ -75,19 +80,20 @@ def test_samplers_match_diffusers_on_the_same_noise(tiny_denoiser, sampler, step
         sampler=sampler,
         steps=None if sampler == "ddpm" else steps,
         guidance=2.0,
+        spacing=spacing,
         generator=torch.Generator().manual_seed(2),
         initial_noise=x_init,
     )
     with torch.inference_mode():
         theirs = diffusers_sample(
             tiny_denoiser,
-            diffusers_scheduler(sampler, config),
+            diffusers_scheduler(sampler, config, spacing),
             steps,
             x_init,
             classes,
             torch.Generator().manual_seed(2),
         )
-    assert diffusion.plan(sampler, None if sampler == "ddpm" else steps).timesteps[0] == 99
+    assert diffusion.plan(sampler, None if sampler == "ddpm" else steps, spacing).timesteps[0] == 99
     torch.testing.assert_close(ours, theirs, rtol=1e-4, atol=2e-5)
 
 
@@ -106,3 +112,20 @@ def test_plans_are_computed_once_and_validated():
         assert len(set(plan.timesteps)) == 99 and all(np.isfinite(plan.denoised + plan.previous))
     with pytest.raises(ValueError, match="all 100 steps"):
         make_plan(diffusion.alphas_cumprod, "ddpm", 10)
+    with pytest.raises(ValueError, match="unknown spacing 'leading'; valid choices: linspace, karras"):
+        make_plan(diffusion.alphas_cumprod, "dpmsolver++", 10, "leading")
+    for sampler in ("ddim", "ddpm"):
+        with pytest.raises(ValueError, match=f"{sampler} has its own grid"):
+            make_plan(diffusion.alphas_cumprod, sampler, None if sampler == "ddpm" else 10, "karras")
+
+
+def test_karras_grid_spends_the_late_calls_at_low_noise():
+    diffusion = Diffusion()
+    linspace, karras = diffusion.plan("sde-dpmsolver++", 10), diffusion.plan("sde-dpmsolver++", 10, "karras")
+    assert linspace.timesteps == (99, 89, 79, 69, 59, 50, 40, 30, 20, 10)
+    assert karras.timesteps[0] == 99 and karras.timesteps[-1] == 0
+    assert sum(t < 10 for t in karras.timesteps) == 4  # the linspace grid's last call is at 10
+    # the solver steps between the exact levels, not those of the rounded timesteps
+    lowest_noise = float(np.sqrt(1 - diffusion.schedule.alphas_cumprod[0]))
+    assert karras.noise[-1] == pytest.approx(lowest_noise, rel=1e-6)
+    assert np.all(np.diff(karras.noise) < 0)

@@ -8,7 +8,7 @@ import sys
 import zipfile
 from collections.abc import Sequence
 
-from transfusor_env.generation.schedule import SAMPLERS
+from transfusor_env.generation.schedule import SAMPLERS, SPACINGS, check_spacing
 
 
 def _print_json(document: object) -> None:
@@ -164,6 +164,12 @@ def _add_train(commands: argparse._SubParsersAction) -> None:
         default="dpmsolver++",
         help="the checkpoint's default sampler (10 steps, or ddpm's all; guidance 2)",
     )
+    parser.add_argument(
+        "--spacing",
+        choices=SPACINGS,
+        default="linspace",
+        help="the checkpoint's default grid of the dpmsolver++ samplers",
+    )
     parser.add_argument("--checkpoint-every", type=int, default=25, help="epochs between checkpoints")
     parser.add_argument(
         "--keep-snapshots",
@@ -177,6 +183,13 @@ def _add_train(commands: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.set_defaults(handler=_run_train)
+
+
+def _default_sampling(sampler: str, spacing: str) -> dict:
+    """A trained checkpoint's sampler settings: 10 steps (ddpm all K), guidance 2."""
+    check_spacing(sampler, spacing)
+    sampling = {"sampler": sampler, "steps": 100 if sampler == "ddpm" else 10, "guidance": 2.0}
+    return sampling if spacing == "linspace" else {**sampling, "spacing": spacing}
 
 
 def _run_train(args: argparse.Namespace) -> int:
@@ -201,7 +214,7 @@ def _run_train(args: argparse.Namespace) -> int:
         class_balance=args.class_balance,
         checkpoint_every=args.checkpoint_every,
         keep_snapshots=args.keep_snapshots,
-        sampling={"sampler": args.sampler, "steps": 100 if args.sampler == "ddpm" else 10, "guidance": 2.0},
+        sampling=_default_sampling(args.sampler, args.spacing),
         gate=args.gate,
         schedule=args.schedule,
     )
@@ -236,10 +249,13 @@ def _add_sample(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--steps", type=int, default=None, help="fast-sampler steps")
     parser.add_argument("--guidance", type=float, default=None, help="guidance scale")
     parser.add_argument(
-        "--sampler",
-        choices=("dpmsolver++", "ddim", "ddpm"),
+        "--sampler", choices=SAMPLERS, default=None, help="diffusion sampler (ddpm = the paper's)"
+    )
+    parser.add_argument(
+        "--spacing",
+        choices=SPACINGS,
         default=None,
-        help="diffusion sampler (ddpm = the paper's)",
+        help="grid of the dpmsolver++ samplers (default: the checkpoint's)",
     )
     parser.add_argument("--seed", type=int, default=0, help="random seed")
     parser.add_argument("--out", required=True, help="npz file for positions (n, 15, 2)")
@@ -277,6 +293,7 @@ def _run_sample(args: argparse.Namespace) -> int:
         steps=args.steps,
         guidance=args.guidance,
         sampler=args.sampler,
+        spacing=args.spacing,
     )
     with staged(out) as temporary, temporary.open("wb") as handle:
         np.savez_compressed(

@@ -22,7 +22,7 @@ import numpy as np
 from safetensors import SafetensorError, safe_open
 from safetensors.numpy import load_file
 
-from transfusor_env.generation.schedule import SAMPLERS, DiffusionConfig, max_steps
+from transfusor_env.generation.schedule import SAMPLERS, DiffusionConfig, check_spacing, max_steps
 from transfusor_env.labels import LABELS, TIME_STEP
 from transfusor_env.limits import MAX_DIFFUSION_STEPS, MAX_GUIDANCE, MAX_MODEL_PARAMETERS, MODEL_SIZE_LIMITS
 from transfusor_env.model.configs import ArchitectureConfig, CVAEConfig, TransfusorConfig
@@ -322,10 +322,9 @@ def read_config(folder: str | os.PathLike | None) -> dict:
     if model_kind.is_diffusion:
         _check_diffusion(config, config_path)
     sampling = config.setdefault("sampling", {})
-    if not isinstance(sampling, dict) or sorted(set(sampling) - {"sampler", "steps", "guidance"}):
-        raise ValueError(
-            f"{config_path}: sampling must be an object of sampler, steps, guidance; got {sampling!r}"
-        )
+    keys = ("sampler", "steps", "guidance", "spacing")
+    if not isinstance(sampling, dict) or set(sampling) - set(keys):
+        raise ValueError(f"{config_path}: sampling must be an object of {', '.join(keys)}; got {sampling!r}")
     if model_kind.is_diffusion:
         _check_sampling_defaults(config, config_path)
     return config
@@ -349,6 +348,11 @@ def _check_sampling_defaults(config: dict, config_path: Path) -> None:
             f"{config_path}: sampling.sampler {sampling['sampler']!r} is unknown; "
             f"valid: {', '.join(SAMPLERS)}"
         )
+    if "spacing" in sampling:
+        try:
+            check_spacing(sampling.get("sampler", "dpmsolver++"), sampling["spacing"])
+        except ValueError as error:
+            raise ValueError(f"{config_path}: sampling.spacing: {error}") from None
     key = f"{config_path}: sampling.{{}}"
     check_sampling(config, sampling.get("steps"), sampling.get("guidance"), key)
 

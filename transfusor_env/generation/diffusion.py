@@ -43,13 +43,14 @@ class Diffusion:
         self.schedule = Schedule(self.config)
         self.alphas_cumprod = torch.from_numpy(self.schedule.alphas_cumprod)
 
-    def plan(self, sampler: str, steps: int | None = None) -> SamplerPlan:
+    def plan(self, sampler: str, steps: int | None = None, spacing: str = "linspace") -> SamplerPlan:
         """The coefficients of a sampler at a step count, computed on first use and kept.
 
         :param sampler: one of SAMPLERS
         :param steps: model calls (all samplers but ddpm, which always takes K)
+        :param spacing: the DPM-Solver++ samplers' grid, one of SPACINGS
         """
-        return self.schedule.plan(sampler, steps)
+        return self.schedule.plan(sampler, steps, spacing)
 
     def loss(
         self,
@@ -114,6 +115,7 @@ class Diffusion:
         sampler: str = "dpmsolver++",
         steps: int | None = None,
         guidance: float = 1.0,
+        spacing: str = "linspace",
         generator: torch.Generator | None = None,
         record_steps: tuple[int, ...] = (),
         precision: str = "float32",
@@ -128,6 +130,7 @@ class Diffusion:
             ``"sde-dpmsolver++"``
         :param steps: model calls (default 10); ddpm always takes K
         :param guidance: classifier-free guidance scale (1 = conditional only)
+        :param spacing: the DPM-Solver++ samplers' grid, ``"linspace"`` or ``"karras"``
         :param generator: source of the initial and (ddpm) per-step noise
         :param record_steps: paper steps k (K = initial noise, 0 = result) whose x_k to return;
             only the ddpm sampler visits every step, so only it accepts them
@@ -135,7 +138,7 @@ class Diffusion:
         :param initial_noise: (batch, tokens, channels) x_K; None draws it from ``generator``
         """
         check_precision(precision)
-        plan = self.schedule.sampling_plan(sampler, steps, record_steps)
+        plan = self.schedule.sampling_plan(sampler, steps, record_steps, spacing)
         num_steps = self.config.num_steps
         batch = class_index.shape[0]
         shape = (batch, model.config.tokens, model.config.channels)

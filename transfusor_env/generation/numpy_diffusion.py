@@ -116,6 +116,7 @@ class NumpyDiffusion:
         sampler: str = "dpmsolver++",
         steps: int | None = None,
         guidance: float = 1.0,
+        spacing: str = "linspace",
         rng: np.random.Generator | None = None,
         record_steps: tuple[int, ...] = (),
         initial_noise: np.ndarray | None = None,
@@ -128,12 +129,13 @@ class NumpyDiffusion:
             ``"sde-dpmsolver++"``
         :param steps: model calls (default 10); ddpm always takes K
         :param guidance: classifier-free guidance scale (1 = conditional only)
+        :param spacing: the DPM-Solver++ samplers' grid, ``"linspace"`` or ``"karras"``
         :param rng: source of the initial and the fresh noise (None: fresh randomness)
         :param record_steps: paper steps k (K = initial noise, 0 = result) whose x_k to return;
             only the ddpm sampler visits every step, so only it accepts them
         :param initial_noise: (batch, tokens, channels) x_K; None draws it from ``rng``
         """
-        plan = self.schedule.sampling_plan(sampler, steps, record_steps)
+        plan = self.schedule.sampling_plan(sampler, steps, record_steps, spacing)
         class_index = np.asarray(class_index, dtype=np.int64)
         shape = (len(class_index), self.model.config.tokens, self.model.config.channels)
         rng = np.random.default_rng() if rng is None else rng

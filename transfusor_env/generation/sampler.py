@@ -35,7 +35,7 @@ from transfusor_env.generation.checkpoint_files import (
     read_config,
 )
 from transfusor_env.generation.numpy_diffusion import NumpyDiffusion
-from transfusor_env.generation.schedule import SAMPLERS, SamplingOptions, check_precision
+from transfusor_env.generation.schedule import SAMPLERS, SamplingOptions, check_precision, check_spacing
 from transfusor_env.labels import LABELS, TIME_STEP, Label
 
 if TYPE_CHECKING:  # the torch backend's types, imported only when it is used
@@ -123,6 +123,7 @@ class _NumpyRuntime:
             sampler=options.sampler,
             steps=options.steps,
             guidance=options.guidance,
+            spacing=options.spacing,
             rng=stream,
             record_steps=options.record_steps,
             initial_noise=noise,
@@ -188,6 +189,7 @@ class TrajectorySampler:
         self.default_sampler = defaults.get("sampler", "dpmsolver++")
         self.default_steps = defaults.get("steps", 10)
         self.default_guidance = float(defaults.get("guidance", 1.0))
+        self.default_spacing = defaults.get("spacing", "linspace")
         # A distilled student (transfusor_env.generation.distill) has its teacher's guidance built into its
         # one pass per step; guiding it again would not be the weight the user asked for.
         distillation = checkpoint.config.get("training", {}).get("distillation") or {}
@@ -250,6 +252,7 @@ class TrajectorySampler:
         sampler: str | None = None,
         batch_size: int = 256,
         precision: str = "float32",
+        spacing: str | None = None,
     ) -> np.ndarray:
         """Absolute positions in metres, shape (n, 15, 2), vehicle frame.
 
@@ -267,8 +270,12 @@ class TrajectorySampler:
         :param batch_size: trajectories per model batch
         :param precision: ``"float32"`` or ``"bfloat16"`` (the torch backend only; faster on CPUs
             with AMX/AVX512-BF16)
+        :param spacing: the grid of the DPM-Solver++ samplers, ``"linspace"`` or ``"karras"``;
+            default: the checkpoint's for them (ddpm and ddim have their own grids)
         """
-        options = SamplingOptions(sampler=sampler, steps=steps, guidance=guidance, precision=precision)
+        options = SamplingOptions(
+            sampler=sampler, steps=steps, guidance=guidance, spacing=spacing, precision=precision
+        )
         return self._generate(labels, n, initial_speed, seed, options, batch_size).positions
 
     def sample_with_intermediates(
@@ -309,12 +316,17 @@ class TrajectorySampler:
                 "TrajectorySampler.from_checkpoint(..., backend='torch')"
             )
         if not self.is_diffusion:
-            if options.steps is not None or options.guidance is not None or options.sampler is not None:
-                raise ValueError("steps, guidance and sampler apply to diffusion checkpoints only")
+            settings = (options.steps, options.guidance, options.sampler, options.spacing)
+            if any(setting is not None for setting in settings):
+                raise ValueError("steps, guidance, sampler and spacing apply to diffusion checkpoints only")
             return options
         sampler = options.sampler or self.default_sampler
         if sampler not in SAMPLERS:
             raise ValueError(f"unknown sampler {sampler!r}; valid choices: {', '.join(SAMPLERS)}")
+        spacing = options.spacing
+        if spacing is None:
+            spacing = self.default_spacing if sampler.endswith("dpmsolver++") else "linspace"
+        check_spacing(sampler, spacing)
         steps = options.steps
         if sampler != "ddpm" and steps is None:
             steps = self.default_steps
@@ -325,7 +337,7 @@ class TrajectorySampler:
                 "teacher for another guidance weight"
             )
         guidance = self.default_guidance if options.guidance is None else check_guidance(options.guidance)
-        return replace(options, sampler=sampler, steps=steps, guidance=guidance)
+        return replace(options, sampler=sampler, steps=steps, guidance=guidance, spacing=spacing)
 
     def _generate(
         self,

@@ -14,15 +14,23 @@ loop runs them all:
 - ``"ddim"``: deterministic DDIM (eta = 0) on a "trailing" grid of steps (K-1, ..., ending at
   the clean sample; Lin et al. 2024, Table 2), so that the first step sees the noise level the
   initial noise has, whatever the number of steps;
-- ``"dpmsolver++"``: the second-order multistep DPM-Solver++ (Lu et al. 2022) on a "linspace"
-  grid, first order at the first and the last step, ending at sigma = 0;
-- ``"sde-dpmsolver++"``: its stochastic (SDE) variant on the same grid, which adds fresh noise at
-  every step but the last, as the ancestral sampler does, in 10-20 steps.
+- ``"dpmsolver++"``: the second-order multistep DPM-Solver++ (Lu et al. 2022), first order at
+  the first and the last step, ending at sigma = 0;
+- ``"sde-dpmsolver++"``: its stochastic (SDE) variant, which adds fresh noise at every step but
+  the last, as the ancestral sampler does, in 10-20 steps.
+
+The two DPM-Solver++ samplers take one of two grids (``spacing``): ``"linspace"``, timesteps
+evenly spaced from K-1 to 0 with the last call one spacing above clean; or ``"karras"``, the
+noise levels of Karras et al. 2022 (EDM, rho = 7) from the schedule's largest to its smallest,
+which spends the later calls at the low noise levels where a trajectory's fine texture is
+decided (the model sees the nearest integer timestep, the solver the exact level, as diffusers'
+``use_karras_sigmas`` does).
 
 The coefficients are a few dozen floats; they reproduce diffusers' DDPMScheduler,
 DDIMScheduler (``timestep_spacing="trailing"``) and DPMSolverMultistepScheduler on the same
 noise (tests/test_schedule.py compares them; ``"sde-dpmsolver++"`` is diffusers'
-``algorithm_type="sde-dpmsolver++"``), without importing diffusers at run time.
+``algorithm_type="sde-dpmsolver++"``, ``"karras"`` its ``use_karras_sigmas=True``), without
+importing diffusers at run time.
 
 Step indexing: timestep t = 0..K-1 is the paper's step k = t + 1; the model sees t.
 """
@@ -37,7 +45,25 @@ import numpy as np
 
 SCHEDULES = ("linear", "cosine")
 SAMPLERS = ("ddpm", "ddim", "dpmsolver++", "sde-dpmsolver++")
+# Timestep grids of the DPM-Solver++ samplers (ddpm visits every step, ddim its trailing grid).
+SPACINGS = ("linspace", "karras")
+KARRAS_RHO = 7.0
 PRECISIONS = ("float32", "bfloat16")
+
+
+def check_spacing(sampler: str, spacing: str) -> None:
+    """A clear error for a grid other than SPACINGS, or a grid for a sampler that has its own.
+
+    :param sampler: one of SAMPLERS
+    :param spacing: one of SPACINGS
+    """
+    if spacing not in SPACINGS:
+        raise ValueError(f"unknown spacing {spacing!r}; valid choices: {', '.join(SPACINGS)}")
+    if spacing != "linspace" and not sampler.endswith("dpmsolver++"):
+        raise ValueError(
+            f"spacing {spacing!r} applies to the dpmsolver++ and sde-dpmsolver++ samplers; "
+            f"{sampler} has its own grid (ddpm every step, ddim a trailing one): use 'linspace'"
+        )
 
 
 def check_precision(precision: str) -> None:
@@ -129,6 +155,7 @@ class SamplingOptions:
         (diffusion only)
     :param steps: model calls of the fast sampler (diffusion only)
     :param guidance: classifier-free guidance scale (diffusion only)
+    :param spacing: the DPM-Solver++ samplers' grid, ``"linspace"`` or ``"karras"`` (diffusion only)
     :param precision: ``"float32"`` or ``"bfloat16"`` (CPU autocast of the network)
     :param record_steps: paper steps k whose x_k to return as well (the ddpm sampler only)
     """
@@ -136,6 +163,7 @@ class SamplingOptions:
     sampler: str | None = None
     steps: int | None = None
     guidance: float | None = None
+    spacing: str | None = None
     precision: str = "float32"
     record_steps: tuple[int, ...] = ()
 
@@ -201,19 +229,42 @@ def trailing_timesteps(num_steps: int, steps: int) -> np.ndarray:
     return np.round(np.arange(num_steps, 0, -num_steps / steps)).astype(np.int64) - 1
 
 
-def make_plan(alpha_bar: np.ndarray, sampler: str, steps: int | None = None) -> SamplerPlan:
+def karras_grid(alpha_bar: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """(timesteps, alpha_bar at each call) of the Karras et al. 2022 grid of noise levels.
+
+    The levels sigma = sqrt((1 - ab) / ab) run from the schedule's largest to its smallest with
+    rho = 7; the model is called at the nearest integer timestep (interpolated in log sigma, as
+    diffusers' ``_sigma_to_t``), the solver steps between the exact levels.
+
+    :param alpha_bar: (K,) cumulative products of 1 - beta
+    :param steps: model calls
+    """
+    ab = np.asarray(alpha_bar, dtype=np.float64)
+    log_sigmas = np.log(np.sqrt((1 - ab) / ab))  # increasing with the timestep
+    ramp = np.linspace(0, 1, steps)
+    low, high = np.exp(log_sigmas[0]) ** (1 / KARRAS_RHO), np.exp(log_sigmas[-1]) ** (1 / KARRAS_RHO)
+    sigmas = (high + ramp * (low - high)) ** KARRAS_RHO
+    timesteps = np.interp(np.log(sigmas), log_sigmas, np.arange(len(ab))).round().astype(np.int64)
+    return timesteps, 1 / (1 + sigmas**2)
+
+
+def make_plan(
+    alpha_bar: np.ndarray, sampler: str, steps: int | None = None, spacing: str = "linspace"
+) -> SamplerPlan:
     """Coefficients of a sampler over a schedule (float64 arithmetic, float32 schedule).
 
     :param alpha_bar: (K,) cumulative products of 1 - beta
     :param sampler: ``"ddpm"`` (always all K steps), ``"ddim"``, ``"dpmsolver++"`` or
         ``"sde-dpmsolver++"``
     :param steps: model calls of the samplers but ddpm (1..K)
+    :param spacing: the DPM-Solver++ samplers' grid, ``"linspace"`` or ``"karras"``
     """
     ab = np.asarray(alpha_bar, dtype=np.float64)
     num_steps = len(ab)
     if sampler == "ddpm":
         if steps not in (None, num_steps):
             raise ValueError(f"the ddpm sampler takes all {num_steps} steps, got steps={steps}")
+        check_spacing(sampler, spacing)
         timesteps = np.arange(num_steps - 1, -1, -1)
         ab_t = ab[timesteps]
         ab_prev = np.append(ab[timesteps[1:]], 1.0)
@@ -224,6 +275,7 @@ def make_plan(alpha_bar: np.ndarray, sampler: str, steps: int | None = None) -> 
         return _plan(sampler, timesteps, ab_t, keep, denoised, np.zeros(num_steps), fresh)
     if sampler not in SAMPLERS:
         raise ValueError(f"unknown sampler {sampler!r}; valid choices: {', '.join(SAMPLERS)}")
+    check_spacing(sampler, spacing)
     highest = max_steps(sampler, num_steps)
     if steps is None or not 1 <= int(steps) <= highest:
         raise ValueError(f"steps of the {sampler} sampler must be in 1..{highest}, got {steps}")
@@ -237,8 +289,11 @@ def make_plan(alpha_bar: np.ndarray, sampler: str, steps: int | None = None) -> 
         keep = np.sqrt((1 - ab_prev) / (1 - ab_t))
         denoised = np.sqrt(ab_prev) - keep * np.sqrt(ab_t)
         return _plan(sampler, timesteps, ab_t, keep, denoised, zeros, zeros)
-    timesteps = np.linspace(0, num_steps - 1, steps + 1).round()[::-1][:-1].astype(np.int64)
-    ab_t = ab[timesteps]
+    if spacing == "karras":
+        timesteps, ab_t = karras_grid(ab, steps)
+    else:
+        timesteps = np.linspace(0, num_steps - 1, steps + 1).round()[::-1][:-1].astype(np.int64)
+        ab_t = ab[timesteps]
     # DPM-Solver++ in (alpha, sigma, lambda = log alpha / sigma); the last step goes to sigma 0
     alphas = np.append(np.sqrt(ab_t), 1.0)
     sigmas = np.append(np.sqrt(1 - ab_t), 0.0)
@@ -296,27 +351,33 @@ class Schedule:
         self.alphas_cumprod = alphas_cumprod(
             config.num_steps, config.schedule, config.beta_start, config.beta_end
         )
-        self._plans: dict[tuple[str, int | None], SamplerPlan] = {}
+        self._plans: dict[tuple[str, int | None, str], SamplerPlan] = {}
 
-    def plan(self, sampler: str, steps: int | None = None) -> SamplerPlan:
+    def plan(self, sampler: str, steps: int | None = None, spacing: str = "linspace") -> SamplerPlan:
         """The coefficients of a sampler at a step count, computed on first use and kept.
 
         :param sampler: one of SAMPLERS
         :param steps: model calls (all samplers but ddpm, which always takes K)
+        :param spacing: the DPM-Solver++ samplers' grid, one of SPACINGS
         """
-        key = (sampler, None if sampler == "ddpm" else steps)
+        key = (sampler, None if sampler == "ddpm" else steps, spacing)
         if key not in self._plans:
-            self._plans[key] = make_plan(self.alphas_cumprod, sampler, steps)
+            self._plans[key] = make_plan(self.alphas_cumprod, sampler, steps, spacing)
         return self._plans[key]
 
     def sampling_plan(
-        self, sampler: str, steps: int | None, record_steps: tuple[int, ...] = ()
+        self,
+        sampler: str,
+        steps: int | None,
+        record_steps: tuple[int, ...] = (),
+        spacing: str = "linspace",
     ) -> SamplerPlan:
         """The plan of one sampling call, its arguments checked as both sampling loops take them.
 
         :param sampler: one of SAMPLERS
         :param steps: model calls (default 10); ddpm always takes K
         :param record_steps: paper steps k whose x_k to return; the ddpm sampler only
+        :param spacing: the DPM-Solver++ samplers' grid, one of SPACINGS
         """
         if sampler not in SAMPLERS:
             raise ValueError(f"unknown sampler {sampler!r}; valid choices: {', '.join(SAMPLERS)}")
@@ -334,4 +395,4 @@ class Schedule:
             raise ValueError(f"record_steps {bad} outside 0..{num_steps}")
         if record_steps and sampler != "ddpm":
             raise ValueError("record_steps needs the ddpm sampler, which visits every step")
-        return self.plan(sampler, steps)
+        return self.plan(sampler, steps, spacing)
