@@ -75,15 +75,30 @@ def denoised_jerk_by_step(sampler: TrajectorySampler, classes, speeds, steps: in
     return out
 
 
+# The DPM-Solver++ variants name their grid: left out, they would take the checkpoint's.
+LINSPACE = {"spacing": "linspace"}
 VARIANTS = {
     "shipped": ("shipped settings", {}),
     "ddim": ("solver order: ddim (first order) 10 steps", {"sampler": "ddim", "steps": 10}),
-    "steps20": ("more steps: dpmsolver++ 20 steps", {"sampler": "dpmsolver++", "steps": 20}),
-    "steps5": ("fewer steps: dpmsolver++ 5 steps", {"sampler": "dpmsolver++", "steps": 5}),
+    "dpm10": ("deterministic: dpmsolver++ 10 steps", {"sampler": "dpmsolver++", "steps": 10} | LINSPACE),
+    "steps20": ("more steps: dpmsolver++ 20 steps", {"sampler": "dpmsolver++", "steps": 20} | LINSPACE),
+    "steps5": ("fewer steps: dpmsolver++ 5 steps", {"sampler": "dpmsolver++", "steps": 5} | LINSPACE),
     "ddpm": ("ancestral: ddpm 100 steps", {"sampler": "ddpm"}),
-    "guidance1": ("guidance 1 (no guidance)", {"guidance": 1.0}),
-    "sde10": ("stochastic: sde-dpmsolver++ 10 steps", {"sampler": "sde-dpmsolver++", "steps": 10}),
-    "sde20": ("stochastic: sde-dpmsolver++ 20 steps", {"sampler": "sde-dpmsolver++", "steps": 20}),
+    "guidance1": ("guidance 1 (no guidance), shipped otherwise", {"guidance": 1.0}),
+    "sde10": ("stochastic: sde-dpmsolver++ 10 steps", {"sampler": "sde-dpmsolver++", "steps": 10} | LINSPACE),
+    "sde20": ("stochastic: sde-dpmsolver++ 20 steps", {"sampler": "sde-dpmsolver++", "steps": 20} | LINSPACE),
+    "karras10": (
+        "noise-level grid: sde-dpmsolver++ 10 steps, Karras",
+        {"sampler": "sde-dpmsolver++", "steps": 10, "spacing": "karras"},
+    ),
+    "karras20": (
+        "noise-level grid: sde-dpmsolver++ 20 steps, Karras",
+        {"sampler": "sde-dpmsolver++", "steps": 20, "spacing": "karras"},
+    ),
+    "karras_ode10": (
+        "noise-level grid: dpmsolver++ 10 steps, Karras",
+        {"sampler": "dpmsolver++", "steps": 10, "spacing": "karras"},
+    ),
 }
 
 

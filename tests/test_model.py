@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -314,6 +315,19 @@ def test_resume_continues_exactly_after_a_nan_stop(tmp_path, monkeypatch):
         torch.testing.assert_close(tensor, b.state_dict()[name])
     log = (tmp_path / "resumed" / "loss.csv").read_text().splitlines()
     assert [row.split(",")[0] for row in log[1:]] == ["1", "2", "3", "4"]
+
+
+def test_resume_refuses_other_data(tmp_path):
+    increments, labels = synthetic_lane_changes(32)
+    options = TrainOptions(epochs=1, batch_size=32, hyperparameters=TINY)
+    trained_on = {"path": "train.npz", "sha256": "a" * 64, "trajectories": 32}
+    fit(increments, labels, tmp_path, options, data_info=trained_on, progress=False)
+    longer = dataclasses.replace(options, epochs=2)
+    other = {**trained_on, "path": "other.npz", "sha256": "b" * 64}
+    with pytest.raises(ValueError, match=r"trained on train.npz \(sha256 a{12}...\), not on other.npz"):
+        fit(increments, labels, tmp_path, longer, resume=True, data_info=other, progress=False)
+    fit(increments, labels, tmp_path, longer, resume=True, data_info=trained_on, progress=False)
+    assert read_config(tmp_path)["training"]["epochs"] == 2
 
 
 def test_bank_draws_refill_and_reproduce(tiny_checkpoints):

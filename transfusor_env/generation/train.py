@@ -299,6 +299,17 @@ def _prepare_folder(out: Path, resume: bool, overwrite: bool) -> dict | None:
     return json.loads((out / STATE_JSON).read_text())
 
 
+def _check_same_data(out: Path, data_info: dict | None) -> None:
+    """A resumed run goes on with the data it was trained on (its checkpoint's recorded hash)."""
+    recorded = json.loads((out / CONFIG_FILE).read_text()).get("training", {}).get("data") or {}
+    if data_info and recorded.get("sha256") and data_info.get("sha256") != recorded["sha256"]:
+        raise ValueError(
+            f"--resume: {out} was trained on {recorded.get('path')} (sha256 {recorded['sha256'][:12]}...), "
+            f"not on {data_info.get('path')} (sha256 {str(data_info.get('sha256'))[:12]}...): resume "
+            "with the same data, or start afresh with --overwrite"
+        )
+
+
 class _LossLog:
     """``loss.csv``, one row per epoch (and TensorBoard when it is installed), as a context manager.
 
@@ -574,6 +585,8 @@ def fit(
     increments, labels = _checked_arrays(increments, labels)
     out = Path(out)
     saved_state = _prepare_folder(out, resume, overwrite)
+    if saved_state is not None:
+        _check_same_data(out, data_info)
     if saved_state is None:
         normalisation = Normalisation.fit(increments, labels, time_step)
     else:
