@@ -35,7 +35,13 @@ from transfusor_env.generation.checkpoint_files import (
     read_config,
 )
 from transfusor_env.generation.numpy_diffusion import NumpyDiffusion
-from transfusor_env.generation.schedule import SAMPLERS, SamplingOptions, check_precision, check_spacing
+from transfusor_env.generation.schedule import (
+    SAMPLERS,
+    SamplingOptions,
+    check_precision,
+    check_spacing,
+    is_dpm_solver,
+)
 from transfusor_env.labels import LABELS, TIME_STEP, Label
 
 if TYPE_CHECKING:  # the torch backend's types, imported only when it is used
@@ -325,7 +331,7 @@ class TrajectorySampler:
             raise ValueError(f"unknown sampler {sampler!r}; valid choices: {', '.join(SAMPLERS)}")
         spacing = options.spacing
         if spacing is None:
-            spacing = self.default_spacing if sampler.endswith("dpmsolver++") else "linspace"
+            spacing = self.default_spacing if is_dpm_solver(sampler) else "linspace"
         check_spacing(sampler, spacing)
         steps = options.steps
         if sampler != "ddpm" and steps is None:

@@ -51,6 +51,11 @@ KARRAS_RHO = 7.0
 PRECISIONS = ("float32", "bfloat16")
 
 
+def is_dpm_solver(sampler: str) -> bool:
+    """Whether a sampler is one of the two DPM-Solver++ ones (their grid is a choice, SPACINGS)."""
+    return sampler in ("dpmsolver++", "sde-dpmsolver++")
+
+
 def check_spacing(sampler: str, spacing: str) -> None:
     """A clear error for a grid other than SPACINGS, or a grid for a sampler that has its own.
 
@@ -59,7 +64,7 @@ def check_spacing(sampler: str, spacing: str) -> None:
     """
     if spacing not in SPACINGS:
         raise ValueError(f"unknown spacing {spacing!r}; valid choices: {', '.join(SPACINGS)}")
-    if spacing != "linspace" and not sampler.endswith("dpmsolver++"):
+    if spacing != "linspace" and not is_dpm_solver(sampler):
         raise ValueError(
             f"spacing {spacing!r} applies to the dpmsolver++ and sde-dpmsolver++ samplers; "
             f"{sampler} has its own grid (ddpm every step, ddim a trailing one): use 'linspace'"
@@ -221,7 +226,7 @@ def max_steps(sampler: str, num_steps: int) -> int:
     DPM-Solver++'s grid holds steps + 1 distinct integer timesteps in 0..K-1, so at most K - 1
     steps (one more repeats a timestep and its multistep update divides by zero).
     """
-    return num_steps - 1 if sampler.endswith("dpmsolver++") else num_steps
+    return num_steps - 1 if is_dpm_solver(sampler) else num_steps
 
 
 def trailing_timesteps(num_steps: int, steps: int) -> np.ndarray:
@@ -261,10 +266,12 @@ def make_plan(
     """
     ab = np.asarray(alpha_bar, dtype=np.float64)
     num_steps = len(ab)
+    if sampler not in SAMPLERS:
+        raise ValueError(f"unknown sampler {sampler!r}; valid choices: {', '.join(SAMPLERS)}")
+    check_spacing(sampler, spacing)
     if sampler == "ddpm":
         if steps not in (None, num_steps):
             raise ValueError(f"the ddpm sampler takes all {num_steps} steps, got steps={steps}")
-        check_spacing(sampler, spacing)
         timesteps = np.arange(num_steps - 1, -1, -1)
         ab_t = ab[timesteps]
         ab_prev = np.append(ab[timesteps[1:]], 1.0)
@@ -273,9 +280,6 @@ def make_plan(
         denoised = np.sqrt(ab_prev) * beta / (1 - ab_t)
         fresh = np.where(timesteps > 0, np.sqrt(beta), 0.0)
         return _plan(sampler, timesteps, ab_t, keep, denoised, np.zeros(num_steps), fresh)
-    if sampler not in SAMPLERS:
-        raise ValueError(f"unknown sampler {sampler!r}; valid choices: {', '.join(SAMPLERS)}")
-    check_spacing(sampler, spacing)
     highest = max_steps(sampler, num_steps)
     if steps is None or not 1 <= int(steps) <= highest:
         raise ValueError(f"steps of the {sampler} sampler must be in 1..{highest}, got {steps}")
