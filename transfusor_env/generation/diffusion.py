@@ -115,7 +115,7 @@ class Diffusion:
         sampler: str = "dpmsolver++",
         steps: int | None = None,
         guidance: float = 1.0,
-        spacing: str = "linspace",
+        spacing: str | None = None,
         generator: torch.Generator | None = None,
         record_steps: tuple[int, ...] = (),
         precision: str = "float32",
@@ -130,7 +130,7 @@ class Diffusion:
             ``"sde-dpmsolver++"``
         :param steps: model calls (default 10); ddpm always takes K
         :param guidance: classifier-free guidance scale (1 = conditional only)
-        :param spacing: the DPM-Solver++ samplers' grid, ``"linspace"`` or ``"karras"``
+        :param spacing: the DPM-Solver++ samplers' grid, ``"linspace"`` (default) or ``"karras"``
         :param generator: source of the initial and (ddpm) per-step noise
         :param record_steps: paper steps k (K = initial noise, 0 = result) whose x_k to return;
             only the ddpm sampler visits every step, so only it accepts them

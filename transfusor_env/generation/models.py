@@ -136,7 +136,7 @@ class DiffusionModel(GenerativeModel):
             sampler=options.sampler,
             steps=options.steps,
             guidance=options.guidance,
-            spacing=options.spacing or "linspace",
+            spacing=options.spacing,
             generator=generator,
             record_steps=options.record_steps,
             precision=options.precision,

@@ -116,7 +116,7 @@ class NumpyDiffusion:
         sampler: str = "dpmsolver++",
         steps: int | None = None,
         guidance: float = 1.0,
-        spacing: str = "linspace",
+        spacing: str | None = None,
         rng: np.random.Generator | None = None,
         record_steps: tuple[int, ...] = (),
         initial_noise: np.ndarray | None = None,
@@ -129,7 +129,7 @@ class NumpyDiffusion:
             ``"sde-dpmsolver++"``
         :param steps: model calls (default 10); ddpm always takes K
         :param guidance: classifier-free guidance scale (1 = conditional only)
-        :param spacing: the DPM-Solver++ samplers' grid, ``"linspace"`` or ``"karras"``
+        :param spacing: the DPM-Solver++ samplers' grid, ``"linspace"`` (default) or ``"karras"``
         :param rng: source of the initial and the fresh noise (None: fresh randomness)
         :param record_steps: paper steps k (K = initial noise, 0 = result) whose x_k to return;
             only the ddpm sampler visits every step, so only it accepts them

@@ -374,14 +374,14 @@ class Schedule:
         sampler: str,
         steps: int | None,
         record_steps: tuple[int, ...] = (),
-        spacing: str = "linspace",
+        spacing: str | None = None,
     ) -> SamplerPlan:
         """The plan of one sampling call, its arguments checked as both sampling loops take them.
 
         :param sampler: one of SAMPLERS
         :param steps: model calls (default 10); ddpm always takes K
         :param record_steps: paper steps k whose x_k to return; the ddpm sampler only
-        :param spacing: the DPM-Solver++ samplers' grid, one of SPACINGS
+        :param spacing: the DPM-Solver++ samplers' grid, one of SPACINGS (default "linspace")
         """
         if sampler not in SAMPLERS:
             raise ValueError(f"unknown sampler {sampler!r}; valid choices: {', '.join(SAMPLERS)}")
@@ -399,4 +399,4 @@ class Schedule:
             raise ValueError(f"record_steps {bad} outside 0..{num_steps}")
         if record_steps and sampler != "ddpm":
             raise ValueError("record_steps needs the ddpm sampler, which visits every step")
-        return self.plan(sampler, steps, spacing)
+        return self.plan(sampler, steps, spacing or "linspace")
