@@ -129,3 +129,53 @@ def atomic_savefig(figure, path: str | os.PathLike, **savefig_kwargs) -> Path:
     with staged(path) as temporary, temporary.open("wb") as handle:
         figure.savefig(handle, format=image_format, **savefig_kwargs)
     return path
+
+
+class FolderBusyError(RuntimeError):
+    """Another process holds the run folder's lock."""
+
+
+@contextlib.contextmanager
+def run_folder_lock(folder: str | os.PathLike) -> Iterator[Path]:
+    """Hold an exclusive lock on a run folder while a training or a stress test writes it.
+
+    The lock file lies beside the folder (``.NAME.lock``), so moving the folder aside or replacing
+    it does not drop the lock. A second writer fails at once with :class:`FolderBusyError` instead
+    of waiting, since two runs writing one folder would interleave their files.
+
+    :param folder: the run folder (created if missing)
+    """
+    from filelock import FileLock, Timeout
+
+    folder = Path(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(folder.with_name(f".{folder.name}.lock"))
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        raise FolderBusyError(
+            f"{folder} is being written by another process (lock {lock.lock_file}); "
+            "wait for it to finish or choose another folder"
+        ) from None
+    try:
+        yield folder
+    finally:
+        lock.release()
+
+
+def move_aside(folder: str | os.PathLike) -> Path | None:
+    """Rename an existing ``folder`` to a new ``NAME.replaced-N`` beside it, in one atomic rename.
+
+    The run it held stays whole and readable there until the user removes it; returns the new
+    path, or None when ``folder`` does not exist.
+    """
+    folder = Path(folder)
+    if not folder.exists():
+        return None
+    for number in range(1, 10_000):
+        target = folder.with_name(f"{folder.name}.replaced-{number}")
+        if not target.exists():
+            os.rename(folder, target)
+            _fsync_folder(folder.parent)
+            return target
+    raise FileExistsError(errno.EEXIST, "too many replaced runs beside it; remove some", str(folder))
