@@ -9,6 +9,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from float_tolerance import assert_same_up_to_kernels, network_passes
 from tiny_models import TINY, TINY_CVAE
 
 from transfusor_env.generation.checkpoint import FORMAT_VERSION, build_model, load_checkpoint, read_config
@@ -195,7 +196,9 @@ def test_same_seed_same_samples_and_batching(tiny_checkpoints):
     assert first.shape == (6, 15, 2) and first.dtype == np.float32
     np.testing.assert_array_equal(first, sampler.sample("car-left-normal", n=6, seed=3))
     assert not np.allclose(first, sampler.sample("car-left-normal", n=6, seed=4))
-    np.testing.assert_allclose(first, sampler.sample("car-left-normal", n=6, seed=3, batch_size=4), atol=1e-4)
+    # the default dpmsolver++, 10 steps at guidance 2: the same up to BLAS kernel rounding
+    batched = sampler.sample("car-left-normal", n=6, seed=3, batch_size=4)
+    assert_same_up_to_kernels(batched, first, network_passes(steps=10, guidance=2.0))
     mixed = sampler.sample(["car-left-less", "truck-right-over"], seed=0)
     assert mixed.shape == (2, 15, 2)
     cvae = TrajectorySampler.from_checkpoint(tiny_checkpoints["cvae"])

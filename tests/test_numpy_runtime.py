@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from float_tolerance import assert_same_up_to_kernels, network_passes
 from tiny_models import TINY, TINY_CVAE
 
 import transfusor_env
@@ -147,7 +148,8 @@ def test_parallel_chunks_equal_one_batch(shipped):
     noise = np.random.default_rng(0).standard_normal((batch, 15, 2), dtype=np.float32)
     expected, _ = one.sample(classes, speed, initial_noise=noise, **options)
     got, _ = two.sample(classes, speed, initial_noise=noise, **options)
-    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+    # one-thread BLAS per chunk against the default threads: other kernels, float32 rounding only
+    assert_same_up_to_kernels(got, expected, network_passes(steps=2, guidance=2.0))
     with pytest.raises(ValueError, match="threads must be >= 1"):
         two.threads = 0
 
@@ -177,11 +179,12 @@ def test_numpy_backend_is_seeded_and_the_default(tiny):
     assert first.shape == (6, 15, 2) and first.dtype == np.float32
     np.testing.assert_array_equal(first, sampler.sample("car-left-normal", n=6, seed=3))
     assert not np.allclose(first, sampler.sample("car-left-normal", n=6, seed=4))
-    # a deterministic sampler gives the same trajectories whatever the batch size
+    # a deterministic sampler gives the same trajectories whatever the batch size, up to the
+    # float32 rounding of BLAS's shape-dependent kernels (tests/float_tolerance.py): the
+    # checkpoint's 4 steps at guidance 2 are 8 network passes
     ddim = sampler.sample("car-left-normal", n=6, seed=3, sampler="ddim")
-    np.testing.assert_allclose(
-        ddim, sampler.sample("car-left-normal", n=6, seed=3, sampler="ddim", batch_size=4)
-    )
+    batched = sampler.sample("car-left-normal", n=6, seed=3, sampler="ddim", batch_size=4)
+    assert_same_up_to_kernels(batched, ddim, network_passes(steps=4, guidance=2.0))
     # the torch backend draws from torch's generator: the same seed, other samples
     on_torch = TrajectorySampler.from_checkpoint(tiny["transfusor"], backend="torch")
     assert on_torch.backend == "torch"

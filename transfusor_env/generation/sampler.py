@@ -14,8 +14,10 @@ Backends: ``"numpy"`` (the default for transfusor checkpoints) runs the numpy de
 (:mod:`~transfusor_env.model.numpy_transfusor`, :mod:`~transfusor_env.generation.numpy_diffusion`)
 and imports no torch, so the environments sample without it; ``"torch"`` runs the torch network
 (the CVAE's only backend; also bfloat16). Torch is still what trains and distils the models. The
-same seed gives the same samples on one backend; the two backends draw their noise from different
-generators (numpy's and torch's), so a seed gives other samples on each.
+same seed gives the same samples on one backend (bit for bit at the same batch size and thread
+count, up to float32 rounding otherwise: see :meth:`TrajectorySampler.sample`); the two backends
+draw their noise from different generators (numpy's and torch's), so a seed gives other samples on
+each.
 """
 
 from __future__ import annotations
@@ -267,8 +269,11 @@ class TrajectorySampler:
         :param n: number of trajectories for a single class string (default 1)
         :param initial_speed: m/s, one value or one per trajectory; speed-conditioned
             checkpoints only (None draws it from the class's training distribution)
-        :param seed: same seed, same samples on the same backend (the stochastic samplers, ddpm
-            and sde-dpmsolver++, also need the same batch_size); None is fresh randomness
+        :param seed: same seed, same samples on the same backend, batch size and thread count
+            (bit for bit); the deterministic samplers give the same samples under other batch
+            sizes and thread counts up to float32 rounding (BLAS's kernels depend on both), the
+            stochastic ones, ddpm and sde-dpmsolver++, need the same batch_size; None is fresh
+            randomness
         :param steps: model calls of the fast sampler (default from the checkpoint, 10)
         :param guidance: classifier-free guidance scale (1 = conditional model only)
         :param sampler: ``"dpmsolver++"``, ``"ddim"``, ``"sde-dpmsolver++"`` or ``"ddpm"`` (the
@@ -375,7 +380,9 @@ class TrajectorySampler:
                 np.float32
             )
         # All the initial noise is drawn at once, so a deterministic sampler (dpmsolver++, ddim,
-        # the CVAE) gives the same trajectories whatever the batch size.
+        # the CVAE) gives the same trajectories whatever the batch size, up to float32 rounding:
+        # BLAS picks its kernels (and so its summation order) by the matrix shapes and the thread
+        # count, so the batch size and the threads can change the last bits (seen: 3e-5 m at 200 m).
         noise = self._runtime.noise(stream, len(classes))
         outputs, recorded = [], {}
         for start in range(0, len(classes), int(batch_size)):
