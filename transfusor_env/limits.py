@@ -40,3 +40,40 @@ MAX_SAMPLES = 1_000_000
 
 # The environment's trajectory bank: trajectories sampled at once per (label, speed bin).
 MAX_PER_BIN = 1024
+
+# CPU threads of a sampler (config["transfusor"]["sampler"]["threads"]). OpenBLAS caps its own pool
+# at its build's maximum (64 here); more threads than cores only oversubscribe them (64 threads on
+# 2 cores made 4 samples take 64 s instead of 0.06 s).
+MAX_THREADS = 64
+
+# The highway environments' own settings (envs/settings.py: validate_highway_config).
+# highway-env's highway is a straight road of this length (RoadNetwork.straight_road_network), with
+# a 30 m/s speed limit; an episode must end before its traffic reaches the road's end.
+HIGHWAY_ROAD_LENGTH = 10_000.0  # m
+HIGHWAY_SPEED_LIMIT = 30.0  # m/s
+# s: at the speed limit a 300 s episode covers 9 km of the 10 km road (highway-v0 uses 40 s).
+MAX_EPISODE_DURATION = 300.0
+MAX_LANES = 10  # per carriageway: the widest motorways have 8-10; highway-v0 uses 4
+# One scene's vehicles: highway-env lines them up ahead of the ego about 10-25 m apart (closer with
+# more lanes), so 1,000 already reach past the 10 km road; each policy step costs ~1.4 s with 1,000.
+MAX_VEHICLES = 1000
+# Hz: highway-v0 simulates at 15 Hz, highway-fast-v0 at 5 Hz, the cut-in benchmark at 10 Hz (which
+# agrees with 15 Hz, benchmarks/check_cut_in_frequency.py); 200 Hz costs 13x 15 Hz and gains nothing.
+MAX_SIMULATION_FREQUENCY = 200.0
+# highway-env spaces the initial vehicles by 1 / vehicles_density (1 in highway-v0); at 5 cars start
+# bumper to bumper.
+MAX_VEHICLES_DENSITY = 5.0
+
+# Physical ranges of highD values (data/highd/read.py), far outside anything a drone records on a
+# motorway, so that only corrupt cells are refused: a speed of 100 m/s is 360 km/h; 30 m/s^2 is
+# three times a car's emergency braking; no road vehicle is 30 m long or wide; highD's drone sees
+# about 420 m of road, and the synthetic corpus's roads are shorter than 10 km.
+MAX_HIGHD_SPEED = 100.0  # m/s, |xVelocity|, |yVelocity|, |precedingXVelocity|
+MAX_HIGHD_ACCELERATION = 30.0  # m/s^2, |xAcceleration|, |yAcceleration|
+MAX_HIGHD_VEHICLE_SIZE = 30.0  # m, width (the extent along x) and height (along y), both > 0
+MAX_HIGHD_POSITION = 10_000.0  # m, |x| and |y|
+HIGHD_FRAME_RATE_RANGE = (1.0, 1000.0)  # Hz, frameRate (highD records 25)
+
+# A sampled 6 s lane change (15 points 0.4 s apart) a vehicle may follow: no point moves faster
+# than this from the one before, in either axis (envs/vehicles.py: check_trajectory).
+MAX_TRAJECTORY_SPEED = MAX_HIGHD_SPEED
