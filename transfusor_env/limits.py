@@ -77,3 +77,17 @@ HIGHD_FRAME_RATE_RANGE = (1.0, 1000.0)  # Hz, frameRate (highD records 25)
 # A sampled 6 s lane change (15 points 0.4 s apart) a vehicle may follow: no point moves faster
 # than this from the one before, in either axis (envs/vehicles.py: check_trajectory).
 MAX_TRAJECTORY_SPEED = MAX_HIGHD_SPEED
+
+# The stress test (agents/stress_test.py). Its main job runs 2,100 episodes; every result is kept
+# in memory (about 1.5 kB each) until the documents are built, so the total is capped at about
+# 300 MB of results, some 55 CPU-hours of episodes. Its grid takes at most this many gaps and
+# relative speeds each (the benchmark's has 5), and at most this many policies are compared.
+MAX_STRESS_TEST_EPISODES = 200_000  # per cell, of the plain suite, and in all
+MAX_STRESS_TEST_GRID_VALUES = 64
+MAX_STRESS_TEST_POLICIES = 32
+# Episode processes or Ray actors: a cluster may run many; one machine gains nothing from more
+# than one per core, and each worker holds a policy, an environment and the sampler's bank.
+MAX_STRESS_TEST_WORKERS = 1024
+MAX_LOCAL_WORKERS_PER_CORE = 4
+# Base seeds: gymnasium refuses negative ones; episode seeds add at most a few million to it.
+MAX_SEED = 2**32 - 1
