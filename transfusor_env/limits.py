@@ -91,3 +91,30 @@ MAX_STRESS_TEST_WORKERS = 1024
 MAX_LOCAL_WORKERS_PER_CORE = 4
 # Base seeds: gymnasium refuses negative ones; episode seeds add at most a few million to it.
 MAX_SEED = 2**32 - 1
+
+# Checkpoints (generation/checkpoint_files.py): weights and normalisation statistics a trained model
+# can have. The shipped models' largest |weight| is 4.1; Adam moves a weight by about the learning
+# rate (1e-3) a step, so 250,000 steps (2,500 epochs of the default corpus) reach 250 at most.
+MAX_WEIGHT_MAGNITUDE = 1e4
+# Normalisation.fit floors the standard deviations at 1e-6 (m per step, m/s), so a smaller one was
+# not fitted; at 1e-30 every generated increment collapses onto the mean.
+MIN_NORMALISATION_STD = 1e-6
+# s between trajectory points (highD's lane changes use 0.4 s): 15 points 10 s apart are no lane change.
+MAX_TIME_STEP = 10.0
+
+# SB3 ego training (agents/train.py, agents/train_egos.py). Environment steps one run may ask for:
+# the shipped egos train 1e5; 1e9 is years of this machine's time.
+MAX_TRAINING_TIMESTEPS = 1_000_000_000
+# A run seeds numpy with seed + steps done and its evaluations with seed + 10,000; keeping the
+# seed below 2**31 keeps both under numpy's MAX_SEED however long the run.
+MAX_TRAINING_SEED = 2**31 - 1
+# SubprocVecEnv workers (--n-envs) or train_egos runs at a time (--jobs): processes on one machine.
+MAX_TRAINING_PROCESSES = 64
+MAX_EVAL_EPISODES = 10_000  # greedy episodes per evaluation
+# Transitions a replay buffer or a PPO rollout holds (buffer_size, n_steps, batch_size): SB3's
+# default buffer, 200 MB for highway-env's Kinematics observation.
+MAX_REPLAY_TRANSITIONS = 1_000_000
+# Largest |weight| a policy may hold. Adam moves a weight by about the learning rate (SB3's 5e-4 to
+# 1e-3) a gradient step, so even MAX_TRAINING_TIMESTEPS steps stay below it; trained egos stay
+# within ±10 and initial ones within ±2.
+MAX_POLICY_WEIGHT = 1e6
