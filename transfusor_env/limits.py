@@ -115,6 +115,6 @@ MAX_EVAL_EPISODES = 10_000  # greedy episodes per evaluation
 # default buffer, 200 MB for highway-env's Kinematics observation.
 MAX_REPLAY_TRANSITIONS = 1_000_000
 # Largest |weight| a policy may hold. Adam moves a weight by about the learning rate (SB3's 5e-4 to
-# 1e-3) a gradient step, so even MAX_TRAINING_TIMESTEPS steps stay below it; trained egos stay
-# within ±10 and initial ones within ±2.
+# 1e-3) a gradient step, so even MAX_TRAINING_TIMESTEPS steps stay below it; the shipped egos'
+# largest |weight| is 4.3, and 1e6 x 1e6 products stay far from float32's 3.4e38 (1e30 overflows).
 MAX_POLICY_WEIGHT = 1e6
