@@ -25,14 +25,17 @@ into --out.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
+import importlib
+import itertools
 import json
 import math
 import multiprocessing
 import os
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from importlib.resources import files
 from pathlib import Path
@@ -46,14 +49,31 @@ from transfusor_env.envs.cut_in import (
     BENCHMARK_GAPS,
     BENCHMARK_RELATIVE_SPEEDS,
     CUT_IN_LABELS,
+    CUT_IN_SCENARIO_DEFAULTS,
     HIGHWAY_ENV_LABEL,
     LEVELS,
     TransfusorCutInEnv,
     label_level,
     label_vehicle_type,
+    merge_cut_in_scenario,
 )
-from transfusor_env.files import atomic_savefig, atomic_write_text
+from transfusor_env.files import (
+    FolderBusyError,
+    atomic_savefig,
+    atomic_write_text,
+    move_aside,
+    run_folder_lock,
+    temporary_path,
+)
 from transfusor_env.labels import AGGRESSIVENESS, VEHICLE_TYPES, level_colour
+from transfusor_env.limits import (
+    MAX_LOCAL_WORKERS_PER_CORE,
+    MAX_SEED,
+    MAX_STRESS_TEST_EPISODES,
+    MAX_STRESS_TEST_GRID_VALUES,
+    MAX_STRESS_TEST_POLICIES,
+    MAX_STRESS_TEST_WORKERS,
+)
 
 CUT_IN_ENV = "transfusor_env:TransfusorCutIn-v0"
 # highway-fast-v0's scenes, exactly, on the accelerated core (config["transfusor"]["enabled"] False).
@@ -68,6 +88,12 @@ NATURALISTIC_FILE = (
     "naturalistic_cut_ins.json"  # in transfusor_env/envs, by scripts/measure_naturalistic_cut_ins.py
 )
 PLAIN_SEED_OFFSET = 1_000_000
+# The top-level outputs in --out, beside one sub-folder per policy.
+TOP_LEVEL_OUTPUTS = ("stress_test.json", "comparison.md", "min_ttc.png")
+# Tasks handed to the pool at a time, per worker: the task list is never built whole (a million
+# episodes would be gigabytes of tasks), and a chunk this long keeps the workers idle at its end
+# for under 2 % of it.
+TASKS_PER_WORKER_PER_CHUNK = 64
 Z95 = float(norm.ppf(0.975))
 
 
@@ -507,11 +533,185 @@ def resolve_policy_name(policy: str | Path) -> str:
     return str(folder)
 
 
+def _option(name: str) -> str:
+    """A parameter with its command-line option, for messages that serve both: 'seed (--seed)'."""
+    flag = "policy" if name == "policies" else name.replace("_", "-")
+    return f"{name} (--{flag})"
+
+
+def _check_count(value: object, name: str, high: int, low: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        raise ValueError(f"{_option(name)} must be an int in {low}..{high}, got {value!r}")
+    return value
+
+
+def _check_workers(workers: int | None, backend: str, address: str | None) -> int:
+    """The pool's size: all cores by default; a pool on this machine at most a few per core."""
+    cores = os.cpu_count() or 1
+    if workers is None:
+        return cores
+    if backend == "local" or address is None:
+        # Each worker holds a policy, an environment and the sampler's bank: hundreds of them on
+        # one machine exhaust its memory and gain nothing on its cores.
+        high = min(MAX_STRESS_TEST_WORKERS, MAX_LOCAL_WORKERS_PER_CORE * cores)
+        if isinstance(workers, int) and not isinstance(workers, bool) and workers > high:
+            raise ValueError(
+                f"{_option('workers')} must be an int in 1..{high} on this machine "
+                f"({MAX_LOCAL_WORKERS_PER_CORE} per core, {cores} cores; a Ray cluster given by --address "
+                f"may have up to {MAX_STRESS_TEST_WORKERS}), got {workers!r}"
+            )
+    return _check_count(workers, "workers", MAX_STRESS_TEST_WORKERS)
+
+
 def _check_grid(values: Sequence[float], what: str) -> tuple[float, ...]:
-    values = tuple(float(v) for v in values)
+    try:
+        values = tuple(float(v) for v in values)
+    except (TypeError, ValueError):
+        raise ValueError(f"{_option(what)} must be a list of numbers, got {values!r}") from None
     if not values or len(set(values)) != len(values) or not all(math.isfinite(v) for v in values):
-        raise ValueError(f"{what} must be distinct finite numbers, got {list(values)}")
+        raise ValueError(f"{_option(what)} must be distinct finite numbers, got {list(values)}")
+    if len(values) > MAX_STRESS_TEST_GRID_VALUES:
+        raise ValueError(
+            f"{_option(what)} takes at most {MAX_STRESS_TEST_GRID_VALUES} values, got {len(values)}"
+        )
     return values
+
+
+def _check_labels(labels: Sequence[str]) -> tuple[str, ...]:
+    labels = (labels,) if isinstance(labels, str) else tuple(labels)
+    unknown = sorted({str(label) for label in labels} - set(CUT_IN_LABELS))
+    if unknown or not labels:
+        raise ValueError(f"unknown cut-in label(s) {unknown or list(labels)!r} in {_option('labels')}; "
+                         f"valid: {', '.join(CUT_IN_LABELS)}")  # fmt: skip
+    repeated = sorted({label for label in labels if labels.count(label) > 1})
+    if repeated:  # a repeated label would report its cells twice, each with both copies' episodes
+        raise ValueError(f"{_option('labels')} repeats {repeated}; give each label once")
+    return labels
+
+
+def _check_scenario_grid(env_overrides: dict, gaps: Sequence[float], speeds: Sequence[float]) -> None:
+    """Every cell of the grid is a scenario TransfusorCutIn-v0 accepts, before any worker starts."""
+    if env_overrides:  # bad overrides fail here too
+        env = TransfusorCutInEnv(config=env_overrides)
+        scenario = env.config["cut_in_scenario"]
+        env.close()
+    else:
+        scenario = CUT_IN_SCENARIO_DEFAULTS
+    for key, name, values in (("gap", "gaps", gaps), ("relative_speed", "relative_speeds", speeds)):
+        try:  # the environment's own ranges (relative speeds depend on the ego's speed)
+            merge_cut_in_scenario(scenario, {key: [min(values), max(values)]})
+        except ValueError as error:
+            raise ValueError(f"{_option(name)} {list(values)} is out of range: {error}") from None
+
+
+def policy_names(policies: Sequence[str | Path]) -> dict[str, str]:
+    """A distinct name per policy -> the policy (a reference driver's name or a checked folder).
+
+    A folder is named after itself (``--policy .`` after the working folder), and where two
+    folders share a name, or one shares a reference driver's, after as many of its parent folders
+    as tell them apart: ``a/ego`` and ``b/ego`` (their results then lie in ``OUT/a/ego`` and
+    ``OUT/b/ego``). A policy given twice is refused rather than run twice under one name.
+    """
+    if isinstance(policies, (str, Path)) or not policies:
+        raise ValueError(f"{_option('policies')} must name at least one policy, got {policies!r}")
+    if len(policies) > MAX_STRESS_TEST_POLICIES:
+        raise ValueError(
+            f"{_option('policies')} compares at most {MAX_STRESS_TEST_POLICIES} policies, got {len(policies)}"
+        )
+    given: dict[str, str | Path] = {}
+    for policy in policies:
+        resolved = resolve_policy_name(policy)
+        if resolved in given:
+            raise ValueError(
+                f"{_option('policies')} {policy!s} is given twice (also as {given[resolved]!s}: {resolved}); "
+                "give each policy once"
+            )
+        given[resolved] = policy
+    parts = {p: (p,) if p in REFERENCE_DRIVERS else Path(os.path.normpath(p)).parts[1:] for p in given}
+    depth = dict.fromkeys(given, 1)
+
+    def name(policy: str) -> str:
+        return "/".join(parts[policy][-depth[policy] :])
+
+    while True:
+        by_name: dict[str, list[str]] = {}
+        for policy in given:
+            by_name.setdefault(name(policy), []).append(policy)
+        clashes = [policy for group in by_name.values() if len(group) > 1 for policy in group]
+        longer = [policy for policy in clashes if depth[policy] < len(parts[policy])]
+        if not longer:
+            break
+        for policy in longer:
+            depth[policy] += 1
+    if clashes:  # distinct folders always part somewhere; kept as a guard against silent merging
+        raise ValueError(f"policies {sorted(clashes)} cannot be told apart by their folders' names")
+    names = {name(policy): policy for policy in given}
+    for policy_name in names:
+        if policy_name.split("/")[0] in TOP_LEVEL_OUTPUTS:
+            raise ValueError(
+                f"policy folder {names[policy_name]} is named like the stress test's own output "
+                f"{policy_name.split('/')[0]}; rename the folder"
+            )
+    return names
+
+
+def _tasks(
+    policies: Iterable[str], suite: str, cells: Sequence[tuple], episodes: int, plain_episodes: int, seed: int
+) -> Iterator[Task]:
+    """Every policy's episodes, generated as the pool takes them (episode k of cell i: seed + 1000 i + k)."""
+    for policy in policies:
+        if suite in ("cut-in", "all"):
+            for i, (label, gap, speed) in enumerate(cells):
+                for k in range(episodes):
+                    yield Task(policy, "cut-in", label, gap, speed, k, seed + 1000 * i + k)
+        if suite in ("plain", "all"):
+            for k in range(plain_episodes):
+                yield Task(policy, "plain", None, None, None, k, seed + PLAIN_SEED_OFFSET + k)
+
+
+def _chunks(items: Iterable, size: int) -> Iterator[list]:
+    iterator = iter(items)
+    while chunk := list(itertools.islice(iterator, size)):
+        yield chunk
+
+
+def _is_within(folder: Path, inner: Path) -> bool:
+    return inner == folder or folder in inner.parents
+
+
+def _check_out(out: Path, names: Iterable[str]) -> bool:
+    """Refuse an output folder the results cannot be written to, before any episode runs.
+
+    :returns: whether ``out`` holds a previous stress test, which is moved aside whole when the
+        new results are written (so that it lists every sub-folder there)
+    """
+    existing = next(folder for folder in (out, *out.parents) if folder.exists())
+    if not existing.is_dir():
+        raise ValueError(f"--out {out}: {existing} is a file, not a folder")
+    previous = (out / "stress_test.json").is_file()
+    if previous:
+        if _is_within(out, Path.cwd().resolve()):
+            raise ValueError(
+                f"--out {out} holds a previous stress test, which would be moved aside, but it is the "
+                "working folder or holds it; choose another --out"
+            )
+    else:
+        # Each policy's sub-folder (a/ego: both levels) must be a folder where it exists.
+        folders = {out.joinpath(*name.split("/")[:depth]) for name in names
+                   for depth in range(1, name.count("/") + 2)}  # fmt: skip
+        blocking = sorted(folder for folder in folders if folder.exists() and not folder.is_dir())
+        blocking += [out / file for file in TOP_LEVEL_OUTPUTS if (out / file).is_dir()]
+        if blocking:
+            raise ValueError(f"--out {out}: {', '.join(map(str, blocking))} block the results; remove them")
+    # Write permission, probed with a file (root or a read-only mount defeat os.access); the
+    # parent too where the previous stress test is renamed in it.
+    for folder in (out, out.parent) if previous else (out,):
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            temporary_path(folder / "stress_test.json").unlink()
+        except OSError as error:
+            raise ValueError(f"--out {out}: cannot write in {folder} ({error.strerror or error})") from None
+    return previous
 
 
 def stress_test(
@@ -534,7 +734,12 @@ def stress_test(
 ) -> dict:
     """Run the benchmark for every policy; write the outputs into ``out``; return the JSON document.
 
-    :param policies: policy folders, shipped policy names or reference drivers ('idm', 'constant')
+    Every argument is checked, and ``out`` is checked writable and locked, before any episode runs.
+    A previous stress test in ``out`` is moved aside whole (to ``OUT.replaced-N``) when the new
+    results are written, so that ``out`` holds one run's files.
+
+    :param policies: policy folders, shipped policy names or reference drivers ('idm', 'constant');
+        each is named after its folder (see :func:`policy_names`)
     :param suite: 'cut-in', 'plain' or 'all'
     :param episodes: episodes per cell (cut-in), and of the plain suite unless plain_episodes says
     :param out: output folder (one sub-folder per policy); None writes nothing
@@ -552,6 +757,8 @@ def stress_test(
     :param address: with backend 'ray', the cluster to join ('auto', 'ray://head:10001'); None starts
         a local Ray with ``workers`` CPUs
     :param plain_episodes: episodes of the plain suite (default: ``episodes``)
+    :raises ValueError: for a bad argument or output folder
+    :raises FolderBusyError: when another stress test or training writes ``out``
     """
     from tqdm import tqdm
 
@@ -563,65 +770,71 @@ def stress_test(
         raise ValueError(f"address {address!r} needs backend 'ray', got backend {backend!r}")
     plain_episodes = episodes if plain_episodes is None else plain_episodes
     for name, count in (("episodes", episodes), ("plain_episodes", plain_episodes)):
-        if isinstance(count, bool) or not isinstance(count, int) or count < 1:
-            raise ValueError(f"{name} must be an int >= 1, got {count!r}")
-    if not policies:
-        raise ValueError("no policy given")
-    resolved = {
-        str(p) if str(p) in REFERENCE_DRIVERS else Path(str(p)).name: resolve_policy_name(p) for p in policies
-    }
+        _check_count(count, name, MAX_STRESS_TEST_EPISODES)
+    _check_count(seed, "seed", MAX_SEED, low=0)
+    workers = _check_workers(workers, backend, address)
+    resolved = policy_names(policies)
     gaps, relative_speeds = _check_grid(gaps, "gaps"), _check_grid(relative_speeds, "relative_speeds")
-    unknown = sorted(set(labels) - set(CUT_IN_LABELS))
-    if unknown or not labels:
-        raise ValueError(f"unknown cut-in label(s) {unknown or labels!r}; valid: {', '.join(CUT_IN_LABELS)}")
+    labels = _check_labels(labels)
     env_overrides = dict(env_overrides or {})
-    if env_overrides:  # bad overrides fail here, before any worker starts
-        TransfusorCutInEnv(config=env_overrides).close()
+    _check_scenario_grid(env_overrides, gaps, relative_speeds)
+    cells = [(label, gap, speed) for label in labels for gap in gaps for speed in relative_speeds]
+    per_policy = len(cells) * episodes * (suite != "plain") + plain_episodes * (suite != "cut-in")
+    total = len(resolved) * per_policy
+    if total > MAX_STRESS_TEST_EPISODES:
+        raise ValueError(
+            f"the stress test would run {total} episodes ({len(resolved)} policies x {per_policy}); at most "
+            f"{MAX_STRESS_TEST_EPISODES}: lower --episodes, --plain-episodes, the grid or the policies"
+        )
     # The naturalistic estimate weighs every label: a grid over a subset of labels has none.
     full_grid = set(labels) == set(CUT_IN_LABELS)
     measurement = load_naturalistic(naturalistic) if suite != "plain" and full_grid else None
-    cells = [(label, gap, speed) for label in labels for gap in gaps for speed in relative_speeds]
-    tasks = []
-    for policy in resolved.values():
-        if suite in ("cut-in", "all"):
-            tasks += [Task(policy, "cut-in", label, gap, speed, k, seed + 1000 * i + k)
-                      for i, (label, gap, speed) in enumerate(cells) for k in range(episodes)]  # fmt: skip
-        if suite in ("plain", "all"):
-            tasks += [
-                Task(policy, "plain", None, None, None, k, seed + PLAIN_SEED_OFFSET + k)
-                for k in range(plain_episodes)
-            ]
-    workers = workers or os.cpu_count() or 1
-    started = time.perf_counter()
-    results: list[dict] = [{}] * len(tasks)
-    with _pool(backend, workers, env_overrides, address) as pool, tqdm(
-        total=len(tasks), desc="stress test episodes", file=sys.stderr, disable=not progress, unit="ep"
-    ) as bar:  # fmt: skip
-        for index, result in pool.imap(_indexed, list(enumerate(tasks))):
-            results[index] = result
-            bar.update()
-    by_policy = {name: [r for r in results if r["policy"] == folder] for name, folder in resolved.items()}
-    document = {
-        "suite": suite,
-        "grid": {
-            "gaps": list(gaps), "relative_speeds": list(relative_speeds), "labels": list(labels),
-            "episodes_per_cell": episodes, "plain_episodes": plain_episodes, "seed": seed,
-            "env_overrides": env_overrides,
-        },
-        "action_space": {"cut-in": {**benchmark_action_space(), **{k: env_overrides[k] for k in (
-            "simulation_frequency", "policy_frequency") if k in env_overrides}},
-            "plain": benchmark_action_space()},
-        "policies": {
-            name: policy_document(rows, gaps, relative_speeds, labels, measurement)
-            for name, rows in by_policy.items()
-        },
-        # CPU seconds the episodes took, to size runs on a machine that others share.
-        "timing": {"workers": workers, "wall_s": round(time.perf_counter() - started, 1),
-                   "episode_cpu_s": round(sum(r["cpu_s"] for r in results), 1)},
-    }  # fmt: skip
-    document = _finite(document)
     if out is not None:
-        _write_outputs(Path(out), document, by_policy, resolved, video, seed)
+        out = Path(os.path.abspath(out))
+        _check_out(out, resolved)  # before the lock, which creates out's parent
+    with run_folder_lock(out) if out is not None else contextlib.nullcontext():
+        previous = out is not None and _check_out(out, resolved)  # again: another run may have written it
+        started = time.perf_counter()
+        results: list[dict] = [{}] * total
+        tasks = enumerate(_tasks(resolved.values(), suite, cells, episodes, plain_episodes, seed))
+        with _pool(backend, workers, env_overrides, address) as pool, tqdm(
+            total=total, desc="stress test episodes", file=sys.stderr, disable=not progress, unit="ep"
+        ) as bar:  # fmt: skip
+            for chunk in _chunks(tasks, TASKS_PER_WORKER_PER_CHUNK * workers):
+                for index, result in pool.imap(_indexed, chunk):
+                    results[index] = result
+                    bar.update()
+        by_policy = {name: [r for r in results if r["policy"] == folder] for name, folder in resolved.items()}
+        document = {
+            "suite": suite,
+            "grid": {
+                "gaps": list(gaps), "relative_speeds": list(relative_speeds), "labels": list(labels),
+                "episodes_per_cell": episodes, "plain_episodes": plain_episodes, "seed": seed,
+                "env_overrides": env_overrides,
+            },
+            "action_space": {"cut-in": {**benchmark_action_space(), **{k: env_overrides[k] for k in (
+                "simulation_frequency", "policy_frequency") if k in env_overrides}},
+                "plain": benchmark_action_space()},
+            "policies": {
+                name: policy_document(rows, gaps, relative_speeds, labels, measurement)
+                for name, rows in by_policy.items()
+            },
+            # CPU seconds the episodes took, to size runs on a machine that others share.
+            "timing": {"workers": workers, "wall_s": round(time.perf_counter() - started, 1),
+                       "episode_cpu_s": round(sum(r["cpu_s"] for r in results), 1)},
+        }  # fmt: skip
+        document = _finite(document)
+        if out is not None:
+            if previous:
+                aside = move_aside(out)
+                print(f"agents.stress_test: the previous stress test in {out} is now {aside}",
+                      file=sys.stderr)  # fmt: skip
+            try:
+                _write_outputs(out, document, by_policy, resolved, video, seed)
+            except OSError as error:  # a full disk: name the folder, not a temporary file in it
+                raise OSError(
+                    error.errno, f"writing the results into {out} failed: {error.strerror or error}"
+                ) from error
     return document
 
 
@@ -707,7 +920,8 @@ def main(argv: list[str] | None = None) -> int:
             args.relative_speeds, args.labels, args.video, not args.no_progress, backend=args.backend,
             address=args.address, plain_episodes=args.plain_episodes,
         )  # fmt: skip
-    except (ValueError, FileNotFoundError, ImportError) as error:
+    except (ValueError, OSError, ImportError, FolderBusyError) as error:
+        # OSError: a full disk or a folder that became unwritable while the episodes ran.
         print(f"agents.stress_test: error: {error}", file=sys.stderr)
         return 2
     if args.json:
@@ -721,4 +935,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run as ``python -m agents.stress_test``, this file is ``__main__``, and the pool would ship
+    # its functions from there: Ray pickles ``__main__``'s by value, each with its own copy of
+    # the worker's state, so the initializer's state never reached the episodes (KeyError 'envs').
+    # Run the importable module's main instead, whose functions every worker imports by name.
+    sys.exit(importlib.import_module("agents.stress_test").main())

@@ -118,5 +118,5 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
     assert main(["--policy", "idm", "--suite", "cut-ins", "--out", str(tmp_path)]) == 2
     assert "unknown suite 'cut-ins'; valid: cut-in, plain, all" in capsys.readouterr().err
     assert main(["--policy", "idm", "--labels", "car-left-wild", "--out", str(tmp_path)]) == 2
-    with pytest.raises(ValueError, match="episodes must be an int >= 1"):
+    with pytest.raises(ValueError, match=r"episodes \(--episodes\) must be an int in 1\.\."):
         stress_test(["idm"], episodes=0, out=None)
