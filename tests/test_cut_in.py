@@ -115,7 +115,7 @@ def test_scenario_mix_and_ranges_are_drawn_from_the_environments_generator():
         ({"gaps": 10}, r"unknown key\(s\) \['gaps'\].*valid: label, gap"),
         ({"label": "bus-left-over"}, r"unknown label 'bus-left-over'.*highway-env"),
         ({"gap": [30, 10]}, r"\['gap'\] must be \[min, max\] with min <= max"),
-        ({"gap": -1}, r"\['gap'\] must be numbers in \[0, 200\]"),
+        ({"gap": -1}, r"\['gap'\] must be in \[0, 200\], got -1"),
         ({"relative_speed": -30}, r"cutter's speed .* must stay in \[1, 45\]"),
         ({"label": {"car-left-over": 0}}, r"every label weight 0"),
     ],
@@ -137,3 +137,55 @@ def test_every_label_cuts_in_from_slow_traffic(ego_speed, relative_speed):
             assert cutter.speed == pytest.approx(ego_speed + relative_speed)
             if label != "highway-env":
                 assert cutter.manoeuvre.target_lane_index == env.unwrapped.vehicle.lane_index
+
+
+def test_an_in_place_edit_of_the_scenario_is_used_at_the_next_reset():
+    """As config["transfusor"] is: the edit is validated and drawn from, not the scenario frozen at make."""
+    env = gym.make(ENV)
+    env.unwrapped.config["cut_in_scenario"].update(gap=[150, 150], label="truck-right-over")
+    info = env.reset(seed=1)[1]["cut_in"]
+    assert info["label"] == "truck-right-over" and info["gap_at_start"] == pytest.approx(150.0)
+    env.unwrapped.config["cut_in_scenario"]["gap"] = -1e9
+    with pytest.raises(ValueError, match=r"\['gap'\] must be in \[0, 200\], got -1000000000.0"):
+        env.reset(seed=1)
+    env.unwrapped.config["cut_in_scenario"] = {"gaps": 10}
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \['gaps'\] in config\[\"cut_in_scenario\"\]"):
+        env.reset(seed=1)
+
+
+@pytest.mark.parametrize(
+    "config, message",
+    [
+        # Weights that each are finite but sum to inf: numpy's choice failed at reset.
+        (
+            {"cut_in_scenario": {"label": {"car-left-over": 1e308, "car-right-over": 1e308}}},
+            r"\['label'\] .*the weights sum to inf \(float overflow\)",
+        ),
+        ({"cut_in_scenario": {"label": {"car-left-over": -1}}}, r"weight of 'car-left-over' must be .* >= 0"),
+        ({"transfusor": {"enabled": False}}, r'\["enabled"\] must be True in TransfusorCutIn'),
+        # These passed make, then failed at 50-75 % of the seeds' resets.
+        ({"initial_lane_id": None}, r"config\['initial_lane_id'\] must be a lane index .*got None"),
+        ({"lanes_count": 2}, r"\['initial_lane_id'\] 1 with config\['lanes_count'\] 2 leaves the ego no"),
+        (
+            {"initial_lane_id": 0, "cut_in_scenario": {"label": "car-right-over"}},
+            r"no lane to its left, where .* right cut-ins start",
+        ),
+    ],
+)
+def test_cut_in_settings_that_failed_at_reset_fail_at_make(config, message):
+    with pytest.raises(ValueError, match=message):
+        gym.make(ENV, config=config)
+
+
+def test_two_lanes_are_enough_for_cut_ins_from_the_side_that_exists():
+    scenario = {"label": "car-left-over"}
+    env = gym.make(ENV, config={"lanes_count": 2, "initial_lane_id": 0, "cut_in_scenario": scenario})
+    for seed in range(4):
+        assert env.reset(seed=seed)[1]["cut_in"]["label"] == "car-left-over"
+
+
+def test_an_in_place_edit_that_disables_transfusor_is_refused_at_reset():
+    env = gym.make(ENV)
+    env.unwrapped.config["transfusor"]["enabled"] = False
+    with pytest.raises(ValueError, match=r'\["enabled"\] must be True in TransfusorCutIn-v0'):
+        env.reset(seed=0)

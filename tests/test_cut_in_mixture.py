@@ -54,3 +54,16 @@ def test_seeded_resets_repeat_their_episodes_step_by_step():
 def test_bad_config_is_a_clear_error(config, message):
     with pytest.raises(ValueError, match=message):
         gym.make(ENV, config=config)
+
+
+@pytest.mark.parametrize(
+    ("config", "message"),
+    [
+        ({"cut_in": {"cut_in_scenario": "x"}}, r"'cut_in'\]\[\"cut_in_scenario\"\] must be a dict, got 'x'"),
+        ({"traffic": {"lane_count": 2}}, r"config\['traffic'\]: unknown key\(s\) \['lane_count'\] in config"),
+        ({"cut_in": {"lanes_count": 2}}, r"config\['cut_in'\]: config\['initial_lane_id'\] 1 .*2 leaves"),
+    ],
+)
+def test_bad_sections_name_the_section(config, message):
+    with pytest.raises(ValueError, match=message):
+        gym.make(ENV, config=config)

@@ -49,7 +49,8 @@ def test_default_config_states_every_knob_and_partial_overrides_merge():
         ({"shares": 0.3}, r"unknown key.*'shares'.*valid: checkpoint, share"),
         ({"share": 1.5}, r"\[\"share\"\] must be in \[0, 1\]"),
         ({"cut_in": {"probablity": 1}}, r"unknown key\(s\) \['probablity'\].*cut_in"),
-        ({"cut_in": {"gap": [30, 10]}}, r"gap\"\]\[1\] must be in"),
+        ({"cut_in": {"gap": [30, 10]}}, r"gap\"\] must be \[min, max\] with min <= max"),
+        ({"cut_in": {"gap": [-60, 10]}}, r"gap\"\]\[0\] must be in \[-50, 500\], got -60"),
         (
             {"label_mix": {"aggressiveness": {"wild": 1}}},
             r"unknown aggressiveness 'wild'.*less, normal, over",

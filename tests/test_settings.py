@@ -45,9 +45,9 @@ def test_settings_are_frozen_and_read_as_attributes():
     [
         (
             lambda: CutInSettings(gap=(30, 10)),
-            r'\["cut_in"\]\["gap"\]\[1\] must be in \[30, 500\]',
+            r'\["cut_in"\]\["gap"\] must be \[min, max\] with min <= max, got \(30, 10\)',
         ),
-        (lambda: CutInSettings(gap=5), r"\[\"gap\"\] must be \[min, max\] in m, got 5"),
+        (lambda: CutInSettings(gap=5), r"\[\"gap\"\] must be \[min, max\], got 5"),
         (lambda: CutInSettings(enabled=1), r'\["cut_in"\]\["enabled"\] must be True or False, got 1'),
         (lambda: SamplerSettings(per_bin=0), r"\['per_bin'\] must be an int in 1..1024, got 0"),
         (

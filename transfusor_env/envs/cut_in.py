@@ -29,7 +29,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from highway_env import utils
 
+from transfusor_env.envs.label_mix import check_weight, check_weight_total
 from transfusor_env.envs.planner import LaneChangePlanner, time_to_collision_and_gap
+from transfusor_env.envs.settings import check_number, number_range, refuse_unknown_keys
 from transfusor_env.envs.transfusor_highway import TransfusorHighwayEnv
 from transfusor_env.envs.vehicles import (
     TRUCK_LENGTH,
@@ -73,32 +75,27 @@ def label_level(label: str) -> str:
     return HIGHWAY_ENV_LABEL if label == HIGHWAY_ENV_LABEL else Label.parse(label).aggressiveness
 
 
+def label_direction(label: str) -> str:
+    """The direction of a class label ('left' or 'right')."""
+    return Label.parse(label).direction
+
+
 def label_vehicle_type(label: str) -> str:
     """The cutter's vehicle type: highway-env's controller drives a car."""
     return "car" if label == HIGHWAY_ENV_LABEL else Label.parse(label).vehicle_type
 
 
-def _range(value, name: str, low: float, high: float) -> tuple[float, float]:
-    where = f'config["cut_in_scenario"][{name!r}]'
-    values = [value] * 2 if not isinstance(value, (list, tuple)) else list(value)
-    if len(values) != 2:
-        raise ValueError(f"{where} must be a number or [min, max], got {value!r}")
-    for v in values:
-        if (
-            isinstance(v, bool)
-            or not isinstance(v, (int, float))
-            or not (np.isfinite(v) and low <= v <= high)
-        ):
-            raise ValueError(f"{where} must be numbers in [{low:g}, {high:g}], got {value!r}")
-    if values[0] > values[1]:
-        raise ValueError(f"{where} must be [min, max] with min <= max, got {value!r}")
-    return float(values[0]), float(values[1])
+def _where(name: str) -> str:
+    return f'config["cut_in_scenario"][{name!r}]'
 
 
-def _number(value, name: str, low: float, high: float) -> float:
-    if isinstance(value, (list, tuple)):
-        raise ValueError(f'config["cut_in_scenario"][{name!r}] must be a number, got {value!r}')
-    return _range(value, name, low, high)[0]
+def _range(value: object, name: str, low: float, high: float) -> tuple[float, float]:
+    """A number or [min, max] within [low, high] (the settings' one range check)."""
+    return number_range(value, _where(name), low, high, scalar=True)
+
+
+def _number(value: object, name: str, low: float, high: float) -> float:
+    return check_number(value, _where(name), low, high)
 
 
 def _canonical_label(label) -> str:
@@ -155,11 +152,12 @@ class CutInScenario:
         labels = [_canonical_label(name) for name in labels]
         if not labels or len(set(labels)) != len(labels):
             raise ValueError(f'config["cut_in_scenario"]["label"] must name distinct labels, got {label!r}')
-        for w in weights:
-            if isinstance(w, bool) or not isinstance(w, (int, float)) or not np.isfinite(w) or w < 0:
-                raise ValueError(f'config["cut_in_scenario"]["label"] weights must be >= 0, got {label!r}')
-        if sum(weights) <= 0:
-            raise ValueError(f'config["cut_in_scenario"]["label"] gives every label weight 0: {label!r}')
+        where = _where("label")
+        for name, w in zip(labels, weights, strict=True):
+            check_weight(w, f"{where} weight of {name!r}")
+        # The same guard as label_mix's: weights near the float maximum sum to inf (numpy's choice
+        # would then fail at reset), and only their ratios matter.
+        check_weight_total(sum(weights), f"{where} {label!r}", item="label")
         ego_speed = _number(section["ego_speed"], "ego_speed", 1.0, 40.0)
         relative_speed = _range(section["relative_speed"], "relative_speed", -40.0, 20.0)
         if ego_speed + relative_speed[0] < 1.0 or ego_speed + relative_speed[1] > 45.0:
@@ -188,12 +186,7 @@ def merge_cut_in_scenario(base: Mapping, override: Mapping) -> dict:
     """``base`` with ``override``'s keys replaced, validated (:class:`CutInScenario`)."""
     if not isinstance(override, Mapping):
         raise ValueError(f'config["cut_in_scenario"] must be a dict, got {override!r}')
-    unknown = sorted(set(override) - set(CUT_IN_SCENARIO_DEFAULTS))
-    if unknown:
-        raise ValueError(
-            f'unknown key(s) {unknown} in config["cut_in_scenario"]; '
-            f"valid: {', '.join(CUT_IN_SCENARIO_DEFAULTS)}"
-        )
+    refuse_unknown_keys(override, CUT_IN_SCENARIO_DEFAULTS, 'config["cut_in_scenario"]')
     merged = {**copy.deepcopy(dict(base)), **copy.deepcopy(dict(override))}
     CutInScenario.from_config(merged)
     return merged
@@ -323,20 +316,70 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
         return config
 
     def __init__(self, config: dict | None = None, render_mode: str | None = None) -> None:
-        self.scenario: CutInScenario | None = None
+        self._scenario: CutInScenario | None = None
+        self._scenario_source: object = None  # the config["cut_in_scenario"] it was built from
         self.cutter: TrafficVehicle | None = None
         self.event: CutInOutcome | None = None
         super().__init__(config, render_mode)
 
+    @property
+    def scenario(self) -> CutInScenario:
+        """``config["cut_in_scenario"]`` validated, built again only where the dict has changed.
+
+        As with ``config["transfusor"]`` (:attr:`settings`), an edit of the dict in place is checked
+        and used at the next reset; keys left out of it keep their defaults.
+        """
+        section = self.config["cut_in_scenario"]
+        if self._scenario is None or section != self._scenario_source:
+            merged = merge_cut_in_scenario(CUT_IN_SCENARIO_DEFAULTS, section)
+            self._use_scenario(section, CutInScenario.from_config(merged))
+        return self._scenario
+
+    def _use_scenario(self, section: Mapping, scenario: CutInScenario) -> None:
+        self._scenario, self._scenario_source = scenario, copy.deepcopy(section)
+
     def configure(self, config: dict | None) -> None:
-        if config and "cut_in_scenario" in config:
+        if config and isinstance(config, Mapping) and "cut_in_scenario" in config:
             config = dict(config)
-            merged = merge_cut_in_scenario(self.config["cut_in_scenario"], config.pop("cut_in_scenario"))
+            merged = merge_cut_in_scenario(self.scenario.config, config.pop("cut_in_scenario"))
             self.config["cut_in_scenario"] = merged
-            self.scenario = CutInScenario.from_config(merged)
+            self._use_scenario(merged, CutInScenario.from_config(merged))
         super().configure(config)
+        self._check_cut_in_setup()
+
+    def _check_cut_in_setup(self) -> None:
+        """The settings every episode's cut-in needs, checked at configure() and at each reset (the
+        config may have been edited in place), rather than failing at some seeds' resets."""
+        if not self.settings.enabled:
+            raise ValueError(
+                'config["transfusor"]["enabled"] must be True in TransfusorCutIn-v0: its cut-in is '
+                "placed and measured by the Transfusor planner (highway-v0 traffic has no controlled cut-in)"
+            )
+        lane, lanes = self.config["initial_lane_id"], self.config["lanes_count"]
+        if lane is None:
+            raise ValueError(
+                "config['initial_lane_id'] must be a lane index in TransfusorCutIn-v0, got None: the "
+                "cutter starts in the lane beside the ego's, and a random lane may have none on its side"
+            )
+        scenario = self.scenario
+        directions = set()
+        for label, weight in zip(scenario.labels, scenario.weights, strict=True):
+            if weight > 0:  # highway-env's controller cuts in from either side
+                directions |= {"left", "right"} if label == HIGHWAY_ENV_LABEL else {label_direction(label)}
+        for direction in sorted(directions):
+            # highway-env's lane 0 is the leftmost: a left change comes from the lane of index + 1.
+            origin = lane + (1 if direction == "left" else -1)
+            if not 0 <= origin < lanes:
+                side = "right" if direction == "left" else "left"
+                raise ValueError(
+                    f"config['initial_lane_id'] {lane} with config['lanes_count'] {lanes} leaves the ego no "
+                    f"lane to its {side}, where config['cut_in_scenario']['label']'s {direction} cut-ins "
+                    f"start: use lanes_count >= 3 and an inner initial_lane_id, or only "
+                    f"{'right' if direction == 'left' else 'left'} labels"
+                )
 
     def _create_vehicles(self) -> None:
+        self._check_cut_in_setup()
         super()._create_vehicles()
         self.planner = CutInPlanner(self, self.planner.bank)
         for vehicle in self.road.vehicles:
@@ -344,8 +387,6 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
                 vehicle.enable_lane_change = False  # the episode's cut-in is the only lane change
                 if isinstance(vehicle, TransfusorVehicle):
                     vehicle.planner = self.planner
-        if self.scenario is None:  # the defaults, never passed through configure()
-            self.scenario = CutInScenario.from_config(self.config["cut_in_scenario"])
         label, gap, relative_speed = self.scenario.draw(self.np_random)
         ego = self.vehicle
         ego.speed = self.scenario.ego_speed
@@ -355,7 +396,7 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
         direction = (
             ("left", "right")[int(self.np_random.integers(2))]
             if label == HIGHWAY_ENV_LABEL
-            else Label.parse(label).direction
+            else label_direction(label)
         )
         # highway-env's lane 0 is the leftmost: a left change comes from the lane of index + 1.
         origin = (*ego.lane_index[:2], ego.lane_index[2] + (1 if direction == "left" else -1))

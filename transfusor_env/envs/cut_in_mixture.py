@@ -40,7 +40,10 @@ def merge_mixture_config(base: Mapping, override: Mapping) -> dict:
             continue
         if not isinstance(value, Mapping):
             raise ValueError(f"config[{key!r}] must be a dict of environment config keys, got {value!r}")
-        scenario = {**merged[key].get("cut_in_scenario", {}), **value.get("cut_in_scenario", {})}
+        given = value.get("cut_in_scenario", {})
+        if not isinstance(given, Mapping):
+            raise ValueError(f'config[{key!r}]["cut_in_scenario"] must be a dict, got {given!r}')
+        scenario = {**merged[key].get("cut_in_scenario", {}), **given}
         merged[key] = {**merged[key], **value}
         if scenario:
             merged[key]["cut_in_scenario"] = scenario
@@ -85,10 +88,14 @@ class TransfusorCutInMixEnv(gym.Env):
         if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0.0 <= share <= 1.0:
             raise ValueError(f'config["cut_in_share"] must be a number in [0, 1], got {share!r}')
         self.render_mode = render_mode
-        self.envs = {
-            "traffic": TransfusorHighwayFastEnv(self.config["traffic"], render_mode),
-            "cut-in": TransfusorCutInEnv(self.config["cut_in"], render_mode),
-        }
+        self.envs = {}
+        for kind, key, env_class in (
+            ("traffic", "traffic", TransfusorHighwayFastEnv), ("cut-in", "cut_in", TransfusorCutInEnv)
+        ):
+            try:
+                self.envs[kind] = env_class(self.config[key], render_mode)
+            except ValueError as error:  # say which of the two sections the setting is in
+                raise ValueError(f"config[{key!r}]: {error}") from None
         traffic, cut_in = self.envs["traffic"], self.envs["cut-in"]
         for space in ("observation_space", "action_space"):
             if getattr(traffic, space) != getattr(cut_in, space):

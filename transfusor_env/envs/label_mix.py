@@ -35,10 +35,26 @@ FACTORS: dict[str, tuple[str, ...]] = {
 }
 
 
-def _weight(value: object, where: str) -> float:
+def check_weight(value: object, where: str) -> float:
+    """A label weight: a finite number >= 0 (not a bool), as a float; ValueError naming ``where``."""
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
-        raise ValueError(f"label_mix weight for {where} must be a finite number >= 0, got {value!r}")
+        raise ValueError(f"{where} must be a finite number >= 0, got {value!r}")
     return float(value)
+
+
+def check_weight_total(total: float, what: str, item: str = "class") -> None:
+    """The sum of finite weights >= 0 is finite (weights near the float maximum overflow) and > 0.
+
+    :param what: the setting, for the message (e.g. ``label_mix {...}``)
+    :param item: what a weight belongs to, for the message
+    """
+    if not np.isfinite(total):
+        raise ValueError(
+            f"{what}: the weights sum to {total} (float overflow); only their ratios "
+            "matter, so scale them down"
+        )
+    if total <= 0:
+        raise ValueError(f"{what} gives every {item} weight 0")
 
 
 def parse_label_mix(spec: Mapping | None) -> np.ndarray:
@@ -61,7 +77,7 @@ def parse_label_mix(spec: Mapping | None) -> np.ndarray:
                     raise ValueError(
                         f"unknown {factor} {level!r} in label_mix; valid: {', '.join(FACTORS[factor])}"
                     )
-                level_weight[name] = _weight(value, f"{factor}={level}")
+                level_weight[name] = check_weight(value, f"label_mix weight for {factor}={level}")
             factor_of_class = [getattr(Label.parse(label), factor) for label in LABELS]
             with np.errstate(over="ignore"):  # an overflow is reported below, as an error
                 weights *= np.array([level_weight.get(level, 0.0) for level in factor_of_class])
@@ -75,16 +91,10 @@ def parse_label_mix(spec: Mapping | None) -> np.ndarray:
                     f"label_mix key {label!r} is neither a class ({', '.join(LABELS)}) "
                     f"nor a factor ({', '.join(FACTORS)})"
                 ) from None
-            weights[index] = _weight(value, label)
+            weights[index] = check_weight(value, f"label_mix weight for {label}")
     with np.errstate(over="ignore"):  # an overflow is reported below, as an error
         total = weights.sum()
-    if not np.isfinite(total):
-        raise ValueError(
-            f"label_mix {spec!r}: the weights sum to {total} (float overflow); only their ratios "
-            "matter, so scale them down"
-        )
-    if total <= 0:
-        raise ValueError(f"label_mix {spec!r} gives every class weight 0")
+    check_weight_total(total, f"label_mix {spec!r}")
     # Only ratios matter: normalised, the weights' partial sums cannot overflow either.
     return weights / total
 

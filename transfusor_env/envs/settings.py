@@ -10,38 +10,88 @@ a dict; the environment builds :class:`TransfusorSettings` once from the merged 
 attributes from it.
 
 The checks of highway-env's own settings that an episode cannot run with are here too
-(:func:`validate_highway_config`).
+(:func:`validate_highway_config`, :func:`vehicle_class`), and the config checks every section
+shares (:func:`check_number`, :func:`check_count`, :func:`number_range`, :func:`refuse_unknown_keys`),
+so that one bad value reads the same wherever it is.
 """
 
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable, Mapping
+import importlib
+import sys
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import Field, dataclass, field, fields
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
 from transfusor_env.envs.label_mix import parse_label_mix
-from transfusor_env.limits import MAX_PER_BIN
+from transfusor_env.limits import (
+    MAX_EPISODE_DURATION,
+    MAX_LANES,
+    MAX_PER_BIN,
+    MAX_SIMULATION_FREQUENCY,
+    MAX_THREADS,
+    MAX_VEHICLES,
+    MAX_VEHICLES_DENSITY,
+)
 
 # A field's check: (value, the section's name in messages, the field's name) -> raises ValueError.
 Check = Callable[[Any, str, str], None]
 SectionType = TypeVar("SectionType", bound="Section")
 
 
-def _check_number(value: object, where: str, low: float, high: float) -> None:
+def check_number(value: object, where: str, low: float, high: float) -> float:
+    """A finite number (not a bool) in [low, high], as a float; ValueError naming ``where`` otherwise."""
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
         raise ValueError(f"{where} must be a finite number, got {value!r}")
     if value < low or value > high:
-        raise ValueError(f"{where} must be in [{low}, {high}], got {value!r}")
+        raise ValueError(f"{where} must be in [{low:g}, {high:g}], got {value!r}")
+    return float(value)
+
+
+def check_count(value: object, where: str, high: int | None = None, low: int = 1) -> int:
+    """An int (not a bool) in low..high (no upper bound for None); ValueError naming ``where`` otherwise."""
+    too_high = high is not None and isinstance(value, int) and value > high
+    if isinstance(value, bool) or not isinstance(value, int) or value < low or too_high:
+        shown_high = "inf" if high is None else high
+        raise ValueError(f"{where} must be an int in {low}..{shown_high}, got {value!r}")
+    return value
+
+
+def number_range(
+    value: object, where: str, low: float, high: float, scalar: bool = False
+) -> tuple[float, float]:
+    """A [min, max] pair of numbers in [low, high] with min <= max, as floats.
+
+    :param scalar: a single number is accepted too, as [value, value]
+    """
+    if scalar and not isinstance(value, (list, tuple)):
+        number = check_number(value, where, low, high)
+        return number, number
+    if not (isinstance(value, (list, tuple)) and len(value) == 2):
+        kind = "a number or [min, max]" if scalar else "[min, max]"
+        raise ValueError(f"{where} must be {kind}, got {value!r}")
+    pair = check_number(value[0], f"{where}[0]", low, high), check_number(value[1], f"{where}[1]", low, high)
+    if pair[0] > pair[1]:
+        raise ValueError(f"{where} must be [min, max] with min <= max, got {value!r}")
+    return pair
+
+
+def refuse_unknown_keys(given: Iterable, valid: Iterable[str], where: str) -> None:
+    """ValueError listing the keys of ``given`` that are not in ``valid``, and the valid ones."""
+    valid = list(valid)
+    unknown = sorted(set(given) - set(valid), key=repr)
+    if unknown:
+        raise ValueError(f"unknown key(s) {unknown} in {where}; valid: {', '.join(valid)}")
 
 
 def number_in(low: float, high: float) -> Check:
     """A finite number in [low, high] (not a bool)."""
 
     def check(value: object, section: str, name: str) -> None:
-        _check_number(value, f'{section}["{name}"]', low, high)
+        check_number(value, f'{section}["{name}"]', low, high)
 
     return check
 
@@ -52,8 +102,7 @@ def count_in(high: int | None = None, optional: bool = False) -> Check:
     def check(value: object, section: str, name: str) -> None:
         if optional and value is None:
             return
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1 or (high and value > high):
-            raise ValueError(f"{section}[{name!r}] must be an int in 1..{high or 'inf'}, got {value!r}")
+        check_count(value, f"{section}[{name!r}]", high)
 
     return check
 
@@ -76,12 +125,8 @@ def label_mix_spec(value: object, section: str, name: str) -> None:
 
 
 def gap_range(value: object, section: str, name: str) -> None:
-    """[min, max] bumper gap in m, min in [-50, 500] and max in [min, 500]."""
-    where = f'{section}["{name}"]'
-    if not (isinstance(value, (list, tuple)) and len(value) == 2):
-        raise ValueError(f"{where} must be [min, max] in m, got {value!r}")
-    _check_number(value[0], f"{where}[0]", -50, 500)
-    _check_number(value[1], f"{where}[1]", value[0], 500)
+    """[min, max] bumper gap in m, both in [-50, 500], min <= max."""
+    number_range(value, f'{section}["{name}"]', -50, 500)
 
 
 def setting(default: object, meaning: str, check: Check | None = None) -> Any:
@@ -182,7 +227,7 @@ class SamplerSettings(Section):
     )
     speed_bin_width: float = setting(2.0, "m/s, width of the bank's initial-speed bins", number_in(0.1, 20))
     threads: int = setting(
-        1, "CPU threads of the sampler (1 suits vectorised environments)", count_in()
+        1, "CPU threads of the sampler (1 suits vectorised environments)", count_in(MAX_THREADS)
     )
 
 
@@ -275,22 +320,16 @@ def merge_transfusor_config(base: Mapping, override: Mapping) -> dict:
     if not isinstance(override, Mapping):
         raise ValueError(f'config["transfusor"] must be a dict, got {override!r}')
     knobs = {knob.name: knob for knob in fields(TransfusorSettings)}
+    refuse_unknown_keys(override, knobs, 'config["transfusor"]')
     merged = copy.deepcopy(dict(base))
     for key, value in override.items():
-        if key not in knobs:
-            raise ValueError(f'unknown key config["transfusor"][{key!r}]; valid: {", ".join(knobs)}')
         kind = _subsection_kind(knobs[key])
         if kind is None:
             merged[key] = copy.deepcopy(value)
             continue
         if not isinstance(value, Mapping):
             raise ValueError(f'config["transfusor"][{key!r}] must be a dict, got {value!r}')
-        names = [knob.name for knob in fields(kind)]
-        unknown = sorted(set(value) - set(names))
-        if unknown:
-            raise ValueError(
-                f'unknown key(s) {unknown} in config["transfusor"][{key!r}]; valid: {", ".join(names)}'
-            )
+        refuse_unknown_keys(value, [knob.name for knob in fields(kind)], f'config["transfusor"][{key!r}]')
         merged[key] = {**merged[key], **copy.deepcopy(dict(value))}
     return merged
 
@@ -319,30 +358,69 @@ def knobs_table() -> str:
     return "\n".join(lines)
 
 
-# highway-env settings that gym.make accepts but an episode crashes on (or silently mis-runs):
-# key -> (kind, lowest value); the count keys must be integers.
-HIGHWAY_LIMITS: dict[str, tuple[type, float]] = {
-    "lanes_count": (int, 1),
-    "vehicles_count": (int, 0),
-    "controlled_vehicles": (int, 1),
-    "simulation_frequency": (float, 1),
-    "policy_frequency": (float, 0.01),
-    "duration": (float, 0.01),
-    "vehicles_density": (float, 0.01),
+# highway-env settings that gym.make accepts but an episode crashes on, hangs on or silently mis-runs:
+# key -> (kind, lowest value, highest value); the count keys must be integers. The upper bounds and
+# their reasons are in transfusor_env/limits.py.
+HIGHWAY_LIMITS: dict[str, tuple[type, float, float]] = {
+    "lanes_count": (int, 1, MAX_LANES),
+    "vehicles_count": (int, 0, MAX_VEHICLES),
+    "controlled_vehicles": (int, 1, MAX_VEHICLES),
+    "simulation_frequency": (float, 1, MAX_SIMULATION_FREQUENCY),
+    "policy_frequency": (float, 0.01, MAX_SIMULATION_FREQUENCY),
+    "duration": (float, 0.01, MAX_EPISODE_DURATION),
+    "vehicles_density": (float, 0.01, MAX_VEHICLES_DENSITY),
 }
+# Modules an ``other_vehicles_type`` may be imported from; a class elsewhere must be imported by
+# its user first (a config names a class, it does not get to import arbitrary modules).
+VEHICLE_MODULES = ("highway_env", "transfusor_env")
+
+
+def vehicle_class(path: object, base: type, key: str = "other_vehicles_type") -> type:
+    """The class ``config[key]`` names by import path ("module.Class"), a subclass of ``base``.
+
+    A module is imported only if it belongs to highway-env or transfusor-env (:data:`VEHICLE_MODULES`);
+    one elsewhere must already be imported (the user's own vehicle class). Anything that is not a
+    subclass of ``base`` (a function such as ``os.system``, a module, a missing name) is a ValueError.
+    """
+    where = f"config[{key!r}]"
+    wanted = f"{base.__module__}.{base.__qualname__}"
+    if not isinstance(path, str) or "." not in path.strip("."):
+        raise ValueError(
+            f"{where} must be the import path 'module.Class' of a subclass of {wanted}, got {path!r}"
+        )
+    module_name, name = path.rsplit(".", 1)
+    module = sys.modules.get(module_name)
+    if module is None:
+        if module_name.split(".")[0] not in VEHICLE_MODULES:
+            raise ValueError(
+                f"{where} {path!r}: module {module_name!r} is not imported; a config imports vehicle "
+                f"classes only from {' or '.join(VEHICLE_MODULES)} (import your own module first)"
+            )
+        try:
+            module = importlib.import_module(module_name)
+        except (ImportError, ValueError, TypeError) as error:  # a malformed module name too
+            raise ValueError(f"{where} {path!r}: cannot import {module_name!r}: {error}") from None
+    named = getattr(module, name, None)
+    if not (isinstance(named, type) and issubclass(named, base)):
+        if named is None:
+            what = f"{module_name} has no {name}"
+        elif isinstance(named, type):
+            what = "a class of another kind"
+        else:
+            what = f"a {type(named).__name__}, not a class"
+        raise ValueError(f"{where} must name a subclass of {wanted}, got {path!r} ({what})")
+    return named
 
 
 def validate_highway_config(config: Mapping) -> None:
     """Raise ValueError naming the first highway-env setting an episode cannot run with."""
-    for key, (kind, low) in HIGHWAY_LIMITS.items():
+    for key, (kind, low, high) in HIGHWAY_LIMITS.items():
         if key not in config:
             continue
-        value = config[key]
-        number = isinstance(value, (int, float)) and np.isfinite(value)
-        valid = isinstance(value, int) if kind is int else number
-        if isinstance(value, bool) or not valid or value < low:
-            what = "an integer" if kind is int else "a finite number"
-            raise ValueError(f"config[{key!r}] must be {what} >= {low:g}, got {value!r}")
+        if kind is int:
+            check_count(config[key], f"config[{key!r}]", int(high), int(low))
+        else:
+            check_number(config[key], f"config[{key!r}]", low, high)
     if config.get("policy_frequency", 1) > config.get("simulation_frequency", 1):
         raise ValueError(
             f"config['policy_frequency'] ({config['policy_frequency']}) must not exceed "

@@ -10,18 +10,28 @@ else is highway-env's ``HighwayEnv``; the environment's own knobs sit under ``co
 from __future__ import annotations
 
 import copy
+import warnings
+from collections.abc import Mapping
 from functools import lru_cache
 
 import numpy as np
 from highway_env import utils
 from highway_env.envs.highway_env import HighwayEnv, HighwayEnvFast
+from highway_env.vehicle.behavior import IDMVehicle
 
 from transfusor_env.envs.idm import FastIDMVehicle
 from transfusor_env.envs.observation import fast_observation
 from transfusor_env.envs.planner import LaneChangePlanner
 from transfusor_env.envs.road import LaneIndexedRoad
-from transfusor_env.envs.settings import TransfusorSettings, merge_transfusor_config, validate_highway_config
+from transfusor_env.envs.settings import (
+    TransfusorSettings,
+    merge_transfusor_config,
+    refuse_unknown_keys,
+    validate_highway_config,
+    vehicle_class,
+)
 from transfusor_env.envs.vehicles import TRUCK_LENGTH, TrafficVehicle, TransfusorVehicle, keep_crashed_on_road
+from transfusor_env.limits import HIGHWAY_SPEED_LIMIT
 
 TRAFFIC_VEHICLE_PATH = f"{TrafficVehicle.__module__}.{TrafficVehicle.__qualname__}"
 # With config["transfusor"]["enabled"] False: highway-env's IDMVehicle, on the accelerated core.
@@ -75,6 +85,10 @@ class TransfusorHighwayEnv(HighwayEnv):
         self._settings, self._settings_source = settings, copy.deepcopy(section)
 
     def configure(self, config: dict | None) -> None:
+        if config is not None and not isinstance(config, Mapping):
+            raise ValueError(f"config must be a dict of environment settings, got {config!r}")
+        # highway-env merges any key in silently: a typo ("lane_count") would be a setting never read.
+        refuse_unknown_keys(config or {}, self.default_config(), "config")
         if config and "transfusor" in config:
             config = dict(config)
             section = merge_transfusor_config(self.config["transfusor"], config.pop("transfusor"))
@@ -83,6 +97,13 @@ class TransfusorHighwayEnv(HighwayEnv):
             self._use_settings(section, settings)
         super().configure(config)
         validate_highway_config(self.config)
+        self._other_vehicles_class()
+
+    def _other_vehicles_class(self) -> type:
+        """The class ``config["other_vehicles_type"]`` names, checked: a TrafficVehicle (trucks and
+        Transfusor vehicles need it), or with Transfusor off any highway-env IDM vehicle."""
+        base = TrafficVehicle if self.settings.enabled else IDMVehicle
+        return vehicle_class(self.config["other_vehicles_type"], base)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         # A seeded reset starts a new trajectory bank, so that the episode does not depend on what
@@ -129,14 +150,11 @@ class TransfusorHighwayEnv(HighwayEnv):
         settings = self.settings
         if not settings.enabled:
             self.planner = None
+            self._other_vehicles_class()
             self._create_parent_vehicles()
+            self._warn_if_traffic_leaves_the_road()
             return
-        other_type = utils.class_from_path(self.config["other_vehicles_type"])
-        if not issubclass(other_type, TrafficVehicle):
-            raise ValueError(
-                f"config['other_vehicles_type'] must name a subclass of {TRAFFIC_VEHICLE_PATH} "
-                f"(trucks and Transfusor vehicles need it), got {self.config['other_vehicles_type']!r}"
-            )
+        self._other_vehicles_class()  # checked again: the config may have been edited in place
         super()._create_vehicles()
         self.planner = LaneChangePlanner(self, self._trajectory_bank())
         for index, vehicle in enumerate(self.road.vehicles):
@@ -149,6 +167,26 @@ class TransfusorHighwayEnv(HighwayEnv):
                 driven.planner = self.planner
                 driven.transfusor_id = index
                 self.road.vehicles[index] = driven
+        self._warn_if_traffic_leaves_the_road()
+
+    def _warn_if_traffic_leaves_the_road(self) -> None:
+        """Warn where a vehicle of the new scene would reach the road's end within the episode at the
+        speed limit: past it, it drives off the road (a long ``duration`` or many vehicles)."""
+        horizon = self.config["duration"] * HIGHWAY_SPEED_LIMIT
+        for vehicle in self.road.vehicles:
+            lane = vehicle.lane
+            if lane is None or getattr(lane, "length", None) is None:
+                continue
+            if lane.local_coordinates(vehicle.position)[0] + horizon > lane.length:
+                warnings.warn(
+                    f"config['duration'] = {self.config['duration']:g} s with "
+                    f"config['vehicles_count'] = {self.config['vehicles_count']}: a vehicle "
+                    f"{lane.local_coordinates(vehicle.position)[0]:.0f} m along the {lane.length:.0f} m road "
+                    f"reaches its end within the episode at {HIGHWAY_SPEED_LIMIT:g} m/s and drives off it; "
+                    "use a shorter duration or fewer vehicles",
+                    stacklevel=2,
+                )
+                return
 
     def _create_parent_vehicles(self) -> None:
         """highway-v0's traffic: its IDM vehicles (or the configured type, if not the default)."""
