@@ -150,7 +150,7 @@ def test_parallel_chunks_equal_one_batch(shipped):
     got, _ = two.sample(classes, speed, initial_noise=noise, **options)
     # one-thread BLAS per chunk against the default threads: other kernels, float32 rounding only
     assert_same_up_to_kernels(got, expected, network_passes(steps=2, guidance=2.0))
-    with pytest.raises(ValueError, match="threads must be >= 1"):
+    with pytest.raises(ValueError, match=r"threads must be an integer in 1..64, got 0"):
         two.threads = 0
 
 
@@ -208,7 +208,7 @@ def test_backend_choice_errors(tiny):
         sampler.sample("car-left-normal", precision="bfloat16")
     with pytest.raises(ValueError, match="unknown precision 'float16'; valid choices: float32, bfloat16"):
         sampler.sample("car-left-normal", precision="float16")
-    with pytest.raises(ValueError, match="num_threads must be >= 1"):
+    with pytest.raises(ValueError, match=r"num_threads must be an integer in 1..64, got 0"):
         sampler.set_num_threads(0)
     bank = sampler.bank(np.random.default_rng(0), per_bin=3, precision="bfloat16")
     with pytest.raises(ValueError, match="needs the torch backend"):

@@ -193,14 +193,9 @@ def _default_sampling(sampler: str, spacing: str) -> dict:
 
 
 def _run_train(args: argparse.Namespace) -> int:
-    import torch
-
     from transfusor_env.generation.train import TrainingDiverged, TrainOptions, train
 
-    if args.threads is not None:
-        if args.threads < 1:
-            raise ValueError(f"--threads must be >= 1, got {args.threads}")
-        torch.set_num_threads(args.threads)
+    _set_threads(args.threads)
     options = TrainOptions(
         model=args.model,
         speed_conditioned=args.speed_conditioned,
@@ -364,13 +359,15 @@ def _add_evaluate(commands: argparse._SubParsersAction) -> None:
 
 
 def _set_threads(threads: int | None) -> None:
+    """torch's CPU threads from --threads: checked, and no more than the CPUs (see run_threads)."""
     if threads is None:
         return
-    if threads < 1:
-        raise ValueError(f"--threads must be >= 1, got {threads}")
+    from transfusor_env.generation.numpy_diffusion import check_threads, run_threads
+
+    count = run_threads(check_threads(threads, "--threads"))
     import torch
 
-    torch.set_num_threads(threads)
+    torch.set_num_threads(count)
 
 
 def _training_split_beside(data: str) -> str:
@@ -483,14 +480,24 @@ USER_ERRORS = (ValueError, FileNotFoundError, PermissionError, IsADirectoryError
                FileExistsError, zipfile.BadZipFile, EOFError)  # fmt: skip
 
 
+def _one_line(error: BaseException) -> str:
+    return str(error).splitlines()[0] if str(error).strip() else type(error).__name__
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    from safetensors import SafetensorError
+
     args = build_parser().parse_args(argv)
     try:
         return int(args.handler(args) or 0)
     except USER_ERRORS as error:
-        message = str(error).splitlines()[0] if str(error) else type(error).__name__
-        print(f"transfusor {args.command}: error: {message}", file=sys.stderr)
+        print(f"transfusor {args.command}: error: {_one_line(error)}", file=sys.stderr)
         return 2
+    except (OSError, SafetensorError) as error:
+        # What the system says about a write or read that failed (a full disk, a file size limit,
+        # an I/O error): the files the project writes are replaced atomically, so the old ones stand.
+        print(f"transfusor {args.command}: error: {_one_line(error)}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import json
 import os
 import secrets
 from collections.abc import Callable, Iterator
@@ -33,7 +34,8 @@ def temporary_path(path: str | os.PathLike) -> Path:
     """A new, empty file next to ``path``, keeping its suffix (savefig reads the format there).
 
     Created with the permissions of an ordinary new file (0666 less the umask), unlike
-    ``tempfile.mkstemp``'s 0600, since it becomes the file the user asked for.
+    ``tempfile.mkstemp``'s 0600, since it becomes the file the user asked for. An error names
+    ``path``, the file the user asked for, not the temporary name they never gave.
     """
     path = Path(path)
     while True:
@@ -42,24 +44,61 @@ def temporary_path(path: str | os.PathLike) -> Path:
             os.close(os.open(temporary, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
         except FileExistsError:
             continue
+        except OSError as error:
+            raise _naming(error, path) from None
         return temporary
+
+
+def _naming(error: OSError, path: Path) -> OSError:
+    """The same error (its type and errno kept, so callers catch it as before) naming ``path``."""
+    if error.errno is None:
+        return type(error)(f"{path}: {error}")
+    return type(error)(error.errno, error.strerror or str(error), str(path))
+
+
+def _about_destination(error: OSError, temporary: Path, path: Path) -> OSError:
+    """An error met while writing ``temporary``, naming ``path`` instead: a failed write() (a full
+    disk, a file size limit) names no file at all, and the temporary name is not one the user gave."""
+    if error.filename in (None, str(temporary), os.fspath(temporary)):
+        return _naming(error, path)
+    return error
+
+
+def _keep_mode(temporary: Path, mode: int) -> None:
+    """Give the written temporary file back the mode it was created with (0666 less the umask).
+
+    Some writers replace the file at the path they are given instead of writing into it
+    (safetensors writes its own 0600 temporary and renames it there), which would make every
+    weights file private whatever the user's umask.
+    """
+    if os.stat(temporary).st_mode & 0o7777 != mode:
+        os.chmod(temporary, mode)
 
 
 @contextlib.contextmanager
 def staged(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; on success it is synced and renamed onto ``path``.
 
-    On any exception the temporary file is removed and ``path`` is left untouched.
+    On any exception the temporary file is removed and ``path`` is left untouched. The file keeps
+    the permissions of an ordinary new file (0666 less the umask), whatever the writer did.
     """
     path = Path(path)
     if path.is_dir():
         raise IsADirectoryError(errno.EISDIR, "is a folder; give a file name", str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     temporary = temporary_path(path)
+    mode = os.stat(temporary).st_mode & 0o7777
     try:
         yield temporary
+        _keep_mode(temporary, mode)
         _fsync_file(temporary)
         os.replace(temporary, path)
+    except OSError as error:
+        temporary.unlink(missing_ok=True)
+        named = _about_destination(error, temporary, path)
+        if named is error:
+            raise
+        raise named from error
     except BaseException:
         temporary.unlink(missing_ok=True)
         raise
@@ -104,9 +143,17 @@ def replace_together(files: dict[str | os.PathLike, Callable[[Path], object]]) -
             path = Path(path)
             path.parent.mkdir(parents=True, exist_ok=True)
             temporary = temporary_path(path)
+            mode = os.stat(temporary).st_mode & 0o7777
             staged_files.append((temporary, path))
-            write(temporary)
-            _fsync_file(temporary)
+            try:
+                write(temporary)
+                _keep_mode(temporary, mode)  # as in staged: the user's umask, not the writer's 0600
+                _fsync_file(temporary)
+            except OSError as error:
+                named = _about_destination(error, temporary, path)
+                if named is error:
+                    raise
+                raise named from error
     except BaseException:
         for temporary, _ in staged_files:
             temporary.unlink(missing_ok=True)
@@ -115,6 +162,18 @@ def replace_together(files: dict[str | os.PathLike, Callable[[Path], object]]) -
         os.replace(temporary, path)
     for folder in {path.parent for _, path in staged_files}:
         _fsync_folder(folder)
+
+
+def read_json(path: str | os.PathLike) -> object:
+    """The JSON document in a file, or ValueError naming the file (a truncated or foreign file).
+
+    :param path: the JSON file; a missing one is FileNotFoundError as usual
+    """
+    path = Path(path)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as error:
+        raise ValueError(f"{path} is not valid JSON: {error}") from None
 
 
 def atomic_savefig(figure, path: str | os.PathLike, **savefig_kwargs) -> Path:

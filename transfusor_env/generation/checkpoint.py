@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 from torch.overrides import TorchFunctionMode
@@ -40,6 +41,7 @@ from transfusor_env.generation.checkpoint_files import (
     check_hyperparameters,
     check_normalisation,
     check_sampling,
+    check_weight_values,
     check_weights,
     is_bare_name,
     non_finite_arrays,
@@ -65,6 +67,7 @@ __all__ = [
     "Normalisation",
     "build_model",
     "check_guidance",
+    "check_tensor_values",
     "check_sampling",
     "is_bare_name",
     "load_checkpoint",
@@ -73,6 +76,7 @@ __all__ = [
     "resolve",
     "resolve_name",
     "save_checkpoint",
+    "save_tensors",
     "shipped_path",
 ]
 
@@ -148,6 +152,8 @@ def save_checkpoint(
         raise ValueError(f"unknown model kind {kind!r}; valid choices: {', '.join(MODEL_KINDS)}")
     folder = Path(folder)
     state = {name: tensor.detach().contiguous().clone() for name, tensor in model.state_dict().items()}
+    # Checked before anything is written: a NaN model would replace the good checkpoint on disk.
+    check_tensor_values(state, f"the weights to save in {folder / WEIGHTS_FILE}")
     weights_id = uuid.uuid4().hex
     config = {
         "format_version": FORMAT_VERSION,
@@ -162,9 +168,7 @@ def save_checkpoint(
     }
     replace_together(
         {
-            folder / WEIGHTS_FILE: lambda p: save_file(
-                state, str(p), metadata={"kind": kind, WEIGHTS_ID: weights_id}
-            ),
+            folder / WEIGHTS_FILE: lambda p: save_tensors(state, p, {"kind": kind, WEIGHTS_ID: weights_id}),
             **(also or {}),
             folder / CONFIG_FILE: lambda p: p.write_text(json.dumps(config, indent=2) + "\n"),
         }
@@ -172,19 +176,37 @@ def save_checkpoint(
     return folder
 
 
-def non_finite_tensors(state: dict[str, torch.Tensor]) -> list[str]:
-    """Names of the floating-point tensors that hold a NaN or an infinity, sorted.
+def _float_arrays(state: dict[str, torch.Tensor]) -> dict:
+    """The floating-point tensors as numpy arrays (bfloat16 as float32), to check with numpy: one
+    torch op per tensor costs a thread hand-off each, which on a busy machine adds up to most of a
+    checkpoint's load time."""
+    return {
+        name: (tensor.detach().float() if tensor.dtype == torch.bfloat16 else tensor.detach()).numpy()
+        for name, tensor in state.items()
+        if tensor.is_floating_point()
+    }
 
-    Checked with numpy: one torch op per tensor costs a thread hand-off each, which on a busy
-    machine adds up to most of a checkpoint's load time.
+
+def save_tensors(state: dict[str, torch.Tensor], path: Path, metadata: dict[str, str] | None = None) -> None:
+    """``safetensors.torch.save_file`` whose failure is an OSError, as a failed write is elsewhere.
+
+    safetensors reports a full disk or a file size limit as its own SafetensorError, which the
+    callers that keep files consistent on a failed write (and the command line) would not catch.
     """
-    return non_finite_arrays(
-        {
-            name: (tensor.float() if tensor.dtype == torch.bfloat16 else tensor).numpy()
-            for name, tensor in state.items()
-            if tensor.is_floating_point()
-        }
-    )
+    try:
+        save_file(state, str(path), metadata=metadata)
+    except SafetensorError as error:
+        raise OSError(f"could not write {path}: {error}") from None
+
+
+def non_finite_tensors(state: dict[str, torch.Tensor]) -> list[str]:
+    """Names of the floating-point tensors that hold a NaN or an infinity, sorted."""
+    return non_finite_arrays(_float_arrays(state))
+
+
+def check_tensor_values(state: dict[str, torch.Tensor], where: str | os.PathLike) -> None:
+    """:func:`~transfusor_env.generation.checkpoint_files.check_weight_values` of torch tensors."""
+    check_weight_values(_float_arrays(state), where)
 
 
 class _ShapesOnly(TorchFunctionMode):
@@ -223,9 +245,7 @@ def load_checkpoint(folder: str | os.PathLike | None = None) -> Checkpoint:
         skeleton = build_model(config["kind"], config["hyperparameters"], where)
     check_weights(weights_path, {name: tuple(t.shape) for name, t in skeleton.state_dict().items()}, config)
     state = load_file(str(weights_path))
-    not_finite = non_finite_tensors(state)
-    if not_finite:
-        raise ValueError(f"{weights_path}: tensor(s) {not_finite[:5]} hold NaN or infinite values")
+    check_tensor_values(state, weights_path)
     model = build_model(config["kind"], config["hyperparameters"], where)
     model.load_state_dict({name: tensor.to(torch.float32) for name, tensor in state.items()})
     model.eval()

@@ -9,7 +9,6 @@ backend), so that the environments never import torch. The format itself is desc
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import warnings
@@ -22,9 +21,19 @@ import numpy as np
 from safetensors import SafetensorError, safe_open
 from safetensors.numpy import load_file
 
+from transfusor_env.files import read_json
 from transfusor_env.generation.schedule import SAMPLERS, DiffusionConfig, check_spacing, max_steps
 from transfusor_env.labels import LABELS, TIME_STEP
-from transfusor_env.limits import MAX_DIFFUSION_STEPS, MAX_GUIDANCE, MAX_MODEL_PARAMETERS, MODEL_SIZE_LIMITS
+from transfusor_env.limits import (
+    MAX_DIFFUSION_STEPS,
+    MAX_GUIDANCE,
+    MAX_MODEL_PARAMETERS,
+    MAX_TIME_STEP,
+    MAX_TRAJECTORY_SPEED,
+    MAX_WEIGHT_MAGNITUDE,
+    MIN_NORMALISATION_STD,
+    MODEL_SIZE_LIMITS,
+)
 from transfusor_env.model.configs import ArchitectureConfig, CVAEConfig, TransfusorConfig
 from transfusor_env.model.numpy_transfusor import NumpyTransfusor, parameter_shapes
 
@@ -256,8 +265,11 @@ def check_normalisation(values: object, speed_conditioned: bool, where: str) -> 
             raise ValueError(f"{where}.{key} must be 2 finite numbers (x, y), got {vector!r}")
     if min(normalisation.increment_std) <= 0 or normalisation.speed_std <= 0:
         raise ValueError(f"{where}: increment_std and speed_std must be > 0")
-    if normalisation.time_step <= 0:
-        raise ValueError(f"{where}.time_step must be > 0 s, got {normalisation.time_step}")
+    if not 0 < normalisation.time_step <= MAX_TIME_STEP:
+        raise ValueError(
+            f"{where}.time_step must be in (0, {MAX_TIME_STEP:g}] s, got {normalisation.time_step}"
+        )
+    _check_physical(normalisation, where)
     quantiles = normalisation.speed_quantiles
     shape_ok = isinstance(quantiles, list) and all(isinstance(row, list) for row in quantiles)
     if shape_ok and quantiles:
@@ -274,7 +286,32 @@ def check_normalisation(values: object, speed_conditioned: bool, where: str) -> 
             f"{where}.speed_quantiles must be {len(LABELS)} rows of increasing finite speeds "
             "(one per class; needed by a speed-conditioned checkpoint)"
         )
+    if quantiles and float(np.abs(np.asarray(quantiles, dtype=np.float64)).max()) > MAX_TRAJECTORY_SPEED:
+        raise ValueError(
+            f"{where}.speed_quantiles must lie in -{MAX_TRAJECTORY_SPEED:g}..{MAX_TRAJECTORY_SPEED:g} m/s"
+        )
     return normalisation
+
+
+def _check_physical(normalisation: Normalisation, where: str) -> None:
+    """The statistics describe vehicles: the mean and spread of a step (m) and of the initial speed
+    (m/s) no faster than :data:`~transfusor_env.limits.MAX_TRAJECTORY_SPEED`, the spreads no
+    smaller than Normalisation.fit makes them (:data:`~transfusor_env.limits.MIN_NORMALISATION_STD`).
+    A finite but absurd value (std 1e30 or 1e-30) turns every sample into garbage."""
+    step = MAX_TRAJECTORY_SPEED * normalisation.time_step  # the longest step, m
+    ranges = {
+        "increment_mean": (normalisation.increment_mean, -step, step, "m"),
+        "increment_std": (normalisation.increment_std, MIN_NORMALISATION_STD, step, "m"),
+        "speed_mean": ([normalisation.speed_mean], -MAX_TRAJECTORY_SPEED, MAX_TRAJECTORY_SPEED, "m/s"),
+        "speed_std": ([normalisation.speed_std], MIN_NORMALISATION_STD, MAX_TRAJECTORY_SPEED, "m/s"),
+    }
+    for key, (values, low, high, unit) in ranges.items():
+        if not all(low <= value <= high for value in values):
+            raise ValueError(
+                f"{where}.{key} must lie in {low:g}..{high:g} {unit} (vehicles no faster than "
+                f"{MAX_TRAJECTORY_SPEED:g} m/s, points {normalisation.time_step:g} s apart), "
+                f"got {getattr(normalisation, key)}"
+            )
 
 
 def read_config(folder: str | os.PathLike | None) -> dict:
@@ -291,10 +328,7 @@ def read_config(folder: str | os.PathLike | None) -> dict:
             f"checkpoint {folder} has no {CONFIG_FILE}; a checkpoint is a folder with "
             f"{CONFIG_FILE} and {WEIGHTS_FILE}, or one of the shipped names {', '.join(SHIPPED)}"
         )
-    try:
-        config = json.loads(config_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise ValueError(f"{config_path} is not valid JSON: {error}") from None
+    config = read_json(config_path)
     if not isinstance(config, dict):
         raise ValueError(f"{config_path} must hold a JSON object, got {type(config).__name__}")
     version = config.get("format_version")
@@ -337,7 +371,10 @@ def _check_diffusion(config: dict, config_path: Path) -> None:
     diffusion = _check_fields(config["diffusion"], DiffusionConfig, f"{config_path}: diffusion")
     if not 2 <= diffusion.get("num_steps", DiffusionConfig.num_steps) <= MAX_DIFFUSION_STEPS:
         raise ValueError(f"{config_path}: diffusion.num_steps must be in 2..{MAX_DIFFUSION_STEPS}")
-    DiffusionConfig(**diffusion)  # its own range checks
+    try:
+        DiffusionConfig(**diffusion)  # its own range checks
+    except ValueError as error:
+        raise ValueError(f"{config_path}: {error}") from None
 
 
 def _check_sampling_defaults(config: dict, config_path: Path) -> None:
@@ -373,7 +410,10 @@ def check_hyperparameters(
     for key, limit in MODEL_SIZE_LIMITS.items():
         if key in hyperparameters and not -1 < hyperparameters[key] <= limit:
             raise ValueError(f"{where}.{key} must be in 0..{limit}, got {hyperparameters[key]}")
-    config = config_class(**hyperparameters)
+    try:
+        config = config_class(**hyperparameters)  # its own checks: heads divide width, sizes >= 1
+    except ValueError as error:
+        raise ValueError(f"{where}: {error}") from None
     fixed = {"tokens": 15, "channels": 2, "num_classes": len(LABELS)}
     for key, value in fixed.items():
         if getattr(config, key) != value:
@@ -404,10 +444,12 @@ def check_weights(weights_path: Path, expected: Mapping[str, tuple[int, ...]], c
             dtypes = {name: part.get_dtype() for name, part in header.items()}
     except (SafetensorError, OSError, ValueError) as error:
         raise ValueError(f"{weights_path} is not a readable safetensors file: {error}") from None
-    if WEIGHTS_ID in config and metadata.get(WEIGHTS_ID) != config[WEIGHTS_ID]:
+    # Both carry the id or (a checkpoint saved before ids existed) neither does: a config without
+    # one must not pair with weights that were saved with another config.
+    if metadata.get(WEIGHTS_ID) != config.get(WEIGHTS_ID):
         raise ValueError(
             f"{weights_path} and its {CONFIG_FILE} were not saved together (weights_id "
-            f"{metadata.get(WEIGHTS_ID)!r} vs {config[WEIGHTS_ID]!r}); save the checkpoint again"
+            f"{metadata.get(WEIGHTS_ID)!r} vs {config.get(WEIGHTS_ID)!r}); save the checkpoint again"
         )
     missing = sorted(set(expected) - set(shapes))
     unexpected = sorted(set(shapes) - set(expected))
@@ -439,6 +481,31 @@ def non_finite_arrays(state: Mapping[str, np.ndarray]) -> list[str]:
         for name, array in state.items()
         if np.issubdtype(array.dtype, np.floating) and not np.isfinite(array).all()
     )
+
+
+def check_weight_values(state: Mapping[str, np.ndarray], where: str | os.PathLike) -> None:
+    """Refuse weights no trained model has: NaN or infinite values, or any magnitude above
+    :data:`~transfusor_env.limits.MAX_WEIGHT_MAGNITUDE` (a tampered or diverged file).
+
+    :param state: tensor name -> array (floating-point ones are checked)
+    :param where: the file (or run) the weights belong to, for the message
+    """
+    not_finite = non_finite_arrays(state)
+    if not_finite:
+        raise ValueError(f"{where}: tensor(s) {not_finite[:5]} hold NaN or infinite values")
+    too_large = sorted(
+        name
+        for name, array in state.items()
+        if np.issubdtype(array.dtype, np.floating)
+        and array.size
+        and float(np.abs(array).max()) > MAX_WEIGHT_MAGNITUDE
+    )
+    if too_large:
+        largest = max(float(np.abs(state[name]).max()) for name in too_large)
+        raise ValueError(
+            f"{where}: tensor(s) {too_large[:5]} hold weights up to {largest:.3g} in magnitude, beyond "
+            f"{MAX_WEIGHT_MAGNITUDE:g} (no trained model has them: the file is damaged or the run diverged)"
+        )
 
 
 def weights_file(folder: Path) -> Path:
@@ -497,9 +564,7 @@ def load_numpy_checkpoint(folder: str | os.PathLike | None = None) -> NumpyCheck
             f"{weights_path} stores bfloat16 tensors, which numpy cannot read; use backend='torch'"
         )
     state = load_file(str(weights_path))
-    not_finite = non_finite_arrays(state)
-    if not_finite:
-        raise ValueError(f"{weights_path}: tensor(s) {not_finite[:5]} hold NaN or infinite values")
+    check_weight_values(state, weights_path)
     return NumpyCheckpoint(
         model=NumpyTransfusor(model_config, state),
         diffusion=DiffusionConfig(**config["diffusion"]),

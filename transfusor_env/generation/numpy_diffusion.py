@@ -12,16 +12,45 @@ numpy run. Float32 only: bfloat16 autocast is the torch loop's.
 
 from __future__ import annotations
 
+import operator
+import os
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 from transfusor_env.generation.schedule import DiffusionConfig, Schedule
+from transfusor_env.limits import MAX_THREADS
 from transfusor_env.model.numpy_transfusor import NumpyTransfusor
 
 # Rows of a model batch run at once: few enough that a chunk's activations stay in the CPU's caches
 # (measured: chunks of 32 run a batch of 512 in 0.6 of the time one batch of 512 takes, one thread).
 CHUNK = 32
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity where the platform says, else all)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, os.cpu_count() or 1)
+
+
+def check_threads(threads: object, name: str = "threads") -> int:
+    """A thread count as an int in 1..:data:`~transfusor_env.limits.MAX_THREADS`, or ValueError
+    naming ``name``. What runs is at most :func:`usable_cpus` of them (see :func:`run_threads`)."""
+    try:
+        count = None if isinstance(threads, bool) else operator.index(threads)
+    except TypeError:
+        count = None
+    if count is None or not 1 <= count <= MAX_THREADS:
+        raise ValueError(f"{name} must be an integer in 1..{MAX_THREADS}, got {threads!r}")
+    return count
+
+
+def run_threads(threads: int) -> int:
+    """The threads to run for a checked count: no more than the CPUs. BLAS threads that outnumber
+    the cores spin waiting for each other (64 threads on 2 cores took 1000 times as long as 1), and
+    a config written on a larger machine should still run here."""
+    return min(threads, usable_cpus())
 
 
 class NumpyDiffusion:
@@ -53,9 +82,7 @@ class NumpyDiffusion:
 
     @threads.setter
     def threads(self, threads: int) -> None:
-        if int(threads) < 1:
-            raise ValueError(f"threads must be >= 1, got {threads}")
-        self._threads = int(threads)
+        self._threads = run_threads(check_threads(threads))
         if self._pool is not None:
             self._pool.shutdown()
         self._pool = ThreadPoolExecutor(self._threads) if self._threads > 1 else None

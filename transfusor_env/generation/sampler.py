@@ -22,6 +22,7 @@ each.
 
 from __future__ import annotations
 
+import operator
 import os
 from collections.abc import Sequence
 from dataclasses import replace
@@ -35,8 +36,9 @@ from transfusor_env.generation.checkpoint_files import (
     check_guidance,
     load_numpy_checkpoint,
     read_config,
+    resolve,
 )
-from transfusor_env.generation.numpy_diffusion import NumpyDiffusion
+from transfusor_env.generation.numpy_diffusion import NumpyDiffusion, check_threads, run_threads
 from transfusor_env.generation.schedule import (
     SAMPLERS,
     SamplingOptions,
@@ -45,6 +47,7 @@ from transfusor_env.generation.schedule import (
     is_dpm_solver,
 )
 from transfusor_env.labels import LABELS, TIME_STEP, Label
+from transfusor_env.limits import MAX_PER_BIN, MAX_SAMPLES, MAX_TRAJECTORY_SPEED
 
 if TYPE_CHECKING:  # the torch backend's types, imported only when it is used
     from transfusor_env.generation.checkpoint import Checkpoint
@@ -53,7 +56,28 @@ MAX_SPEED = 70.0  # m/s; 252 km/h, beyond any highway lane change
 BACKENDS = ("numpy", "torch")
 
 
+def whole_number(value: object, name: str, low: int, high: int | None = None) -> int:
+    """``value`` as an int in low..high, or ValueError naming ``name`` and the range.
+
+    Python and numpy integers pass; floats (1.7, NaN), strings and bools do not, since
+    truncating them would run something other than what was asked for.
+    """
+    try:
+        number = operator.index(value) if not isinstance(value, bool) else None
+    except TypeError:
+        number = None
+    if number is None or number < low or (high is not None and number > high):
+        bounds = f"{low:,}..{high:,}" if high is not None else f">= {low:,}"
+        raise ValueError(f"{name} must be an integer in {bounds}, got {value!r}")
+    return number
+
+
 def _parse_label(label: str | Label) -> int:
+    if not isinstance(label, (str, Label)):
+        raise ValueError(
+            f"a label must be a class string, got {type(label).__name__} {label!r}; "
+            f"valid labels: {', '.join(LABELS)}"
+        )
     try:
         return Label.parse(label).index
     except ValueError as error:
@@ -62,17 +86,29 @@ def _parse_label(label: str | Label) -> int:
 
 def _class_indices(labels: str | Label | Sequence[str | Label], n: int | None) -> np.ndarray:
     if isinstance(labels, (str, Label)):
-        if n is None:
-            n = 1
-        if int(n) < 1:
-            raise ValueError(f"n must be >= 1, got {n}")
-        return np.full(int(n), _parse_label(labels), dtype=np.int64)
+        count = 1 if n is None else whole_number(n, "n", 1, MAX_SAMPLES)
+        return np.full(count, _parse_label(labels), dtype=np.int64)
+    # bytes and str are sequences too: a bytes label would be read as one label per byte
+    if not isinstance(labels, (Sequence, np.ndarray)) or isinstance(labels, (bytes, bytearray)):
+        raise ValueError(
+            f"labels must be a class string or a sequence of them, got {type(labels).__name__} "
+            f"{labels!r}; valid labels: {', '.join(LABELS)}"
+        )
+    if len(labels) > MAX_SAMPLES:
+        raise ValueError(f"{len(labels):,} labels given; at most {MAX_SAMPLES:,} trajectories per call")
     labels = list(labels)
     if not labels:
         raise ValueError("labels is empty: give a class string or a sequence of them")
-    if n is not None and int(n) != len(labels):
+    if n is not None and whole_number(n, "n", 1, MAX_SAMPLES) != len(labels):
         raise ValueError(f"n={n} but {len(labels)} labels were given: give one or the other")
     return np.array([_parse_label(label) for label in labels], dtype=np.int64)
+
+
+def _seed(seed: object) -> int:
+    """A sampling seed: a non-negative integer, or None for fresh randomness."""
+    if seed is None:
+        return int(np.random.default_rng().integers(2**62))
+    return whole_number(seed, "seed", 0)
 
 
 def _speeds(initial_speed: float | Sequence[float] | np.ndarray | None, n: int) -> np.ndarray | None:
@@ -115,7 +151,7 @@ class _NumpyRuntime:
         # batches run in as many chunks at once (NumpyDiffusion).
         from threadpoolctl import threadpool_limits
 
-        threadpool_limits(limits=num_threads, user_api="blas")
+        threadpool_limits(limits=run_threads(num_threads), user_api="blas")
         self.diffusion.threads = num_threads
 
     def stream(self, seed: int) -> np.random.Generator:
@@ -150,7 +186,7 @@ class _TorchRuntime:
         self.noise_shape = self.generative.noise_shape()
 
     def set_num_threads(self, num_threads: int) -> None:
-        self.torch.set_num_threads(num_threads)
+        self.torch.set_num_threads(run_threads(num_threads))
 
     def stream(self, seed: int):
         return self.torch.Generator().manual_seed(seed)
@@ -221,22 +257,23 @@ class TrajectorySampler:
         """
         if backend is not None and backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}; valid choices: {', '.join(BACKENDS)}")
+        # Resolved once: a shipped name shadowing a local folder is warned about once, not per read.
+        folder = resolve(path)
         if backend is None:
-            backend = "numpy" if KINDS[read_config(path)["kind"]].is_diffusion else "torch"
+            backend = "numpy" if KINDS[read_config(folder)["kind"]].is_diffusion else "torch"
         if backend == "numpy":
-            return cls(load_numpy_checkpoint(path), num_threads=num_threads)
+            return cls(load_numpy_checkpoint(folder), num_threads=num_threads)
         from transfusor_env.generation.checkpoint import load_checkpoint
 
-        return cls(load_checkpoint(path), num_threads=num_threads)
+        return cls(load_checkpoint(folder), num_threads=num_threads)
 
     def set_num_threads(self, num_threads: int) -> None:
         """Set the backend's CPU threads (process-wide).
 
-        :param num_threads: threads, >= 1
+        :param num_threads: threads, 1..:data:`~transfusor_env.limits.MAX_THREADS`; at most the
+            CPUs this process may use run (more would only oversubscribe them)
         """
-        if int(num_threads) < 1:
-            raise ValueError(f"num_threads must be >= 1, got {num_threads}")
-        self._runtime.set_num_threads(int(num_threads))
+        self._runtime.set_num_threads(check_threads(num_threads, "num_threads"))
 
     @property
     def labels(self) -> tuple[str, ...]:
@@ -318,6 +355,35 @@ class TrajectorySampler:
         metres = np.asarray(increments, dtype=np.float32) * self._std + self._mean
         return np.cumsum(metres, axis=1, dtype=np.float32)
 
+    def _check_output(self, positions: np.ndarray, intermediates: dict[int, np.ndarray]) -> None:
+        """Refuse trajectories no vehicle could follow, before one is asked to.
+
+        A checkpoint can pass every load-time check and still generate garbage (weights within
+        their bounds that combine badly, a guidance weight far from the trained ones); a NaN or a
+        jump of hundreds of metres per step would otherwise surface as an unrelated failure deep
+        in the environment, or as a silent wrong result.
+        """
+        where = f"checkpoint {self.checkpoint.path}"
+        for k, recorded in intermediates.items():
+            if not np.isfinite(recorded).all():
+                raise ValueError(f"{where} generated NaN or infinite positions at diffusion step {k}")
+        if not np.isfinite(positions).all():
+            bad = int((~np.isfinite(positions)).any(axis=(1, 2)).sum())
+            raise ValueError(
+                f"{where} generated NaN or infinite positions in {bad} of {len(positions)} "
+                "trajectories: its weights or normalisation are broken; retrain or use a shipped one"
+            )
+        steps = np.diff(positions, axis=1, prepend=np.zeros_like(positions[:, :1]))
+        speed = np.abs(steps).max(axis=(1, 2)) / float(self.normalisation.time_step)
+        too_fast = speed > MAX_TRAJECTORY_SPEED
+        if too_fast.any():
+            raise ValueError(
+                f"{where} generated {int(too_fast.sum())} of {len(positions)} trajectories moving "
+                f"faster than {MAX_TRAJECTORY_SPEED:g} m/s along an axis (up to {float(speed.max()):.3g} "
+                "m/s between two points): no vehicle can follow them; check the checkpoint's "
+                "weights and normalisation, or lower the guidance"
+            )
+
     def _with_defaults(self, options: SamplingOptions) -> SamplingOptions:
         """The options with the checkpoint's defaults filled in, checked."""
         check_precision(options.precision)
@@ -331,6 +397,8 @@ class TrajectorySampler:
             if any(setting is not None for setting in settings):
                 raise ValueError("steps, guidance, sampler and spacing apply to diffusion checkpoints only")
             return options
+        if options.steps is not None:
+            whole_number(options.steps, "steps", 1)  # the sampler's upper bound is checked next
         sampler = options.sampler or self.default_sampler
         if sampler not in SAMPLERS:
             raise ValueError(f"unknown sampler {sampler!r}; valid choices: {', '.join(SAMPLERS)}")
@@ -361,16 +429,13 @@ class TrajectorySampler:
     ) -> Generated:
         classes = _class_indices(labels, n)
         speed = _speeds(initial_speed, len(classes))
-        if int(batch_size) < 1:
-            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        batch_size = whole_number(batch_size, "batch_size", 1)
         if speed is not None and not self.speed_conditioned:
             raise ValueError(
                 f"checkpoint {self.checkpoint.path} is not speed-conditioned: it cannot follow "
                 "initial_speed; leave it None or use a speed-conditioned checkpoint (transfusor)"
             )
-        if seed is None:
-            seed = int(np.random.default_rng().integers(2**62))
-        rng = np.random.default_rng(seed)
+        rng = np.random.default_rng(_seed(seed))
         if self.speed_conditioned and speed is None:
             speed = self._draw_speeds(classes, rng)
         stream = self._runtime.stream(int(rng.integers(2**62)))
@@ -385,8 +450,8 @@ class TrajectorySampler:
         # count, so the batch size and the threads can change the last bits (seen: 3e-5 m at 200 m).
         noise = self._runtime.noise(stream, len(classes))
         outputs, recorded = [], {}
-        for start in range(0, len(classes), int(batch_size)):
-            part = slice(start, start + int(batch_size))
+        for start in range(0, len(classes), batch_size):
+            part = slice(start, start + batch_size)
             x, steps_part = self._runtime.generate(
                 noise[part], classes[part], None if speed is None else speed[part], options, stream
             )
@@ -394,7 +459,9 @@ class TrajectorySampler:
             for k, value in steps_part.items():
                 recorded.setdefault(k, []).append(value)
         positions = self._to_positions(np.concatenate(outputs))
-        return Generated(positions, {k: self._to_positions(np.concatenate(v)) for k, v in recorded.items()})
+        intermediates = {k: self._to_positions(np.concatenate(v)) for k, v in recorded.items()}
+        self._check_output(positions, intermediates)
+        return Generated(positions, intermediates)
 
     def bank(
         self,
@@ -433,16 +500,19 @@ class TrajectoryBank:
     ) -> None:
         if not isinstance(rng, np.random.Generator):
             raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
-        if int(per_bin) < 1:
-            raise ValueError(f"per_bin must be >= 1, got {per_bin}")
-        if not speed_bin_width > 0:
-            raise ValueError(f"speed_bin_width must be > 0 m/s, got {speed_bin_width}")
+        per_bin = whole_number(per_bin, "per_bin", 1, MAX_PER_BIN)
+        width = speed_bin_width
+        number = isinstance(width, (int, float, np.number)) and not isinstance(width, bool)
+        if not number or not 0 < width <= MAX_SPEED:
+            raise ValueError(
+                f"speed_bin_width must be a number in (0, {MAX_SPEED:g}] m/s, got {speed_bin_width!r}"
+            )
         unknown = sorted(set(sample_options) - {"steps", "guidance", "sampler", "precision"})
         if unknown:
             raise ValueError(f"unknown sample options {unknown}; valid: steps, guidance, sampler, precision")
         self.sampler = sampler
         self.rng = rng
-        self.per_bin = int(per_bin)
+        self.per_bin = per_bin
         self.speed_bin_width = float(speed_bin_width)
         self.sample_options = sample_options
         self._stock: dict[tuple[int, int], list[np.ndarray]] = {}

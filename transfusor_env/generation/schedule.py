@@ -140,13 +140,18 @@ class DiffusionConfig:
 
     def __post_init__(self) -> None:
         if self.num_steps < 2:
-            raise ValueError(f"num_steps must be >= 2, got {self.num_steps}")
+            raise ValueError(f"diffusion.num_steps must be >= 2, got {self.num_steps}")
         if self.schedule not in SCHEDULES:
-            raise ValueError(f"unknown schedule {self.schedule!r}; valid choices: {', '.join(SCHEDULES)}")
+            raise ValueError(
+                f"diffusion.schedule {self.schedule!r} is unknown; valid choices: {', '.join(SCHEDULES)}"
+            )
         if not 0 < self.beta_start < self.beta_end < 1:
-            raise ValueError(f"need 0 < beta_start < beta_end < 1, got {self.beta_start}, {self.beta_end}")
+            raise ValueError(
+                "diffusion.beta_start and diffusion.beta_end must satisfy 0 < beta_start < beta_end < 1, "
+                f"got beta_start {self.beta_start}, beta_end {self.beta_end}"
+            )
         if not 0 <= self.class_dropout < 1:
-            raise ValueError(f"class_dropout must be in [0, 1), got {self.class_dropout}")
+            raise ValueError(f"diffusion.class_dropout must be in [0, 1), got {self.class_dropout}")
 
     def to_json(self) -> dict:
         return asdict(self)

@@ -31,17 +31,28 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors import SafetensorError
+from safetensors.torch import load_file
 from torch.optim.swa_utils import AveragedModel
 from tqdm import tqdm
 
-from transfusor_env.files import atomic_write_text
+from transfusor_env.files import atomic_write_text, read_json
 from transfusor_env.generation.checkpoint import (
     CONFIG_FILE,
     WEIGHTS_FILE,
     Normalisation,
     build_model,
+    check_tensor_values,
+    non_finite_tensors,
     save_checkpoint,
+    save_tensors,
+)
+from transfusor_env.generation.checkpoint_files import (
+    _check_fields,
+    _is_int,
+    _is_number,
+    check_hyperparameters,
+    check_normalisation,
 )
 from transfusor_env.generation.models import MODEL_KINDS
 from transfusor_env.generation.schedule import check_precision
@@ -54,7 +65,19 @@ LOSS_LOG = "loss.csv"
 
 
 class TrainingDiverged(RuntimeError):
-    """The loss became NaN or infinite; the last good checkpoint is kept."""
+    """The loss or the weights became NaN or infinite; the last good checkpoint is kept."""
+
+
+class AlreadyTrained(ValueError):
+    """A resumed run is already at (or past) the epochs asked for: nothing is trained or written."""
+
+
+# What a user can change on the command line, named as `transfusor train` names it, for messages.
+OPTION_FLAGS = {
+    "learning_rate": "--lr",
+    "hyperparameters": "the model size",
+    "sampling": "--sampler/--spacing",
+}
 
 
 @dataclass
@@ -279,7 +302,8 @@ def _prepare_folder(out: Path, resume: bool, overwrite: bool) -> dict | None:
     """Check ``out`` for the run asked for; the saved training state to resume, None for a fresh run.
 
     A fresh run in a folder that holds a run needs ``overwrite``, and then removes the old run's
-    training state, so that the fresh run cannot be resumed from it.
+    training state, so that the fresh run cannot be resumed from it. The state to resume is
+    checked (:func:`_read_state_json`) before anything is written.
     """
     if resume and overwrite:
         raise ValueError("--resume continues the run in --out and --overwrite replaces it: give one")
@@ -296,12 +320,70 @@ def _prepare_folder(out: Path, resume: bool, overwrite: bool) -> dict | None:
         return None
     if not (out / STATE_JSON).is_file() or not (out / STATE_WEIGHTS).is_file():
         raise FileNotFoundError(f"--resume: {out} has no {STATE_JSON}/{STATE_WEIGHTS}")
-    return json.loads((out / STATE_JSON).read_text())
+    return _read_state_json(out / STATE_JSON)
+
+
+def _read_state_json(path: Path) -> dict:
+    """``training_state.json``, every value the resumed run uses checked, or ValueError naming the file.
+
+    :param path: the state file
+    """
+    state = read_json(path)
+    if not isinstance(state, dict):
+        raise ValueError(f"{path} must hold a JSON object, got {type(state).__name__}")
+    keys = ("options", "normalisation", "epoch", "global_step", "wall_time_s", "param_groups")
+    missing = [key for key in keys if key not in state]
+    if missing:
+        raise ValueError(f"{path} lacks the key(s) {missing}; the resume state is damaged: start afresh")
+    for key in ("epoch", "global_step"):
+        if not _is_int(state[key]) or state[key] < 0:
+            raise ValueError(f"{path}: {key} must be an integer >= 0, got {state[key]!r}")
+    if not _is_number(state["wall_time_s"]) or state["wall_time_s"] < 0:
+        raise ValueError(f"{path}: wall_time_s must be a number >= 0, got {state['wall_time_s']!r}")
+    groups = state["param_groups"]
+    if not isinstance(groups, list) or not groups or not all(isinstance(group, dict) for group in groups):
+        raise ValueError(f"{path}: param_groups must be a list of the optimiser's parameter groups")
+    stored = _check_fields(state["options"], TrainOptions, f"{path}: options")
+    try:
+        options = TrainOptions(**stored)
+        check_hyperparameters(
+            options.model, options.model_hyperparameters(), f"{path}: options.hyperparameters"
+        )
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{path}: options: {error}") from None
+    check_normalisation(state["normalisation"], options.speed_conditioned, f"{path}: normalisation")
+    return state
+
+
+def _resumed_options(out: Path, state: dict, given: TrainOptions) -> TrainOptions:
+    """The options a resumed run goes on with: its own, but for the epochs and the time budget.
+
+    Other settings given for the resume (a new learning rate, batch size, model) cannot apply to a
+    run half done, so they are kept as they were, and a line on stderr says which.
+    """
+    stored = TrainOptions(**{**state["options"], "epochs": given.epochs, "minutes": given.minutes})
+    kept = [
+        f"{OPTION_FLAGS.get(item.name, '--' + item.name.replace('_', '-'))} {getattr(stored, item.name)!r} "
+        f"(not {getattr(given, item.name)!r})"
+        for item in dataclasses.fields(TrainOptions)
+        if getattr(stored, item.name) != getattr(given, item.name)
+    ]
+    if kept:
+        print(
+            f"resume: {out} goes on with the settings it was started with: {', '.join(kept)}; "
+            "only --epochs and --minutes change on a resume (--overwrite starts afresh with new ones)",
+            file=sys.stderr,
+        )
+    return stored
 
 
 def _check_same_data(out: Path, data_info: dict | None) -> None:
     """A resumed run goes on with the data it was trained on (its checkpoint's recorded hash)."""
-    recorded = json.loads((out / CONFIG_FILE).read_text()).get("training", {}).get("data") or {}
+    config = read_json(out / CONFIG_FILE)
+    training = config.get("training") if isinstance(config, dict) else None
+    recorded = (training.get("data") if isinstance(training, dict) else None) or {}
+    if not isinstance(recorded, dict):
+        raise ValueError(f"{out / CONFIG_FILE}: training.data must be an object, got {recorded!r}")
     if data_info and recorded.get("sha256") and data_info.get("sha256") != recorded["sha256"]:
         raise ValueError(
             f"--resume: {out} was trained on {recorded.get('path')} (sha256 {recorded['sha256'][:12]}...), "
@@ -407,12 +489,41 @@ class _TrainingRun:
         self.elapsed_before, self.started = 0.0, time.perf_counter()  # started: reset by learn
 
     def resume(self, state: dict) -> None:
-        """Continue where the saved training state (``training_state.json``'s document) left off."""
-        tensors = load_file(str(self.out / STATE_WEIGHTS))
-        self.model.network.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
-        self.ema.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("ema.")})
-        _restore_optimizer(self.optimizer, tensors, state["param_groups"])
-        self.generator.set_state(tensors["rng"])
+        """Continue where the saved training state (``training_state.json``'s document) left off.
+
+        Everything is checked before it is used, and before anything is written: a damaged or
+        foreign ``training_state.safetensors`` is a ValueError naming it, as are weights that are
+        not finite or beyond any trained model's (resuming them would overwrite the good checkpoint).
+        """
+        path = self.out / STATE_WEIGHTS
+        try:
+            tensors = load_file(str(path))
+        except (SafetensorError, OSError, ValueError) as error:
+            raise ValueError(f"{path} is not a readable safetensors file ({error}); start afresh") from None
+        rng = tensors.get("rng")
+        expected_rng = torch.Generator().get_state()
+        if rng is None or rng.dtype != expected_rng.dtype or rng.shape != expected_rng.shape:
+            raise ValueError(f"{path} lacks the random generator's state 'rng' (or it is not one)")
+        weights = {k: v for k, v in tensors.items() if k.startswith(("model.", "ema."))}
+        check_tensor_values(weights, path)
+        # The optimiser's moments must be finite too; their step counts may well exceed the
+        # weights' magnitude bound, so they are checked for finiteness only.
+        not_finite = non_finite_tensors(tensors)
+        if not_finite:
+            raise ValueError(f"{path}: tensor(s) {not_finite[:5]} hold NaN or infinite values")
+        try:
+            self.model.network.load_state_dict(
+                {k[6:]: v for k, v in weights.items() if k.startswith("model.")}
+            )
+            self.ema.load_state_dict({k[4:]: v for k, v in weights.items() if k.startswith("ema.")})
+            _restore_optimizer(self.optimizer, tensors, state["param_groups"])
+        except (RuntimeError, ValueError, KeyError, TypeError) as error:
+            first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+            raise ValueError(
+                f"{path} does not hold the state of the {self.options.model} its {STATE_JSON} "
+                f"describes ({first_line}); start afresh"
+            ) from None
+        self.generator.set_state(rng)
         self.epoch, self.global_step = state["epoch"], state["global_step"]
         self.saved_epoch = self.epoch
         self.elapsed_before = state["wall_time_s"]
@@ -445,11 +556,13 @@ class _TrainingRun:
             loss = self.model.loss(self.x_all[index], self.c_all[index], speed, self.generator)
         value = float(loss.detach())
         if not math.isfinite(value):
+            # `transfusor train` has --lr and --warmup-steps; precision is TrainOptions' only.
+            precision = " or precision='float32'" if options.precision == "bfloat16" else ""
             raise TrainingDiverged(
                 f"training loss became {value} at epoch {self.epoch + 1}, "
                 f"step {self.global_step + 1}; stopped. The last good checkpoint "
                 f"(epoch {self.saved_epoch}) is kept in {self.out}; "
-                "try a lower --lr or --precision float32"
+                f"try a lower --lr or a longer --warmup-steps{precision}"
             )
         # The share of the run done: of its steps, or of its time budget when that ends first.
         done = self.global_step / self.total_steps
@@ -519,6 +632,14 @@ class _TrainingRun:
         }
         tensors = {f"model.{k}": v.detach().clone() for k, v in self.model.network.state_dict().items()}
         tensors.update({f"ema.{k}": v.detach().clone() for k, v in self.ema.state_dict().items()})
+        try:  # before anything is written: a diverged model must not replace the last good one
+            check_tensor_values(tensors, f"the weights of epoch {self.epoch}")
+        except ValueError as error:
+            log.cut_back(self.saved_epoch or 0)
+            raise TrainingDiverged(
+                f"{error}; stopped. The last good checkpoint (epoch {self.saved_epoch}) is kept in "
+                f"{self.out}; try a lower --lr or a longer --warmup-steps"
+            ) from None
         optimizer_tensors, optimizer_groups = _optimizer_tensors(self.optimizer)
         tensors.update(optimizer_tensors)
         tensors["rng"] = self.generator.get_state()
@@ -532,7 +653,7 @@ class _TrainingRun:
         }
         # One group with the checkpoint: the training state never disagrees with it.
         training_state = {
-            self.out / STATE_WEIGHTS: lambda p: save_file(tensors, str(p)),
+            self.out / STATE_WEIGHTS: lambda p: save_tensors(tensors, p),
             self.out / STATE_JSON: lambda p: p.write_text(json.dumps(state, indent=2) + "\n"),
         }
         try:
@@ -546,7 +667,7 @@ class _TrainingRun:
                 sampling=options.sampling if self.model.is_diffusion else {},
                 also=training_state,
             )
-        except OSError:
+        except OSError:  # save_tensors turns safetensors' own write errors into OSError
             log.cut_back(self.saved_epoch or 0)  # the previous checkpoint stands
             raise
         self.saved_epoch = self.epoch
@@ -589,9 +710,12 @@ def fit(
         _check_same_data(out, data_info)
     if saved_state is None:
         normalisation = Normalisation.fit(increments, labels, time_step)
+        # Refused now, not after training: the checkpoint loader would refuse these statistics.
+        check_normalisation(
+            normalisation.to_json(), options.speed_conditioned, "the training data's statistics"
+        )
     else:
-        stored = {**saved_state["options"], "epochs": options.epochs, "minutes": options.minutes}
-        options = TrainOptions(**stored)
+        options = _resumed_options(out, saved_state, options)
         normalisation = Normalisation(**saved_state["normalisation"])
     command = command if command is not None else " ".join(sys.argv)
     run = _TrainingRun(
@@ -605,5 +729,10 @@ def fit(
     )
     if saved_state is not None:
         run.resume(saved_state)
+        if run.epoch >= options.epochs:
+            raise AlreadyTrained(
+                f"--resume: {out} is already at epoch {run.epoch}, not before --epochs {options.epochs}: "
+                f"nothing to train, its checkpoint is unchanged; give --epochs above {run.epoch} to go on"
+            )
     run.learn(progress)
     return out

@@ -26,9 +26,12 @@ class ArchitectureConfig:
             if int(getattr(self, field)) < 1:
                 raise ValueError(f"{name}.{field} must be >= 1, got {getattr(self, field)}")
         if self.width % self.heads:
-            raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
+            raise ValueError(
+                f"{name}.heads {self.heads} must divide {name}.width {self.width} (each attention head "
+                f"gets width / heads channels)"
+            )
         if self.gate not in GATES:
-            raise ValueError(f"unknown gate {self.gate!r}; valid choices: {', '.join(GATES)}")
+            raise ValueError(f"{name}.gate {self.gate!r} is unknown; valid choices: {', '.join(GATES)}")
 
     @property
     def speed_conditioned(self) -> bool:
