@@ -22,7 +22,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 
 from transfusor_env.files import replace_together
 from transfusor_env.generation.checkpoint import WEIGHTS_ID, non_finite_tensors, resolve_name
-from transfusor_env.limits import MAX_POLICY_LAYERS, MAX_POLICY_UNITS
+from transfusor_env.limits import MAX_POLICY_LAYERS, MAX_POLICY_UNITS, MAX_POLICY_WEIGHT
 
 FORMAT_VERSION = 1
 ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"dqn": DQN, "ppo": PPO}
@@ -44,20 +44,64 @@ def policy_state(model: BaseAlgorithm) -> dict:
     return {name: tensor.detach().cpu().contiguous() for name, tensor in model.policy.state_dict().items()}
 
 
+def check_weights(state: dict, where: str, expected: dict | None = None) -> None:
+    """ValueError naming ``where`` unless ``state`` holds sane policy weights.
+
+    Sane: floating-point tensors, finite, no larger than ``MAX_POLICY_WEIGHT`` in magnitude (a
+    tampered or diverged policy of 1e30s overflows to NaN actions without any error), and, when
+    ``expected`` (a freshly built policy's state dict) is given, its names and shapes exactly.
+
+    :param state: tensor name -> tensor
+    :param where: what the tensors are (a file name), for the message
+    :param expected: the state dict they must fit, or None to check only their values
+    """
+    if expected is not None:
+        missing, unknown = sorted(set(expected) - set(state)), sorted(set(state) - set(expected))
+        shapes = sorted(k for k in set(state) & set(expected) if state[k].shape != expected[k].shape)
+        if missing or unknown or shapes:
+            raise ValueError(
+                f"{where}: the weights do not fit the policy (missing {missing[:5]}, unknown {unknown[:5]}, "
+                f"other shapes {shapes[:5]})"
+            )
+    integers = sorted(k for k, v in state.items() if not v.is_floating_point())
+    if integers:
+        raise ValueError(f"{where}: tensor(s) {integers[:5]} are not floating-point values")
+    not_finite = non_finite_tensors(state)
+    if not_finite:
+        raise ValueError(f"{where}: tensor(s) {not_finite[:5]} are not finite (NaN or infinity)")
+    too_large = sorted(k for k, v in state.items() if v.numel() and float(v.abs().max()) > MAX_POLICY_WEIGHT)
+    if too_large:
+        raise ValueError(
+            f"{where}: tensor(s) {too_large[:5]} hold weights beyond ±{MAX_POLICY_WEIGHT:g}, which no "
+            "training reaches"
+        )
+
+
 def save_policy(
-    model: BaseAlgorithm, folder: str | Path, algo: str, policy_kwargs: dict, training: dict
+    model: BaseAlgorithm,
+    folder: str | Path,
+    algo: str,
+    policy_kwargs: dict,
+    training: dict,
+    weights: dict | None = None,
 ) -> Path:
     """Write ``policy.safetensors`` and ``policy.json`` into ``folder``, both replaced together.
+
+    Weights that are not finite or beyond ``MAX_POLICY_WEIGHT`` are refused before anything is
+    written, so a diverged training never replaces a good policy.
 
     :param model: the trained SB3 model
     :param folder: destination folder
     :param algo: 'dqn' or 'ppo'
     :param policy_kwargs: the policy_kwargs it was built with (net_arch, ...)
     :param training: how it was trained (command, env id and config, seed, timesteps, wall time)
+    :param weights: the state dict to save (e.g. the best evaluation's); None saves the model's own
     """
     folder = Path(folder)
     check_policy_kwargs(policy_kwargs, "policy_kwargs")
-    state = policy_state(model)
+    state = policy_state(model) if weights is None else weights
+    expected = model.policy.state_dict()
+    check_weights(state, f"the policy to write to {folder / WEIGHTS} (nothing was written)", expected)
     weights_id = uuid.uuid4().hex
     config = {
         "format_version": FORMAT_VERSION,
@@ -204,14 +248,8 @@ def load_policy(folder: str | Path, env: gym.Env) -> BaseAlgorithm:
         state = load_file(weights)
     except (SafetensorError, OSError, ValueError) as error:
         raise ValueError(f"{weights} is not a readable safetensors file: {error}") from None
-    expected = model.policy.state_dict()
-    if set(state) != set(expected) or any(state[k].shape != expected[k].shape for k in state):
-        raise ValueError(
-            f"policy {folder}: weights do not fit a {config['algo']} policy {config['policy_kwargs']}"
-        )
-    bad = sorted({k for k, v in state.items() if not v.is_floating_point()} | set(non_finite_tensors(state)))
-    if bad:
-        raise ValueError(f"{weights}: tensor(s) {bad[:5]} are not finite floating-point values")
+    where = f"{weights} (a {config['algo']} policy {config['policy_kwargs']})"
+    check_weights(state, where, model.policy.state_dict())
     model.policy.load_state_dict(state)
     return model
 
