@@ -11,6 +11,9 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
+# Tasks submitted per actor beyond the one it runs: enough that no actor waits for the driver.
+TASKS_AHEAD_PER_ACTOR = 2
+
 
 def require_ray():
     """Import ray, or say how to install it."""
@@ -51,8 +54,8 @@ class RayPool:
         initargs: tuple = (),
         address: str | None = None,
     ) -> None:
-        if workers < 1:
-            raise ValueError(f"workers must be >= 1, got {workers}")
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise ValueError(f"workers must be an int >= 1, got {workers!r}")
         self._ray = require_ray()
         self._started = not self._ray.is_initialized()
         if self._started:
@@ -63,11 +66,21 @@ class RayPool:
         self._actors = [actor.remote(initializer, initargs) for _ in range(workers)]
 
     def imap(self, function: Callable[[Any], Any], tasks: Iterable[Any]) -> Iterator[Any]:
-        """Results of ``function(task)`` in task order, as each becomes available."""
+        """Results of ``function(task)`` in task order, as each becomes available.
+
+        ``tasks`` is read as the actors take them, a few ahead of each actor (``ActorPool.map``
+        would submit every task at once, holding them all in memory).
+        """
         from ray.util import ActorPool
 
         pool = ActorPool(self._actors)
-        return pool.map(lambda actor, task: actor.run.remote(function, task), list(tasks))
+        ahead = TASKS_AHEAD_PER_ACTOR * len(self._actors)
+        for submitted, task in enumerate(tasks, 1):
+            pool.submit(lambda actor, task: actor.run.remote(function, task), task)
+            if submitted >= ahead:
+                yield pool.get_next()
+        while pool.has_next():
+            yield pool.get_next()
 
     def close(self) -> None:
         for actor in self._actors:

@@ -52,7 +52,7 @@ def test_pool_returns_results_in_task_order_and_initialises_each_worker_once(loc
 
 
 def test_pool_refuses_no_workers():
-    with pytest.raises(ValueError, match="workers must be >= 1"):
+    with pytest.raises(ValueError, match="workers must be an int >= 1"):
         RayPool(0)
 
 
