@@ -278,3 +278,34 @@ def test_sampler_steps_default_to_the_checkpoints_own(monkeypatch):
     assert trajectory.shape == (15, 2) and trajectory[-1, 1] > 1.0  # a left change moves to +y
     assert calls and all(steps is None for _, steps in calls)  # the student's own 2 steps, not 10
     assert {default for default, _ in calls} == {2}
+
+
+@pytest.mark.parametrize(
+    "garbage, problem",
+    [
+        (np.full((15, 2), np.nan), r"30 non-finite coordinate\(s\)"),
+        (np.cumsum(np.full((15, 2), 1e30), axis=0), r"a step at 2.5e\+30 m/s, beyond 100 m/s"),
+    ],
+)
+def test_a_garbage_sample_is_refused_before_a_vehicle_follows_it(monkeypatch, garbage, problem):
+    """A finite-but-garbage checkpoint sampled NaN: the first lane change then failed with
+    "cannot convert float NaN to integer" (#8). The cut-in env draws its cutter's sample at reset."""
+    env = gym.make("TransfusorCutIn-v0", config={"cut_in_scenario": {"label": "car-left-over"}})
+    bank_class = type(env.unwrapped.planner.bank)
+    monkeypatch.setattr(bank_class, "draw", lambda self, label, speed=None: garbage.copy())
+    with pytest.raises(ValueError, match=rf"car-left-over lane change sampled from checkpoint 'transfusor'.*"
+                       rf"{problem}.*checkpoint .* gives garbage"):  # fmt: skip
+        env.reset(seed=0)
+
+
+def test_plan_manoeuvre_refuses_a_non_finite_trajectory():
+    from transfusor_env.envs.vehicles import plan_manoeuvre
+    from transfusor_env.labels import Label
+
+    env = gym.make(FAST)
+    env.reset(seed=0)
+    vehicle = env.unwrapped.road.vehicles[1]
+    trajectory = np.zeros((15, 2))
+    trajectory[7, 1] = np.nan
+    with pytest.raises(ValueError, match=r"the car-left-over lane change cannot be followed: 1 non-finite"):
+        plan_manoeuvre(vehicle, trajectory, vehicle.lane_index, 0.2, Label.parse("car-left-over"))

@@ -448,7 +448,7 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
         direction = Label.parse(label).direction
         sample_speed = float(np.clip(speed, 1.0, 60.0)) if self.planner.speed_conditioned else None
         for _ in range(attempts):
-            trajectory = self.planner.bank.draw(label, sample_speed)
+            trajectory = self.planner.draw(label, sample_speed)
             matched = self.planner._match_speed(from_lateral_onset(trajectory, direction), speed, direction)
             if matched is not None:
                 return matched

@@ -15,7 +15,7 @@ import numpy as np
 from highway_env.road.road import LaneIndex
 
 from transfusor_env.envs.label_mix import aggressiveness_probabilities
-from transfusor_env.envs.vehicles import CutInEvent, TransfusorVehicle, plan_manoeuvre
+from transfusor_env.envs.vehicles import CutInEvent, TransfusorVehicle, check_trajectory, plan_manoeuvre
 from transfusor_env.labels import TIME_STEP, Label
 
 if TYPE_CHECKING:
@@ -151,7 +151,7 @@ class LaneChangePlanner:
         aggressiveness = ("less", "normal", "over")[int(self.rng.choice(3, p=probabilities))]
         label = Label(vehicle.vehicle_type, direction, aggressiveness)
         speed = float(np.clip(vehicle.speed, 1.0, 60.0)) if self.speed_conditioned else None
-        trajectory = self.bank.draw(str(label), speed)
+        trajectory = self.draw(str(label), speed)
         trajectory = self._match_speed(trajectory, vehicle.speed, direction)
         if trajectory is None:
             return False
@@ -163,6 +163,15 @@ class LaneChangePlanner:
         vehicle.start_manoeuvre(manoeuvre)
         self.lane_changes.append({"vehicle_id": vehicle.transfusor_id, "label": str(label), "reason": reason})
         return True
+
+    def draw(self, label: str, speed: float | None) -> np.ndarray:
+        """A trajectory of the label from the bank, checked to be one a vehicle can follow
+        (:func:`~transfusor_env.envs.vehicles.check_trajectory`): the sampler's garbage is an error
+        naming the checkpoint, not NaN positions."""
+        trajectory = self.bank.draw(label, speed)
+        checkpoint = self.settings.checkpoint or "transfusor"
+        check_trajectory(trajectory, f"a {label} lane change sampled from checkpoint {checkpoint!r}")
+        return trajectory
 
     @staticmethod
     def _match_speed(trajectory: np.ndarray, speed: float, direction: str) -> np.ndarray | None:

@@ -27,6 +27,7 @@ from scipy.interpolate import BSpline
 from transfusor_env.envs.idm import FastIDMVehicle
 from transfusor_env.envs.road import SPHERICAL_PRECHECKS
 from transfusor_env.labels import AGGRESSIVENESS_COLOURS, TIME_STEP, Label
+from transfusor_env.limits import MAX_TRAJECTORY_SPEED
 
 TRUCK_LENGTH = (11.5, 16.5)  # m, rigid and articulated
 TRUCK_WIDTH = 2.5  # m
@@ -125,6 +126,35 @@ class Manoeuvre:
     speeds: np.ndarray
     step: int = 0
     cut_in: CutInEvent | None = None
+
+
+def check_trajectory(trajectory: np.ndarray, what: str) -> None:
+    """Refuse a sampled lane change that no vehicle can follow, before one does.
+
+    A corrupt checkpoint (finite but garbage weights or normalisation) samples NaN or positions
+    far off the road; followed, they end in ``cannot convert float NaN to integer`` deep in the
+    path fit, or a vehicle teleporting. A trajectory must be (k, 2) finite points, none further
+    from the one before (the first from the origin) than :data:`MAX_TRAJECTORY_SPEED` allows in
+    one time step along either axis.
+
+    :param what: what the trajectory is, for the message (e.g. "a car-left-over lane change")
+    """
+    points = np.asarray(trajectory)
+    if points.ndim != 2 or points.shape[1] != 2 or len(points) == 0:
+        # (15, 2) from the sampler; a cut-in's, from its lateral onset on, may be shorter
+        raise ValueError(f"{what} has shape {points.shape}; a sampled lane change is (k, 2) positions")
+    problem = None
+    if not np.isfinite(points).all():
+        problem = f"{int(np.sum(~np.isfinite(points)))} non-finite coordinate(s)"
+    else:
+        fastest = float(np.abs(np.diff(points, axis=0, prepend=np.zeros((1, 2)))).max()) / TIME_STEP
+        if fastest > MAX_TRAJECTORY_SPEED:
+            problem = f"a step at {fastest:.3g} m/s, beyond {MAX_TRAJECTORY_SPEED:g} m/s"
+    if problem is not None:
+        raise ValueError(
+            f"{what} cannot be followed: {problem}; the checkpoint that sampled it gives garbage "
+            "(its weights or normalisation statistics are corrupt)"
+        )
 
 
 def complete_lane_change(
@@ -246,6 +276,7 @@ def plan_manoeuvre(
     :param dt: simulation time step in s
     :param label: the trajectory's class
     """
+    check_trajectory(trajectory, f"the {label} lane change")  # whoever planned it
     lane = vehicle.road.network.get_lane(vehicle.lane_index)
     target = vehicle.road.network.get_lane(target_lane_index)
     start_s, start_lat = lane.local_coordinates(vehicle.position)
