@@ -73,6 +73,9 @@ MAX_HIGHD_ACCELERATION = 30.0  # m/s^2, |xAcceleration|, |yAcceleration|
 MAX_HIGHD_VEHICLE_SIZE = 30.0  # m, width (the extent along x) and height (along y), both > 0
 MAX_HIGHD_POSITION = 10_000.0  # m, |x| and |y|
 HIGHD_FRAME_RATE_RANGE = (1.0, 1000.0)  # Hz, frameRate (highD records 25)
+# m/s an xVelocity may go against its vehicle's drivingDirection: standstill noise in a jam; a
+# flipped sign (a car at 30 m/s driving backwards) is corrupt.
+MAX_HIGHD_REVERSE_SPEED = 0.5
 
 # A sampled 6 s lane change (15 points 0.4 s apart) a vehicle may follow: no point moves faster
 # than this from the one before, in either axis (envs/vehicles.py: check_trajectory).
