@@ -121,3 +121,7 @@ MAX_REPLAY_TRANSITIONS = 1_000_000
 # 1e-3) a gradient step, so even MAX_TRAINING_TIMESTEPS steps stay below it; the shipped egos'
 # largest |weight| is 4.3, and 1e6 x 1e6 products stay far from float32's 3.4e38 (1e30 overflows).
 MAX_POLICY_WEIGHT = 1e6
+
+# agents.ego_report --bin: environment steps per point of the learning curves (default 5,000); a
+# wider bin than any run's steps just draws one point.
+MAX_REPORT_BIN_STEPS = 10**9
