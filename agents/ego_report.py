@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from transfusor_env.files import atomic_savefig
+from transfusor_env.limits import MAX_REPORT_BIN_STEPS
 
 RUN_NAME = re.compile(r"^(?P<setup>[a-z]+)_seed(?P<seed>\d+)$")
 LEVELS_SHOWN = ("over", "normal", "less", "highway-env")
@@ -60,6 +61,8 @@ class Target:
 
 def find_runs(runs: Path) -> list[Run]:
     """The run folders under ``runs`` named ``{setup}_seed{k}`` that hold a policy."""
+    if not runs.is_dir():
+        raise FileNotFoundError(f"--runs {runs} is not a folder of agents.train_egos runs")
     found = []
     for folder in sorted(runs.iterdir()):
         match = RUN_NAME.match(folder.name)
@@ -73,11 +76,21 @@ def find_runs(runs: Path) -> list[Run]:
 def _read_csv(path: Path) -> dict[str, np.ndarray]:
     with path.open(newline="") as handle:
         rows = list(csv.DictReader(handle))
-    return {key: np.array([float(row[key]) for row in rows]) for key in rows[0]} if rows else {}
+    columns: dict[str, list[float]] = {key: [] for key in (rows[0] if rows else ())}
+    for number, row in enumerate(rows, 2):  # line 1 is the header
+        for key in columns:
+            try:
+                columns[key].append(float(row[key]))
+            except (TypeError, ValueError):
+                raise ValueError(f"line {number}, column {key!r}: not a number: {row[key]!r}") from None
+    return {key: np.array(values) for key, values in columns.items()}
 
 
 def binned_curve(episodes: dict[str, np.ndarray], width: int) -> dict[str, np.ndarray]:
     """Per bin of ``width`` steps: mean reward, crash fraction and mean speed of the episodes ending in it."""
+    missing = sorted({"timesteps", "reward", "crashed", "mean_speed"} - set(episodes))
+    if missing:
+        raise ValueError(f"the training episodes lack the column(s) {missing}")
     bins = (episodes["timesteps"] // width).astype(int)
     kept = np.unique(bins)
     curve = {"timesteps": (kept + 1) * width}
@@ -95,7 +108,11 @@ def plot_learning_curves(runs: list[Run], path: Path, width: int) -> None:
     figure, axes = plt.subplots(1, 3, figsize=(15, 4.2), constrained_layout=True)
     styles = ("-", "--", ":", "-.")
     for run in runs:
-        curve = binned_curve(_read_csv(run.folder / "training_episodes.csv"), width)
+        episodes = run.folder / "training_episodes.csv"
+        try:
+            curve = binned_curve(_read_csv(episodes), width)
+        except ValueError as error:
+            raise ValueError(f"{episodes}: {error}") from None
         for axis, key in zip(axes, ("reward", "crashed", "mean_speed"), strict=True):
             axis.plot(curve["timesteps"], curve[key], styles[run.seed % len(styles)],
                       color=SETUP_COLOURS.get(run.setup, "black"), label=run.name)  # fmt: skip
@@ -244,6 +261,25 @@ def targets_table(targets: list[Target]) -> str:
     return "\n".join(lines)
 
 
+def read_document(path: Path) -> dict:
+    """A stress test's top-level ``stress_test.json``, its shape checked (the file named on error)."""
+    try:
+        document = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(f"--stress-test {path}: cannot read it as JSON ({error})") from None
+    if (
+        not isinstance(document, dict)
+        or not {"grid", "suite", "policies"} <= set(document)
+        or not isinstance(document["policies"], dict)
+        or not all(isinstance(policy, dict) for policy in document["policies"].values())
+    ):
+        raise ValueError(
+            f"--stress-test {path} is not a stress test's stress_test.json (a dict with grid, suite and "
+            "policies); give the one agents.stress_test writes at the top of its --out"
+        )
+    return document
+
+
 def merge_policies(documents: list[dict]) -> dict:
     """The policies of several benchmark documents run with the same grid, seed and episodes."""
     policies: dict = {}
@@ -267,14 +303,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bin", type=int, default=5000, help="steps per bin of the learning curves")
     parser.add_argument("--json", action="store_true", help="print the targets as JSON")
     args = parser.parse_args(argv)
+    if not 1 <= args.bin <= MAX_REPORT_BIN_STEPS:
+        parser.error(f"argument --bin: must be an int in 1..{MAX_REPORT_BIN_STEPS}, got {args.bin}")
     try:
         runs = find_runs(args.runs)
-        policies = merge_policies([json.loads(path.read_text()) for path in args.stress_test])
-    except (FileNotFoundError, ValueError, KeyError) as error:
+        policies = merge_policies([read_document(path) for path in args.stress_test])
+        if args.out.exists() and not args.out.is_dir():
+            raise ValueError(f"--out {args.out} is a file, not a folder")
+        plot_learning_curves(runs, args.out / "ego_learning_curves.png", args.bin)
+        targets = check_targets(runs, policies) if policies else []
+    except (OSError, ValueError) as error:
         print(f"agents.ego_report: error: {error}", file=sys.stderr)
         return 2
-    plot_learning_curves(runs, args.out / "ego_learning_curves.png", args.bin)
-    targets = check_targets(runs, policies) if policies else []
+    except KeyError as error:  # a document of another suite: the targets need --suite all's results
+        print(f"agents.ego_report: error: a stress-test document lacks {error}: run agents.stress_test "
+              "--suite all over the runs and idm", file=sys.stderr)  # fmt: skip
+        return 2
     if args.json:
         print(json.dumps([asdict(t) for t in targets], indent=2))
         return 0
