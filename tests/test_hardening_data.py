@@ -61,11 +61,62 @@ def test_non_finite_values_name_file_column_and_row(recording, file, column, val
         read_recording(recording / "01")
 
 
-@pytest.mark.parametrize("rate", [0, -25])
-def test_frame_rate_must_be_positive(recording, rate):
+@pytest.mark.parametrize("rate", [0, -25, 0.5, 1e9])
+def test_frame_rate_must_be_physical(recording, rate):
+    """A frame rate of 1e9 gave 1.5e-7 s windows and 1.5e9 m/s (#7)."""
     set_cells(recording / "01_recordingMeta.csv", "frameRate", rate)
-    with pytest.raises(ValueError, match="01_recordingMeta.csv: column frameRate must be > 0"):
+    with pytest.raises(ValueError, match=r"01_recordingMeta.csv: column frameRate must be in \[1, 1000\]"):
         extract_lane_changes(recording)
+
+
+@pytest.mark.parametrize(
+    "file, column, value, row, message",
+    [
+        # One yVelocity of 1e30 relabelled its whole (type, direction) group (#7).
+        ("tracks", "yVelocity", 1e30, 10,
+         r"01_tracks.csv: column yVelocity has 1e\+30 \(first at data row 11\); a physical value must be in "
+         r"\[-100, 100\] m/s"),
+        ("tracks", "xVelocity", -150.0, 4, r"column xVelocity has -150.0 \(first at data row 5"),
+        ("tracks", "xAcceleration", 50.0, 7, r"column xAcceleration has 50.0 .*in \[-30, 30\] m/s\^2"),
+        ("tracks", "x", 1e30, 10, r"01_tracks.csv: column x has 1e\+30 .*in \[-10000, 10000\] m"),
+        ("tracks", "width", -4.5, 3, r"_tracks.csv: column width has -4.5 \(first at data row 4\); .*> 0"),
+        ("tracks", "height", 0.0, 3, r"column height has 0.0 .*> 0 and <= 30 m"),
+        ("tracksMeta", "width", 45.0, 1, r"01_tracksMeta.csv: column width has 45.0 \(first at data row 2\)"),
+        ("tracksMeta", "meanXVelocity", 1e6, 0, r"01_tracksMeta.csv: column meanXVelocity has 1000000.0"),
+    ],
+)  # fmt: skip
+def test_absurd_finite_values_name_file_column_and_row(recording, file, column, value, row, message):
+    set_cells(recording / f"01_{file}.csv", column, value, rows=row)
+    with pytest.raises(ValueError, match=message):
+        read_recording(recording / "01")
+
+
+def test_lane_markings_beyond_the_physical_range(recording):
+    set_cells(recording / "01_recordingMeta.csv", "upperLaneMarkings", "8.5;12.5;1e12")
+    with pytest.raises(ValueError, match=r"upperLaneMarkings has a marking beyond .*: '8.5;12.5;1e12'"):
+        read_recording(recording / "01")
+
+
+def test_a_flipped_x_velocity_names_file_column_row_and_direction(recording):
+    """A sign disagreeing with the driving direction named no file (#24)."""
+    tracks = pd.read_csv(recording / "01_tracks.csv")
+    row = int(np.flatnonzero(tracks["xVelocity"].abs() > 1)[5])
+    set_cells(recording / "01_tracks.csv", "xVelocity", -tracks["xVelocity"].iloc[row], rows=row)
+    vehicle = tracks["id"].iloc[row]
+    with pytest.raises(
+        ValueError,
+        match=rf"01_tracks.csv: column xVelocity is .* \(first at data row {row + 1}\), but vehicle {vehicle}"
+        r" drives toward [-+]x \(drivingDirection [12] in 01_tracksMeta.csv\); its sign is flipped",
+    ):
+        extract_lane_changes(recording)
+
+
+def test_standstill_noise_against_the_driving_direction_is_accepted(recording):
+    tracks = pd.read_csv(recording / "01_tracks.csv")
+    row = int(np.flatnonzero(tracks["xVelocity"].abs() > 1)[5])
+    noise = -0.2 * np.sign(tracks["xVelocity"].iloc[row])  # 0.2 m/s backwards
+    set_cells(recording / "01_tracks.csv", "xVelocity", noise, rows=row)
+    read_recording(recording / "01")
 
 
 @pytest.mark.parametrize("file", ["tracks", "tracksMeta"])

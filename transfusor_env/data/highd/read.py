@@ -26,6 +26,42 @@ from transfusor_env.data.highd.columns import (
     VEHICLE_CLASSES,
     recording_paths,
 )
+from transfusor_env.limits import (
+    HIGHD_FRAME_RATE_RANGE,
+    MAX_HIGHD_ACCELERATION,
+    MAX_HIGHD_POSITION,
+    MAX_HIGHD_REVERSE_SPEED,
+    MAX_HIGHD_SPEED,
+    MAX_HIGHD_VEHICLE_SIZE,
+)
+
+# Physical ranges of numeric columns, column -> (low, high, unit, low excluded); the bounds and
+# their reasons are in transfusor_env/limits.py. A finite but absurd cell (a yVelocity of 1e30
+# relabels its whole (type, direction) group; a negative width moves the centre) is an error
+# naming the file, the column and the row. Columns left out (distances, headways, TTC, frame
+# numbers, counts) are only required to be finite.
+_SPEED = (-MAX_HIGHD_SPEED, MAX_HIGHD_SPEED, "m/s", False)
+_POSITION = (-MAX_HIGHD_POSITION, MAX_HIGHD_POSITION, "m", False)
+_SIZE = (0.0, MAX_HIGHD_VEHICLE_SIZE, "m", True)
+_ACCELERATION = (-MAX_HIGHD_ACCELERATION, MAX_HIGHD_ACCELERATION, "m/s^2", False)
+TRACKS_RANGES: dict[str, tuple[float, float, str, bool]] = {  # (low, high, unit, low excluded)
+    "x": _POSITION,
+    "y": _POSITION,
+    "width": _SIZE,
+    "height": _SIZE,
+    "xVelocity": _SPEED,
+    "yVelocity": _SPEED,
+    "xAcceleration": _ACCELERATION,
+    "yAcceleration": _ACCELERATION,
+    "precedingXVelocity": _SPEED,
+}
+TRACKS_META_RANGES: dict[str, tuple[float, float, str, bool]] = {
+    "width": _SIZE,
+    "height": _SIZE,
+    "minXVelocity": _SPEED,
+    "maxXVelocity": _SPEED,
+    "meanXVelocity": _SPEED,
+}
 
 
 @dataclass
@@ -92,6 +128,23 @@ def _require_finite(frame: pd.DataFrame, columns: list[str], path: Path) -> None
         )
 
 
+Ranges = dict[str, tuple[float, float, str, bool]]
+
+
+def _require_ranges(frame: pd.DataFrame, ranges: Ranges, path: Path) -> None:
+    """Every cell of the columns in ``ranges`` lies in its physical range (frame's rows in file order)."""
+    for column, (low, high, unit, low_excluded) in ranges.items():
+        values = frame[column].to_numpy(dtype=np.float64)
+        outside = ((values <= low) if low_excluded else (values < low)) | (values > high)
+        if outside.any():
+            row = _first_row(outside)
+            bound = f"> {low:g} and <= {high:g}" if low_excluded else f"in [{low:g}, {high:g}]"
+            raise ValueError(
+                f"{path}: column {column} has {_show(frame[column].iloc[row - 1])} (first at data row "
+                f"{row}); a physical value must be {bound} {unit}"
+            )
+
+
 def _show(value: object) -> str:
     """A cell's value for an error message: 7, not np.int64(7)."""
     return repr(value.item() if isinstance(value, np.generic) else value)
@@ -108,6 +161,11 @@ def _parse_markings(text: object, path: Path, column: str) -> np.ndarray:
         raise ValueError(f"{path}: column {column} must be ';'-separated numbers, got {text!r}") from None
     if len(markings) < 2 or not np.isfinite(markings).all() or np.any(np.diff(markings) <= 0):
         raise ValueError(f"{path}: column {column} needs >= 2 increasing finite markings, got {text!r}")
+    if np.abs(markings).max() > MAX_HIGHD_POSITION:
+        raise ValueError(
+            f"{path}: column {column} has a marking beyond the physical range "
+            f"[{-MAX_HIGHD_POSITION:g}, {MAX_HIGHD_POSITION:g}] m: {text!r}"
+        )
     return markings
 
 
@@ -125,7 +183,9 @@ def _recording_prefix(path: Path) -> Path:
 def read_recording(path: str | Path) -> HighDRecording:
     """Read one recording, given as ``DIR/NN`` or the path of one of its three files.
 
-    Every numeric cell must be finite; frameRate > 0; the recordingMeta id must be the NN of the
+    Every numeric cell must be finite, and speeds, accelerations, sizes, positions and the frame rate
+    physically possible (:data:`TRACKS_RANGES`, :data:`TRACKS_META_RANGES`); each xVelocity must go
+    the vehicle's drivingDirection; the recordingMeta id must be the NN of the
     file names; each vehicle's initialFrame, finalFrame and numFrames must match its rows, whose
     frames are consecutive. A violation is a ValueError naming the file, the column and the row.
 
@@ -160,10 +220,11 @@ def _read_recording_meta(path: Path, recording_id: int) -> pd.Series:
             f"{path}: column id is {_show(recording_meta['id'])} (data row 1), but the file "
             f"name says recording {recording_id}"
         )
-    if not recording_meta["frameRate"] > 0:
+    low, high = HIGHD_FRAME_RATE_RANGE
+    if not low <= recording_meta["frameRate"] <= high:
         raise ValueError(
-            f"{path}: column frameRate must be > 0 frames per second, got "
-            f"{_show(recording_meta['frameRate'])} (data row 1)"
+            f"{path}: column frameRate must be in [{low:g}, {high:g}] frames per second (highD records "
+            f"25), got {_show(recording_meta['frameRate'])} (data row 1)"
         )
     return recording_meta
 
@@ -171,6 +232,7 @@ def _read_recording_meta(path: Path, recording_id: int) -> pd.Series:
 def _read_tracks_meta(path: Path) -> pd.DataFrame:
     """The tracksMeta rows indexed by id, with vehicle_type: unique ids, known classes and directions."""
     tracks_meta = _read_csv(path, TRACKS_META_COLUMNS)
+    _require_ranges(tracks_meta, TRACKS_META_RANGES, path)
     if tracks_meta["id"].duplicated().any():
         row = _first_row(tracks_meta["id"].duplicated().to_numpy())
         raise ValueError(
@@ -202,6 +264,7 @@ def _read_tracks(path: Path, tracks_meta: pd.DataFrame, tracks_meta_path: Path) 
     """The tracks rows sorted by (id, frame), with x_center and y_center: integer frames, ids and
     lanes, the same vehicles as tracksMeta, frames that agree with it."""
     tracks = _read_csv(path, TRACKS_COLUMNS)
+    _require_ranges(tracks, TRACKS_RANGES, path)
     for column in ("frame", "id", "laneId"):
         fractional = (tracks[column] % 1 != 0).to_numpy()
         if fractional.any():
@@ -226,12 +289,32 @@ def _read_tracks(path: Path, tracks_meta: pd.DataFrame, tracks_meta_path: Path) 
             f"{tracks_meta_path}: column id lists vehicle(s) {tracks_meta.index[without_rows][:5].tolist()} "
             f"(first at data row {row}) that have no rows in {path.name}"
         )
+    _check_driving_direction(tracks, tracks_meta, path, tracks_meta_path)
     tracks = tracks.sort_values(["id", "frame"], kind="stable")
     _check_track_frames(tracks, tracks_meta, path, tracks_meta_path)
     tracks = tracks.reset_index(drop=True)
     tracks["x_center"] = tracks["x"] + tracks["width"] / 2
     tracks["y_center"] = tracks["y"] + tracks["height"] / 2
     return tracks
+
+
+def _check_driving_direction(
+    tracks: pd.DataFrame, tracks_meta: pd.DataFrame, tracks_path: Path, tracks_meta_path: Path
+) -> None:
+    """Each row's xVelocity goes the way of its vehicle's drivingDirection (upper: toward -x, lower:
+    toward +x), to within standstill noise: a flipped sign would turn the lane change around."""
+    direction = tracks_meta["drivingDirection"].reindex(tracks["id"].to_numpy()).to_numpy()
+    along = tracks["xVelocity"].to_numpy(dtype=np.float64) * np.where(direction == UPPER, -1.0, 1.0)
+    backward = along < -MAX_HIGHD_REVERSE_SPEED
+    if backward.any():
+        row = _first_row(backward)
+        vehicle = tracks["id"].iloc[row - 1]
+        toward = "-x" if direction[row - 1] == UPPER else "+x"
+        raise ValueError(
+            f"{tracks_path}: column xVelocity is {_show(tracks['xVelocity'].iloc[row - 1])} (first at data "
+            f"row {row}), but vehicle {_show(vehicle)} drives toward {toward} (drivingDirection "
+            f"{_show(direction[row - 1])} in {tracks_meta_path.name}); its sign is flipped"
+        )
 
 
 def _check_track_frames(
