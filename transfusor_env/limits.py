@@ -125,3 +125,10 @@ MAX_POLICY_WEIGHT = 1e6
 # agents.ego_report --bin: environment steps per point of the learning curves (default 5,000); a
 # wider bin than any run's steps just draws one point.
 MAX_REPORT_BIN_STEPS = 10**9
+
+# A lane-change dataset (data/dataset.py: LaneChangeDataset.load). The speed ratio is
+# mean(|v_lat|) / mean(v_lon): highD's lie below 0.2 and a vehicle moving sideways faster than
+# forward is no lane change, so 10 is far beyond any; a window (6 s fixed, at most 30 s dynamic at
+# 25 Hz) of 5 minutes is corrupt. Points move at most MAX_TRAJECTORY_SPEED between samples.
+MAX_SPEED_RATIO = 10.0
+MAX_WINDOW_DURATION = 300.0  # s
