@@ -341,7 +341,7 @@ class Fixtures:
     def __init__(self, work: Path) -> None:
         self.work = work
         self.work.mkdir(parents=True, exist_ok=True)
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
         self._sampler = None
 
     def tmp(self, name: str) -> Path:
