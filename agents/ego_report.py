@@ -149,8 +149,16 @@ def benchmark_table(policies: dict) -> str:
     return "\n".join(lines)
 
 
-def _level(document: dict, level: str) -> float:
-    return document["by_aggressiveness"][level]["crash_probability"]["value"]
+def _level(document: dict, level: str) -> float | None:
+    row = document.get("by_aggressiveness", {}).get(level)
+    return None if row is None else row["crash_probability"]["value"]
+
+
+def _spread(values: list[float | None]) -> str:
+    # A level (or the plain suite) some seed's grid left out has no spread: "-", as in benchmark_table.
+    if any(value is None for value in values):
+        return "-"
+    return f"{np.mean(values):.2f} ± {np.std(values, ddof=1) if len(values) > 1 else 0.0:.2f}"
 
 
 def spread_table(runs: list[Run], policies: dict) -> str:
@@ -167,9 +175,10 @@ def spread_table(runs: list[Run], policies: dict) -> str:
         if not documents:
             continue
         columns = [[_level(d, level) for d in documents] for level in LEVELS_SHOWN]
-        columns.append([d["plain"]["crash_probability"]["value"] for d in documents])
-        columns.append([d["plain"]["mean_speed"] for d in documents])
-        cells = [f"{np.mean(c):.2f} ± {np.std(c, ddof=1) if len(c) > 1 else 0.0:.2f}" for c in columns]
+        plain = [d.get("plain") for d in documents]
+        columns.append([None if p is None else p["crash_probability"]["value"] for p in plain])
+        columns.append([None if p is None else p["mean_speed"] for p in plain])
+        cells = [_spread(c) for c in columns]
         lines.append(f"| {setup} ({len(documents)}) | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -312,6 +321,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--out {args.out} is a file, not a folder")
         plot_learning_curves(runs, args.out / "ego_learning_curves.png", args.bin)
         targets = check_targets(runs, policies) if policies else []
+        report = _report(runs, policies, targets)
     except (OSError, ValueError) as error:
         print(f"agents.ego_report: error: {error}", file=sys.stderr)
         return 2
@@ -319,17 +329,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"agents.ego_report: error: a stress-test document lacks {error}: run agents.stress_test "
               "--suite all over the runs and idm", file=sys.stderr)  # fmt: skip
         return 2
-    if args.json:
-        print(json.dumps([asdict(t) for t in targets], indent=2))
-        return 0
-    print("## training\n\n" + training_table(runs) + "\n")
-    if policies:
-        print("## benchmark (held-out seeds)\n\n" + benchmark_table(policies) + "\n")
-        print("## mean ± standard deviation over seeds\n\n" + spread_table(runs, policies) + "\n")
-        print("## targets\n\n" + targets_table(targets) + "\n")
-        for setup, (run, why) in best_seeds(runs, policies).items():
-            print(f"best {setup} run, by {why}: {run.name}")
+    print(json.dumps([asdict(t) for t in targets], indent=2) if args.json else report)
     return 0
+
+
+def _report(runs: list[Run], policies: dict, targets: list[Target]) -> str:
+    """The markdown report, built whole before any of it is printed (a bad document fails first)."""
+    parts = ["## training\n\n" + training_table(runs) + "\n"]
+    if policies:
+        parts.append("## benchmark (held-out seeds)\n\n" + benchmark_table(policies) + "\n")
+        parts.append("## mean ± standard deviation over seeds\n\n" + spread_table(runs, policies) + "\n")
+        parts.append("## targets\n\n" + targets_table(targets) + "\n")
+        best = best_seeds(runs, policies)
+        parts += [f"best {setup} run, by {why}: {run.name}" for setup, (run, why) in best.items()]
+    return "\n".join(parts)
 
 
 if __name__ == "__main__":
