@@ -90,3 +90,33 @@ def test_bad_inputs_are_clear(tmp_path):
         LaneChangeDataset(np.zeros((1, 15, 2)), ["bus"], ["left"], [0.02], [1], [1], [1], [6.0])
     with pytest.raises(ValueError, match="at least 2 recordings"):
         make_dataset(recordings=1).split_by_recording()
+
+
+def _tampered(tmp_path, **changes):
+    """A saved dataset with some arrays replaced, as a hostile editor of the npz would."""
+    path = make_dataset(n=20).save(tmp_path / "d.npz")
+    with np.load(path) as archive:
+        arrays = {name: archive[name] for name in archive.files}
+    for name, (index, value) in changes.items():
+        arrays[name] = arrays[name].copy()
+        arrays[name][index] = value
+    np.savez_compressed(path, **arrays)
+    return path
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        # These loaded silently (#26): 1e300 wrecks the thresholds; a negative duration the speeds.
+        ({"speed_ratio": (7, 1e300)}, r"d.npz: array speed_ratio holds 1e\+300 at index 7; .* in \[0, 10\]"),
+        ({"speed_ratio": (3, -0.5)}, r"array speed_ratio holds -0.5 at index 3"),
+        ({"duration": (4, -6.0)}, r"d.npz: array duration holds -6.0 at index 4; .* > 0 and <= 300 s"),
+        ({"duration": (0, 0.0)}, r"array duration holds 0.0 at index 0"),
+        ({"vehicle_id": (2, -1)}, r"array vehicle_id holds -1 at index 2; ids and frames must be >= 0"),
+        ({"positions": ((5, 3, 1), np.nan)}, r"positions holds nan at index 5; positions must be finite"),
+        ({"positions": ((9, 0, 0), 1e6)}, r"array positions holds 1000000.0 at index 9; .* at most 100 m/s"),
+    ],
+)
+def test_tampered_values_name_file_array_and_index(tmp_path, changes, message):
+    with pytest.raises(ValueError, match=message):
+        LaneChangeDataset.load(_tampered(tmp_path, **changes))

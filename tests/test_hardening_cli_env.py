@@ -92,7 +92,7 @@ def test_train_into_a_checkpoint_folder_refuses(dataset_file, tmp_path, capsys):
     assert (out / "loss.csv").read_text().endswith("1,1,0.5,1e-3,1.0\n")
 
 
-def test_interrupted_sample_keeps_the_previous_file(tmp_path, monkeypatch):
+def test_interrupted_sample_keeps_the_previous_file(tmp_path, monkeypatch, capsys):
     out = tmp_path / "samples.npz"
     argv = ["sample", "--label", "car-left-over", "--n", "2", "--steps", "2", "--out", str(out)]
     assert main(argv) == 0
@@ -104,8 +104,9 @@ def test_interrupted_sample_keeps_the_previous_file(tmp_path, monkeypatch):
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(np, "savez_compressed", disk_full)
-    with pytest.raises(OSError, match="No space"):
-        main([*argv, "--seed", "1"])
+    capsys.readouterr()
+    assert main([*argv, "--seed", "1"]) == 1  # the CLI reports a full disk in one line, rc 1 (#17)
+    one_line_error(capsys, "No space left on device", "samples.npz")
     monkeypatch.setattr(np, "savez_compressed", real)
     assert out.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["samples.npz"]
 

@@ -18,6 +18,7 @@ import numpy as np
 from transfusor_env.data.labelling import AggressivenessThresholds, table1_rows
 from transfusor_env.files import staged
 from transfusor_env.labels import DIRECTIONS, LABELS, VEHICLE_TYPES, Label
+from transfusor_env.limits import MAX_SPEED_RATIO, MAX_TRAJECTORY_SPEED, MAX_WINDOW_DURATION
 
 FORMAT_VERSION = 1
 WINDOW_KINDS = ("fixed", "dynamic")
@@ -33,6 +34,48 @@ _ARRAY_FIELDS = (
     "cbt_frame",
     "duration",
 )
+_NUMBER_FIELDS = ("speed_ratio", "recording_id", "vehicle_id", "cbt_frame", "duration")
+
+
+def _refuse_first(path: Path, name: str, values: np.ndarray, bad: np.ndarray, valid: str) -> None:
+    """ValueError naming the file, the array, the first lane change (index) where ``bad`` and its value.
+
+    :param values: (N,) one value per lane change, as shown in the message
+    :param bad: (N,) where the value is not valid
+    :param valid: what a valid value is
+    """
+    if bad.any():
+        index = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"{path}: array {name} holds {values[index].item()!r} at index {index}; {valid}")
+
+
+def _check_physical(arrays: dict[str, np.ndarray], path: Path) -> None:
+    """A stored dataset's numbers are physically possible: a tampered file's 1e300 speed ratio or
+    negative duration would relabel or rescale everything downstream (bounds in limits.py)."""
+    try:
+        positions = np.asarray(arrays["positions"], dtype=np.float64).reshape(-1, 15, 2)
+        numbers = {name: np.asarray(arrays[name], dtype=np.float64).reshape(-1) for name in _NUMBER_FIELDS}
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{path}: an array is not numbers of the expected shape: {error}") from None
+    ratio, duration = numbers["speed_ratio"], numbers["duration"]
+    valid_ratio = np.isfinite(ratio) & (ratio >= 0) & (ratio <= MAX_SPEED_RATIO)
+    _refuse_first(path, "speed_ratio", ratio, ~valid_ratio,
+                  f"a speed ratio mean(|v_lat|) / mean(v_lon) is in [0, {MAX_SPEED_RATIO:g}]")  # fmt: skip
+    valid_duration = np.isfinite(duration) & (duration > 0) & (duration <= MAX_WINDOW_DURATION)
+    _refuse_first(path, "duration", duration, ~valid_duration,
+                  f"a window's duration must be > 0 and <= {MAX_WINDOW_DURATION:g} s")  # fmt: skip
+    for name in ("recording_id", "vehicle_id", "cbt_frame"):
+        stored = np.asarray(arrays[name]).reshape(-1)  # shown as stored: -1, not -1.0
+        _refuse_first(path, name, stored, ~(numbers[name] >= 0), "ids and frames must be >= 0")
+    # The largest step of each lane change's points (the first from the origin), in m.
+    increments = np.diff(positions, axis=1, prepend=np.zeros_like(positions[:, :1]))
+    steps = np.abs(increments).max(axis=(1, 2), initial=0.0)
+    _refuse_first(path, "positions", steps, ~np.isfinite(steps), "positions must be finite")
+    if len(steps) == len(duration):  # else the dataclass reports the mismatch
+        too_fast = steps / (duration / 15.0) > MAX_TRAJECTORY_SPEED
+        _refuse_first(path, "positions", steps, too_fast,
+                      f"a lane change's points are at most {MAX_TRAJECTORY_SPEED:g} m/s x its time step "
+                      "apart (its largest step, in m, is shown)")  # fmt: skip
 
 
 @dataclass
@@ -222,6 +265,7 @@ class LaneChangeDataset:
             )
         if meta.get("labels") != list(LABELS):
             raise ValueError(f"{path} uses class order {meta.get('labels')}, expected {list(LABELS)}")
+        _check_physical(arrays, path)
         try:
             stored = meta["thresholds"]
             thresholds = AggressivenessThresholds.from_json(stored) if stored else None
@@ -233,8 +277,6 @@ class LaneChangeDataset:
             )
         except (KeyError, TypeError, ValueError) as error:
             raise ValueError(f"{path} holds an invalid lane-change dataset: {error}") from None
-        if not np.isfinite(dataset.positions).all() or not np.isfinite(dataset.speed_ratio).all():
-            raise ValueError(f"{path}: positions or speed_ratio hold NaN or infinite values")
         return dataset
 
     @classmethod
