@@ -1,6 +1,7 @@
 """Ray backends: the actor pool, RLlib training and its export to the project's policy format."""
 
 import dataclasses
+import itertools
 import json
 import os
 import sys
@@ -18,7 +19,7 @@ else:
     ray = pytest.importorskip("ray", reason="the ray extra is not installed")
 
 from agents.policy_io import load_policy  # noqa: E402
-from agents.ray_pool import RayPool  # noqa: E402
+from agents.ray_pool import TASKS_AHEAD_PER_ACTOR, RayPool  # noqa: E402
 from agents.stress_test import stress_test  # noqa: E402
 from agents.train_rllib import hidden_layers, main, sb3_state_dict, train_rllib  # noqa: E402
 
@@ -49,6 +50,21 @@ def test_pool_returns_results_in_task_order_and_initialises_each_worker_once(loc
     assert len({pid for _, pid, _ in results}) == 2  # two worker processes, neither of them this one
     assert os.getpid() not in {pid for _, pid, _ in results}
     assert {count for _, _, count in results} == {1}  # the initializer ran once per worker
+
+
+def test_pool_reads_its_tasks_as_the_actors_take_them(local_ray):
+    read = []
+
+    def tasks():  # endless: a pool that lists its tasks first never returns
+        for task in itertools.count():
+            read.append(task)
+            assert task < 100, "the pool read its tasks far ahead of its actors"
+            yield task
+
+    with RayPool(2) as pool:
+        results = pool.imap(_square_with_worker, tasks())
+        first = [next(results)[0] for _ in range(3)]
+    assert first == [0, 1, 4] and len(read) <= 3 + TASKS_AHEAD_PER_ACTOR * 2
 
 
 def test_pool_refuses_no_workers():
