@@ -78,9 +78,21 @@ class RayPool:
         for submitted, task in enumerate(tasks, 1):
             pool.submit(lambda actor, task: actor.run.remote(function, task), task)
             if submitted >= ahead:
-                yield pool.get_next()
+                yield self._next(pool)
         while pool.has_next():
-            yield pool.get_next()
+            yield self._next(pool)
+
+    def _next(self, pool) -> Any:
+        # A task's exception comes back as it was raised, as multiprocessing.Pool gives it: Ray's
+        # RayTaskError carries the worker's whole traceback in its message, which a command line
+        # that reports a bad policy in one line would print. The traceback stays in the chain.
+        try:
+            return pool.get_next()
+        except self._ray.exceptions.RayTaskError as error:
+            cause = getattr(error, "cause", None)
+            if isinstance(cause, Exception):
+                raise cause from error
+            raise
 
     def close(self) -> None:
         for actor in self._actors:

@@ -67,6 +67,18 @@ def test_pool_reads_its_tasks_as_the_actors_take_them(local_ray):
     assert first == [0, 1, 4] and len(read) <= 3 + TASKS_AHEAD_PER_ACTOR * 2
 
 
+def _fail_on_three(task: int) -> int:
+    if task == 3:
+        raise ValueError("policy P: bad weights")
+    return task
+
+
+def test_a_failed_task_raises_its_own_error_not_the_workers_traceback(local_ray):
+    # As multiprocessing.Pool does: the command line then prints one line (#24).
+    with RayPool(1) as pool, pytest.raises(ValueError, match=r"^policy P: bad weights$"):
+        list(pool.imap(_fail_on_three, range(6)))
+
+
 def test_pool_refuses_no_workers():
     with pytest.raises(ValueError, match="workers must be an int >= 1"):
         RayPool(0)
