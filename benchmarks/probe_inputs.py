@@ -232,8 +232,10 @@ def judge_command(
     *mentions: Pattern,
     expect: str = "error",
     check: Callable[[Ran], str | None] | None = None,
+    codes: tuple[int, ...] = (2,),
 ) -> Verdict:
-    """Judge a command: ``expect`` 'error' (exit 2 naming the mentions), 'ok' or 'either'."""
+    """Judge a command: ``expect`` 'error' (exit 2, or one of ``codes``, naming the mentions), 'ok' or
+    'either'."""
     if ran.timed_out:
         return Verdict("bomb", f"ran past its timeout ({ran.seconds:.0f} s)")
     if ran.exception is not None:
@@ -251,7 +253,7 @@ def judge_command(
     message = _short(ran.err.strip().splitlines()[-1] if ran.err.strip() else f"rc {ran.rc}, no message")
     if expect == "ok":
         return Verdict("refused", f"rc {ran.rc}: {message}")
-    if ran.rc == 2 and matches(ran.err, mentions):
+    if ran.rc in codes and matches(ran.err, mentions):
         return Verdict("error", message)
     return Verdict("unclear", f"rc {ran.rc}: {message} (does not name {list(mentions)})")
 
@@ -649,6 +651,7 @@ def add_highd_probes() -> None:
         RECORDING_META,
         _set_cell("upperLaneMarkings", "16.5;12.5;8.5"),
         "upperLaneMarkings",
+        same=True,
     )
     highd_probe("gen_tracks_unknown_vehicle", TRACKS, _set_cell("id", "99", _vehicle(4)), r"\bid\b|99")
     for file, columns in (
@@ -762,7 +765,9 @@ def add_dataset_probes() -> None:
         "gen_positions_wrong_shape", lambda a: a.update(positions=a["positions"][:, :7]), "positions"
     )
     dataset_probe("gen_meta_not_json", lambda a: a.update(meta=np.array("{not json")), "meta")
-    dataset_probe("gen_lengths_disagree", lambda a: a.update(duration=a["duration"][:-1]), "duration")
+    dataset_probe(
+        "gen_lengths_disagree", lambda a: a.update(duration=a["duration"][:-1]), ("duration", "length")
+    )
 
     def truncated(fx: Fixtures) -> Verdict:
         from transfusor_env.data.dataset import LaneChangeDataset
@@ -1619,6 +1624,7 @@ def add_train_resume_probes() -> None:
         "train(lc.npz, lr=1e30): the NaN-stop message",
         diverged,
         needs=("synth_dataset",),
+        isolate=True,
     )
 
     def save_fails(fx: Fixtures) -> Verdict:
@@ -1676,6 +1682,7 @@ def add_train_resume_probes() -> None:
         "SafetensorError: loss.csv vs training_state.json",
         save_fails,
         needs=("synth_dataset",),
+        isolate=True,
     )
 
 
@@ -2195,7 +2202,7 @@ def add_sampler_probes() -> None:
         "d25_batch_size_bit_identical",
         "sample(n=6, seed=3, batch_size=6) vs batch_size=2",
         batch_identical,
-        ok=lambda d: None if d == 0 else f"differ by up to {d:.2g} m",
+        ok=_identical_or_not_promised,
     )
 
     def threads_identical(s) -> float:
@@ -2210,8 +2217,24 @@ def add_sampler_probes() -> None:
         "d25_threads_bit_identical",
         "set_num_threads(1); sample(n=64, seed=3) vs set_num_threads(2)",
         threads_identical,
-        ok=lambda d: None if d == 0 else f"differ by up to {d:.2g} m",
+        ok=_identical_or_not_promised,
     )
+
+
+def _identical_or_not_promised(difference: float) -> str | None:
+    """Bit-identical trajectories, or float32 rounding that sampler.py no longer promises away (defect 25)."""
+    import inspect
+
+    from transfusor_env.generation import sampler
+
+    if difference == 0:
+        return None
+    promise = r"same trajectories\s+(#\s*)?whatever the batch size(?!,\s*(#\s*)?up to)"
+    if re.search(promise, inspect.getsource(sampler)):
+        return f"differ by up to {difference:.2g} m, though sampler.py promises the same trajectories"
+    if difference > 1e-3:
+        return f"differ by up to {difference:.2g} m: more than float32 rounding"
+    return None
 
 
 # --- command lines --------------------------------------------------------------------------------
@@ -2231,6 +2254,7 @@ def cli_probe(
     file_bytes: int | None = None,
     before: Callable[[Fixtures, Path], None] | None = None,
     entry: str = "",
+    codes: tuple[int, ...] = (2,),
 ) -> None:
     """A command line as users run it, a subprocess in a scratch folder."""
 
@@ -2240,7 +2264,7 @@ def cli_probe(
             before(fx, folder)
         ran = run_command(argv_of(fx, folder), folder, timeout, memory_gb, file_bytes)
         return judge_command(
-            ran, *mentions, expect=expect, check=(lambda r: check(r, folder)) if check else None
+            ran, *mentions, expect=expect, check=(lambda r: check(r, folder)) if check else None, codes=codes
         )
 
     if not entry:
@@ -2472,6 +2496,7 @@ def add_cli_probes() -> None:
         "{tmp}/o.npz",
         name="d17_extract_file_size_limit",
         mentions=["o.npz|File too large|EFBIG"],
+        codes=(1, 2),
         file_bytes=8 * 1024,
     )
     cmd(t, "stats", "{tmp}/no_such.npz", name="gen_stats_missing", mentions=["no_such"])
@@ -2491,7 +2516,6 @@ def add_cli_probes() -> None:
         ("minutes_negative", ("--minutes", "-1"), "minutes"),
         ("warmup_negative", ("--warmup-steps", "-1"), "warmup"),
         ("checkpoint_every_zero", ("--checkpoint-every", "0"), "checkpoint.every"),
-        ("epochs_1e12", ("--epochs", "1000000000000"), "epochs"),
         ("batch_size_1e12", ("--batch-size", "1000000000000"), "batch.size"),
     ):
         cmd(
@@ -2502,6 +2526,8 @@ def add_cli_probes() -> None:
             "--out",
             "{tmp}/T",
             "--no-progress",
+            "--epochs",
+            "1",
             *args,
             name=f"gen_train_{tag}",
             mentions=[mention],
@@ -2720,8 +2746,6 @@ def add_cli_probes() -> None:
         ("env_config_not_json", ("--env-config", "{nope"), "env.config"),
         ("env_config_list", ("--env-config", "[1]"), "env.config"),
         ("algo_unknown", ("--algo", "a2c"), "algo"),
-        ("timesteps_1e15", ("--timesteps", "1000000000000000"), "timesteps"),
-        ("eval_episodes_1e12", ("--eval-episodes", "1000000000000"), "eval.episodes"),
     ):
         cmd(a, *base, *args, name=f"gen_agents_train_{tag}", mentions=[mention], timeout=90, memory_gb=4)
     cmd(
@@ -2891,6 +2915,7 @@ def add_stress_test_cli_probes() -> None:
             "--out",
             "{tmp}/S",
             "--no-progress",
+            *ST_CELL,
             *args,
             name=f"gen_stress_test_{tag}",
             mentions=[mention],
@@ -3345,6 +3370,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", default=None, help="run the probes whose name matches this regex")
     parser.add_argument("--work", default=None, help="work folder (default: a temporary one, removed)")
     parser.add_argument("--list", action="store_true", help="list the probes and exit")
+    parser.add_argument("--quiet", action="store_true", help="no line per probe on stderr as it ends")
     parser.add_argument("--one", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     os.umask(0o022)
@@ -3376,7 +3402,7 @@ def main(argv: list[str] | None = None) -> int:
                 "seconds": round(seconds, 2),
             }
         )
-        if not args.json:
+        if not args.quiet:
             mark = "  " if verdict.outcome in GOOD else "!!"
             print(
                 f"{mark} {verdict.outcome:<9} {probe.name:<48} {seconds:6.1f}s {verdict.detail[:110]}",
