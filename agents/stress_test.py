@@ -19,7 +19,10 @@ Every policy meets the same episodes: episode k of cell i has seed + 1000 i + k.
 parallel (a process pool, one per core; Ray actors with --backend ray) with a progress bar on
 stderr. Writes per policy a JSON document, a markdown table, a heat map of crash probability over
 gap x relative speed per aggressiveness level and a plot of minimum TTC, and a comparison table,
-into --out.
+into --out. Every argument, and whether --out can be written, is checked before any episode runs;
+one stress test at a time writes a folder (a second one is refused), and a previous stress test
+there is moved aside whole, to OUT.replaced-N, so that the folder holds one run's files. Policies
+are named after their folders; two folders of one name after their parents too (a/ego, b/ego).
 """
 
 from __future__ import annotations
@@ -690,7 +693,7 @@ def _check_out(out: Path, names: Iterable[str]) -> bool:
         raise ValueError(f"--out {out}: {existing} is a file, not a folder")
     previous = (out / "stress_test.json").is_file()
     if previous:
-        if _is_within(out, Path.cwd().resolve()):
+        if _is_within(out.resolve(), Path.cwd().resolve()):
             raise ValueError(
                 f"--out {out} holds a previous stress test, which would be moved aside, but it is the "
                 "working folder or holds it; choose another --out"
@@ -901,7 +904,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--plain-episodes", type=int, default=None,
                         help="episodes of the plain suite (default: --episodes)")  # fmt: skip
-    parser.add_argument("--out", default="stress_test", help="output folder (one sub-folder per policy)")
+    parser.add_argument("--out", default="stress_test",
+                        help="output folder (one sub-folder per policy; a previous stress test there "
+                             "is moved aside to OUT.replaced-N)")  # fmt: skip
     parser.add_argument("--seed", type=int, default=0, help="base seed")
     parser.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     parser.add_argument("--gaps", type=float, nargs="+", default=list(GAPS), help="grid gaps, m")
