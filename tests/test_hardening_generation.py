@@ -231,7 +231,7 @@ def test_the_sampler_checks_what_it_generated(checkpoint, capsys, tmp_path):
     """#8: NaN positions came back with rc 0; the environment failed later on a NaN integer."""
     sampler = TrajectorySampler.from_checkpoint(checkpoint)
     sampler._std = np.float32([1e6, 1e6])  # what a tampered but in-range model can still produce
-    with pytest.raises(ValueError, match=r"faster than 100 m/s along an axis .*no vehicle can follow"):
+    with pytest.raises(ValueError, match=r"faster than 1000 m/s along an axis .*no vehicle can follow"):
         sampler.sample("car-left-normal", n=2, seed=0)
     sampler._std = np.float32([np.nan, 1.0])
     with pytest.raises(ValueError, match=r"generated NaN or infinite positions in 2 of 2 trajectories"):

@@ -132,3 +132,7 @@ MAX_REPORT_BIN_STEPS = 10**9
 # 25 Hz) of 5 minutes is corrupt. Points move at most MAX_TRAJECTORY_SPEED between samples.
 MAX_SPEED_RATIO = 10.0
 MAX_WINDOW_DURATION = 300.0  # s
+# m/s: a sampled batch with a step faster than this (10x MAX_TRAJECTORY_SPEED) is a broken checkpoint's
+# output, not a model's tail (an untrained tiny model's tails reach 112 m/s), and the sampler refuses
+# it; single trajectories beyond MAX_TRAJECTORY_SPEED are refused where a vehicle follows them.
+MAX_GENERATED_SPEED = 1000.0

@@ -47,7 +47,7 @@ from transfusor_env.generation.schedule import (
     is_dpm_solver,
 )
 from transfusor_env.labels import LABELS, TIME_STEP, Label
-from transfusor_env.limits import MAX_PER_BIN, MAX_SAMPLES, MAX_TRAJECTORY_SPEED
+from transfusor_env.limits import MAX_GENERATED_SPEED, MAX_PER_BIN, MAX_SAMPLES
 
 if TYPE_CHECKING:  # the torch backend's types, imported only when it is used
     from transfusor_env.generation.checkpoint import Checkpoint
@@ -67,8 +67,8 @@ def whole_number(value: object, name: str, low: int, high: int | None = None) ->
     except TypeError:
         number = None
     if number is None or number < low or (high is not None and number > high):
-        bounds = f"{low:,}..{high:,}" if high is not None else f">= {low:,}"
-        raise ValueError(f"{name} must be an integer in {bounds}, got {value!r}")
+        bounds = f"in {low:,}..{high:,}" if high is not None else f">= {low:,}"
+        raise ValueError(f"{name} must be an integer {bounds}, got {value!r}")
     return number
 
 
@@ -361,7 +361,10 @@ class TrajectorySampler:
         A checkpoint can pass every load-time check and still generate garbage (weights within
         their bounds that combine badly, a guidance weight far from the trained ones); a NaN or a
         jump of hundreds of metres per step would otherwise surface as an unrelated failure deep
-        in the environment, or as a silent wrong result.
+        in the environment, or as a silent wrong result. The bound is
+        :data:`~transfusor_env.limits.MAX_GENERATED_SPEED`, well above a model's rare fast tail,
+        so that evaluating an untrained or odd model still works; where a vehicle follows a single
+        trajectory, the environment holds it to the tighter MAX_TRAJECTORY_SPEED.
         """
         where = f"checkpoint {self.checkpoint.path}"
         for k, recorded in intermediates.items():
@@ -375,11 +378,11 @@ class TrajectorySampler:
             )
         steps = np.diff(positions, axis=1, prepend=np.zeros_like(positions[:, :1]))
         speed = np.abs(steps).max(axis=(1, 2)) / float(self.normalisation.time_step)
-        too_fast = speed > MAX_TRAJECTORY_SPEED
+        too_fast = speed > MAX_GENERATED_SPEED
         if too_fast.any():
             raise ValueError(
                 f"{where} generated {int(too_fast.sum())} of {len(positions)} trajectories moving "
-                f"faster than {MAX_TRAJECTORY_SPEED:g} m/s along an axis (up to {float(speed.max()):.3g} "
+                f"faster than {MAX_GENERATED_SPEED:g} m/s along an axis (up to {float(speed.max()):.3g} "
                 "m/s between two points): no vehicle can follow them; check the checkpoint's "
                 "weights and normalisation, or lower the guidance"
             )
