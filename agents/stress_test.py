@@ -625,9 +625,12 @@ def policy_names(policies: Sequence[str | Path]) -> dict[str, str]:
     for policy in policies:
         resolved = resolve_policy_name(policy)
         if resolved in given:
+            first = str(given[resolved])
+            both = (
+                "" if first == str(policy) == resolved else f" ({first} and {policy!s} are both {resolved})"
+            )
             raise ValueError(
-                f"{_option('policies')} {policy!s} is given twice (also as {given[resolved]!s}: {resolved}); "
-                "give each policy once"
+                f"{_option('policies')} names one policy twice: {policy!s}{both}; give each policy once"
             )
         given[resolved] = policy
     parts = {p: (p,) if p in REFERENCE_DRIVERS else Path(os.path.normpath(p)).parts[1:] for p in given}
@@ -794,6 +797,8 @@ def stress_test(
     measurement = load_naturalistic(naturalistic) if suite != "plain" and full_grid else None
     if out is not None:
         out = Path(os.path.abspath(out))
+        if not out.name:  # the run folder's lock lies beside it, in its parent
+            raise ValueError(f"--out {out} is the root folder; give a folder inside it")
         _check_out(out, resolved)  # before the lock, which creates out's parent
     with run_folder_lock(out) if out is not None else contextlib.nullcontext():
         previous = out is not None and _check_out(out, resolved)  # again: another run may have written it

@@ -98,8 +98,11 @@ def test_a_policy_given_twice_is_refused(tmp_path, monkeypatch, capsys, refused_
     folder = _policy_copy(tmp_path / "ego_run")
     monkeypatch.chdir(tmp_path)
     assert main(["--policy", "ego_run", "--policy", "./ego_run", *ONE_CELL, "--out", "o"]) == 2
-    assert "is given twice" in capsys.readouterr().err
-    with pytest.raises(ValueError, match="is given twice"):
+    assert (
+        f"names one policy twice: ./ego_run (ego_run and ./ego_run are both {folder})"
+        in capsys.readouterr().err
+    )
+    with pytest.raises(ValueError, match=r"policies \(--policy\) names one policy twice: idm; give each"):
         policy_names(["idm", "idm"])
     assert folder.is_dir()
 
@@ -118,6 +121,11 @@ def test_out_an_existing_file_is_refused_before_any_episode(tmp_path, capsys, re
     assert main(["--policy", "idm", *ONE_CELL, "--out", str(existing / "sub")]) == 2
     assert "is a file, not a folder" in capsys.readouterr().err
     assert existing.read_text() == "x"
+
+
+def test_out_the_root_folder_is_refused(capsys, refused_first):
+    assert main(["--policy", "idm", *ONE_CELL, "--out", "/"]) == 2
+    assert "--out / is the root folder; give a folder inside it" in capsys.readouterr().err
 
 
 def test_out_that_cannot_be_written_is_refused_before_any_episode(
