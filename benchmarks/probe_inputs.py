@@ -169,7 +169,7 @@ def expect_error(
             warnings.simplefilter("ignore")
             result = fn()
     except BaseException as error:  # noqa: BLE001  (every exception is judged)
-        if isinstance(error, (KeyboardInterrupt, SystemExit)):
+        if isinstance(error, (KeyboardInterrupt, SystemExit, ProbeTimeout)):
             raise
         return _judge_exception(error, mentions, types)
     return Verdict("silent", accepted or f"accepted; returned {_short(_describe(result))}")
@@ -182,7 +182,7 @@ def expect_ok(fn: Callable[[], Any], check: Check | None = None) -> Verdict:
             warnings.simplefilter("ignore")
             result = fn()
     except BaseException as error:  # noqa: BLE001
-        if isinstance(error, (KeyboardInterrupt, SystemExit)):
+        if isinstance(error, (KeyboardInterrupt, SystemExit, ProbeTimeout)):
             raise
         verdict = _judge_exception(error, ())
         return Verdict("refused", verdict.detail) if verdict.outcome in ("error", "unclear") else verdict
@@ -199,7 +199,7 @@ def expect_either(
             warnings.simplefilter("ignore")
             result = fn()
     except BaseException as error:  # noqa: BLE001
-        if isinstance(error, (KeyboardInterrupt, SystemExit)):
+        if isinstance(error, (KeyboardInterrupt, SystemExit, ProbeTimeout)):
             raise
         return _judge_exception(error, mentions, types)
     problem = check(result)
@@ -957,7 +957,7 @@ def add_checkpoint_probes() -> None:
     checkpoint_probe("gen_num_steps_zero", "num_steps", config_edit=diffusion("num_steps", 0))
     checkpoint_probe("gen_kind_unknown", "kind", config_edit=lambda c: c.__setitem__("kind", "gan"))
     checkpoint_probe(
-        "gen_format_version_99", "format_version", config_edit=lambda c: c.__setitem__("format_version", 99)
+        "gen_format_version_99", "format.version", config_edit=lambda c: c.__setitem__("format_version", 99)
     )
     checkpoint_probe(
         "gen_sampling_steps_zero",
@@ -1090,7 +1090,7 @@ def add_policy_probes() -> None:
     policy_probe("gen_policy_json_list", "policy.json", raw=("policy.json", lambda b: b"[]"))
     policy_probe("gen_policy_algo_unknown", "algo", config_edit=lambda c: c.__setitem__("algo", "a2c"))
     policy_probe(
-        "gen_policy_format_99", "format_version", config_edit=lambda c: c.__setitem__("format_version", 99)
+        "gen_policy_format_99", "format.version", config_edit=lambda c: c.__setitem__("format_version", 99)
     )
     policy_probe(
         "gen_policy_net_arch_huge",
@@ -1946,7 +1946,11 @@ def add_cut_in_scenario_probes() -> None:
     )
 
     def inplace_invalid(
-        name: str, edit: Callable[[dict], None], *mentions: Pattern, after_reset: bool = False
+        name: str,
+        edit: Callable[[dict], None],
+        *mentions: Pattern,
+        after_reset: bool = False,
+        isolate: bool = False,
     ) -> None:
         def run(fx: Fixtures) -> Verdict:
             def go() -> object:
@@ -1966,6 +1970,8 @@ def add_cut_in_scenario_probes() -> None:
             "env.TransfusorCutIn-v0",
             f"env.unwrapped.config edited in place ({name}); reset(seed=1)",
             run,
+            isolate=isolate,
+            timeout=60,
         )
 
     inplace_invalid(
@@ -1999,7 +2005,10 @@ def add_cut_in_scenario_probes() -> None:
     inplace_invalid("gen_inplace_transfusor_share_2", lambda c: c["transfusor"].update(share=2), "share")
     inplace_invalid("d20_inplace_top_level_typo", lambda c: c.__setitem__("lane_count", 2), "lane_count")
     inplace_invalid(
-        "d21_inplace_vehicles_count_1e7", lambda c: c.__setitem__("vehicles_count", 10**7), "vehicles_count"
+        "d21_inplace_vehicles_count_1e7",
+        lambda c: c.__setitem__("vehicles_count", 10**7),
+        "vehicles_count",
+        isolate=True,
     )
 
 
@@ -3311,14 +3320,36 @@ def all_probes(quick: bool = False) -> list[Probe]:
     return list(PROBES)
 
 
+class ProbeTimeout(BaseException):
+    """An in-process probe ran past its timeout (raised by SIGALRM in the main thread)."""
+
+
 def execute(probe: Probe, fx: Fixtures) -> Verdict:
-    """Run one probe here; an exception escaping the probe itself is a traceback."""
+    """Run one probe here; an exception escaping the probe itself is a traceback.
+
+    In the main thread an alarm bounds the probe's time: a probe that hangs is a CPU bomb, and
+    the run goes on.
+    """
+    alarm = threading.current_thread() is threading.main_thread() and not probe.subprocess
+
+    def expired(signum, frame) -> None:
+        raise ProbeTimeout
+
+    if alarm:
+        previous = signal.signal(signal.SIGALRM, expired)
+        signal.alarm(int(probe.timeout))
     try:
         return probe.run(fx)
+    except ProbeTimeout:
+        return Verdict("bomb", f"ran past its {probe.timeout:.0f} s timeout (in-process)")
     except MemoryError as error:
         return Verdict("bomb", f"MemoryError {_short(error)}")
     except Exception as error:  # noqa: BLE001
         return _judge_exception(error, ())
+    finally:
+        if alarm:
+            signal.alarm(0)
+            signal.signal(signal.SIGALRM, previous)
 
 
 def execute_isolated(probe: Probe, work: Path) -> Verdict:
