@@ -6,6 +6,7 @@ Each test fails on the code before the fix (the defect's number is in its docstr
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import os
 import re
@@ -125,9 +126,15 @@ def test_sampler_api_refuses_bad_arguments_clearly(sampler, call, message):
         sampler.sample(labels, **call)
 
 
-def test_sampler_api_accepts_numpy_integers(sampler):
+def test_sampler_api_accepts_numpy_integers_and_any_iterable_of_labels(sampler):
     first = sampler.sample("car-left-normal", n=np.int64(2), seed=np.uint32(3), steps=np.int32(2))
     np.testing.assert_array_equal(first, sampler.sample("car-left-normal", n=2, seed=3, steps=2))
+    labels = ("car-left-normal", "truck-right-over")
+    expected = sampler.sample(list(labels), seed=0)
+    np.testing.assert_array_equal(sampler.sample(iter(labels), seed=0), expected)
+    np.testing.assert_array_equal(sampler.sample(np.array(labels), seed=0), expected)
+    with pytest.raises(ValueError, match=r"more than 1,000,000 labels given"):
+        sampler.sample(itertools.repeat("car-left-normal"))
 
 
 def test_bank_per_bin_is_capped(sampler):

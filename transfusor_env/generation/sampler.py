@@ -22,9 +22,10 @@ each.
 
 from __future__ import annotations
 
+import itertools
 import operator
 import os
-from collections.abc import Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import replace
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -88,15 +89,17 @@ def _class_indices(labels: str | Label | Sequence[str | Label], n: int | None) -
     if isinstance(labels, (str, Label)):
         count = 1 if n is None else whole_number(n, "n", 1, MAX_SAMPLES)
         return np.full(count, _parse_label(labels), dtype=np.int64)
-    # bytes and str are sequences too: a bytes label would be read as one label per byte
-    if not isinstance(labels, (Sequence, np.ndarray)) or isinstance(labels, (bytes, bytearray)):
+    # bytes are a sequence too: b"car-left-normal" would be read as one label per byte
+    if not isinstance(labels, Iterable) or isinstance(labels, (bytes, bytearray, Mapping)):
         raise ValueError(
             f"labels must be a class string or a sequence of them, got {type(labels).__name__} "
             f"{labels!r}; valid labels: {', '.join(LABELS)}"
         )
+    labels = list(itertools.islice(labels, MAX_SAMPLES + 1))  # an endless iterator stops here
     if len(labels) > MAX_SAMPLES:
-        raise ValueError(f"{len(labels):,} labels given; at most {MAX_SAMPLES:,} trajectories per call")
-    labels = list(labels)
+        raise ValueError(
+            f"more than {MAX_SAMPLES:,} labels given; at most {MAX_SAMPLES:,} trajectories per call"
+        )
     if not labels:
         raise ValueError("labels is empty: give a class string or a sequence of them")
     if n is not None and whole_number(n, "n", 1, MAX_SAMPLES) != len(labels):
