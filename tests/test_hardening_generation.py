@@ -338,6 +338,10 @@ CORRUPT_STATES = {
         edit_state(lambda d: {**d, "options": {**d["options"], "colour": 1}}),
         r"options has unknown key\(s\) \['colour'\]",
     ),
+    "hyperparameters a list": (
+        edit_state(lambda d: {**d, "options": {**d["options"], "hyperparameters": [1]}}),
+        r"options.hyperparameters must be a JSON object, got \[1\]",
+    ),
     "truncated tensors": (
         lambda out: (out / STATE_WEIGHTS).write_bytes((out / STATE_WEIGHTS).read_bytes()[:1000]),
         r"training_state.safetensors is not a readable safetensors file",

@@ -344,6 +344,9 @@ def _read_state_json(path: Path) -> dict:
     if not isinstance(groups, list) or not groups or not all(isinstance(group, dict) for group in groups):
         raise ValueError(f"{path}: param_groups must be a list of the optimiser's parameter groups")
     stored = _check_fields(state["options"], TrainOptions, f"{path}: options")
+    for key in ("hyperparameters", "sampling"):  # typed `dict`, which _check_fields leaves alone
+        if key in stored and not isinstance(stored[key], dict):
+            raise ValueError(f"{path}: options.{key} must be a JSON object, got {stored[key]!r}")
     try:
         options = TrainOptions(**stored)
         check_hyperparameters(
