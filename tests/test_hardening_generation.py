@@ -168,6 +168,11 @@ def test_sampler_threads_are_bounded_and_never_oversubscribe(checkpoint):
         assert blas and max(blas) <= usable_cpus()
         assert sampler.diffusion.threads <= usable_cpus()
     assert main(["train", "--data", "x.npz", "--out", "o", "--threads", "1000000"]) == 2
+    from transfusor_env.generation import distill
+
+    with pytest.raises(SystemExit) as exit_:
+        distill.main(["--data", "x.npz", "--out", "o", "--threads", "1000000"])
+    assert exit_.value.code == 2
 
 
 # --- #8: finite but absurd checkpoints, and the sampler's own output -------------------------------

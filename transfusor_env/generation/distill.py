@@ -52,6 +52,7 @@ from transfusor_env.generation.checkpoint import (
     save_checkpoint,
 )
 from transfusor_env.generation.diffusion import Diffusion
+from transfusor_env.generation.numpy_diffusion import check_threads, run_threads
 from transfusor_env.generation.schedule import trailing_timesteps
 from transfusor_env.generation.train import ema_average, file_sha256, learning_rate_factor, machine_info
 
@@ -424,7 +425,10 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.threads < 1:
         parser.error(f"--threads must be >= 1, got {args.threads}")
-    torch.set_num_threads(args.threads)
+    try:  # bounded like every thread count, and no more than the CPUs run (see run_threads)
+        torch.set_num_threads(run_threads(check_threads(args.threads, "--threads")))
+    except ValueError as error:
+        parser.error(str(error))
     try:
         options = DistillOptions(
             start_steps=args.start_steps,
