@@ -413,11 +413,12 @@ def test_resume_says_when_there_is_nothing_to_train_and_which_settings_it_keeps(
     data, out = run
     before = snapshot(out)
     argv = ["train", "--data", str(data), "--out", str(out), "--resume", "--no-progress"]
-    assert main([*argv, "--epochs", "1"]) == 2
-    captured = capsys.readouterr()
-    assert "checkpoint written" not in captured.out
-    assert "is already at epoch 2, not before --epochs 1: nothing to train" in captured.err
-    assert snapshot(out) == before
+    for epochs in ("1", "2"):  # past the epochs asked for, or the same finished command again
+        assert main([*argv, "--epochs", epochs]) == 0
+        captured = capsys.readouterr()
+        assert "checkpoint written" not in captured.out
+        assert f"is already at epoch 2, not before --epochs {epochs}: nothing to train" in captured.err
+        assert snapshot(out) == before
     assert main([*argv, "--epochs", "3", "--lr", "0.01", "--batch-size", "16"]) == 0
     captured = capsys.readouterr()
     assert "--lr 0.001 (not 0.01)" in captured.err and "--batch-size 32 (not 16)" in captured.err

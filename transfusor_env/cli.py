@@ -193,7 +193,7 @@ def _default_sampling(sampler: str, spacing: str) -> dict:
 
 
 def _run_train(args: argparse.Namespace) -> int:
-    from transfusor_env.generation.train import TrainingDiverged, TrainOptions, train
+    from transfusor_env.generation.train import AlreadyTrained, TrainingDiverged, TrainOptions, train
 
     _set_threads(args.threads)
     options = TrainOptions(
@@ -227,6 +227,11 @@ def _run_train(args: argparse.Namespace) -> int:
     except TrainingDiverged as error:
         print(f"transfusor train: {error}", file=sys.stderr)
         return 1
+    except AlreadyTrained as error:
+        # Not a failure: the run the command asks for is done (re-running a finished command is
+        # fine), but nothing was written, so it must not say "checkpoint written".
+        print(f"transfusor train: {error}", file=sys.stderr)
+        return 0
     print(f"checkpoint written to {out}")
     return 0
 
