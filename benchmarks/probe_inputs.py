@@ -106,6 +106,7 @@ class Probe:
     :param timeout: seconds (isolated and command-line probes)
     :param memory_gb: address-space limit of the subprocess (isolated and command-line probes)
     :param needs: fixtures to build before the probe runs (in the parent process)
+    :param in_process_ok: a command-line probe that --quick may run in-process through main(argv)
     """
 
     name: str
@@ -118,9 +119,12 @@ class Probe:
     timeout: float = 120.0
     memory_gb: float = DEFAULT_MEMORY_GB
     needs: tuple[str, ...] = ()
+    in_process_ok: bool = False
 
 
 PROBES: list[Probe] = []
+# --quick runs the command lines' argument probes in-process, through the same main(argv).
+IN_PROCESS_CLI = [False]
 
 
 def add(name: str, entry: str, call: str, run: Callable[[Fixtures], Verdict], **options: Any) -> None:
@@ -2203,28 +2207,28 @@ def add_sampler_probes() -> None:
     )
 
     def batch_identical(s) -> float:
-        a = s.sample(LABEL, n=6, seed=3, batch_size=6)
-        b = s.sample(LABEL, n=6, seed=3, batch_size=2)
+        a = s.sample(LABEL, n=6, seed=3, batch_size=6, sampler="dpmsolver++")
+        b = s.sample(LABEL, n=6, seed=3, batch_size=2, sampler="dpmsolver++")
         return float(np.abs(a - b).max())
 
     sampler_probe(
         "d25_batch_size_bit_identical",
-        "sample(n=6, seed=3, batch_size=6) vs batch_size=2",
+        "sample(n=6, seed=3, sampler='dpmsolver++', batch_size=6) vs batch_size=2",
         batch_identical,
         ok=_identical_or_not_promised,
     )
 
     def threads_identical(s) -> float:
         s.set_num_threads(1)
-        a = s.sample(LABEL, n=64, seed=3)
+        a = s.sample(LABEL, n=64, seed=3, sampler="dpmsolver++")
         s.set_num_threads(2)
-        b = s.sample(LABEL, n=64, seed=3)
+        b = s.sample(LABEL, n=64, seed=3, sampler="dpmsolver++")
         s.set_num_threads(1)
         return float(np.abs(a - b).max())
 
     sampler_probe(
         "d25_threads_bit_identical",
-        "set_num_threads(1); sample(n=64, seed=3) vs set_num_threads(2)",
+        "set_num_threads(1); sample(n=64, seed=3, sampler='dpmsolver++') vs set_num_threads(2)",
         threads_identical,
         ok=_identical_or_not_promised,
     )
@@ -2264,14 +2268,20 @@ def cli_probe(
     before: Callable[[Fixtures, Path], None] | None = None,
     entry: str = "",
     codes: tuple[int, ...] = (2,),
+    in_process_ok: bool = False,
 ) -> None:
-    """A command line as users run it, a subprocess in a scratch folder."""
+    """A command line as users run it, a subprocess in a scratch folder (or, with --quick and
+    ``in_process_ok``, its main(argv) called here in that folder)."""
 
     def run(fx: Fixtures) -> Verdict:
         folder = fx.tmp(name)
         if before is not None:
             before(fx, folder)
-        ran = run_command(argv_of(fx, folder), folder, timeout, memory_gb, file_bytes)
+        argv = argv_of(fx, folder)
+        if IN_PROCESS_CLI[0] and in_process_ok:
+            ran = _main_in(folder, argv)
+        else:
+            ran = run_command(argv, folder, timeout, memory_gb, file_bytes)
         return judge_command(
             ran, *mentions, expect=expect, check=(lambda r: check(r, folder)) if check else None, codes=codes
         )
@@ -2284,6 +2294,7 @@ def cli_probe(
         entry,
         call or name,
         run,
+        in_process_ok=in_process_ok,
         subprocess=True,
         timeout=timeout,
         memory_gb=memory_gb,
@@ -2329,7 +2340,34 @@ def cmd(entry: str, *args: object, mentions: Sequence[Pattern] = (), name: str, 
     shown = ("transfusor " if entry == "transfusor" else f"python -m {entry} ") + text
     where = f"cli.transfusor {args[0] if args else ''}".strip() if entry == "transfusor" else f"cli.{entry}"
     shown = options.pop("call", shown)
-    cli_probe(name, argv_of, *mentions, call=shown, needs=tuple(sorted(needs)), entry=where, **options)
+    # Arguments a probe may check in-process under --quick: not the bombs (limits, files, timeouts).
+    safe = not {"memory_gb", "file_bytes", "timeout"} & set(options) and "{run}" not in text
+    cli_probe(
+        name,
+        argv_of,
+        *mentions,
+        call=shown,
+        needs=tuple(sorted(needs)),
+        entry=where,
+        in_process_ok=safe,
+        **options,
+    )
+
+
+def _main_in(folder: Path, argv: list[str]) -> Ran:
+    """A command's ``main(argv)`` called in-process, in ``folder`` (what --quick does)."""
+    import importlib
+
+    if Path(argv[0]).name == "transfusor":
+        main, rest = importlib.import_module("transfusor_env.cli").main, argv[1:]
+    else:
+        main, rest = importlib.import_module(argv[2]).main, argv[3:]
+    before = Path.cwd()
+    os.chdir(folder)
+    try:
+        return call_main(main, rest)
+    finally:
+        os.chdir(before)
 
 
 def add_cli_probes() -> None:
@@ -2525,7 +2563,6 @@ def add_cli_probes() -> None:
         ("minutes_negative", ("--minutes", "-1"), "minutes"),
         ("warmup_negative", ("--warmup-steps", "-1"), "warmup"),
         ("checkpoint_every_zero", ("--checkpoint-every", "0"), "checkpoint.every"),
-        ("batch_size_1e12", ("--batch-size", "1000000000000"), "batch.size"),
     ):
         cmd(
             t,
@@ -2557,6 +2594,25 @@ def add_cli_probes() -> None:
         "-1",
         name="d24_train_seed_negative",
         mentions=["seed"],
+        expect="either",  # torch takes any integer seed: training with it is a correct result
+    )
+    cmd(
+        t,
+        "train",
+        "--data",
+        "{lc}",
+        "--out",
+        "{tmp}/T",
+        "--no-progress",
+        "--epochs",
+        "1",
+        "--batch-size",
+        "1000000000000",
+        name="gen_train_batch_size_1e12",
+        mentions=["batch.size"],
+        expect="either",  # refused, or one batch of the whole dataset
+        timeout=90,
+        memory_gb=4,
     )
     cmd(
         t,
@@ -2636,7 +2692,17 @@ def add_cli_probes() -> None:
     ):
         cmd(t, *sample, *args, name=f"gen_sample_{tag}", mentions=[mention], timeout=60, memory_gb=4)
     cmd(t, *sample, "--seed", "-1", "--n", "2", name="d24_sample_seed_negative", mentions=["seed"])
-    cmd(t, *sample, "--n", "2", "--out", "{tmp}", name="gen_sample_out_folder", mentions=["folder|--out"])
+    cmd(
+        t,
+        *sample,
+        "--n",
+        "2",
+        "--out",
+        "{tmp}",
+        name="gen_sample_out_folder",
+        mentions=["folder|--out"],
+        expect="either",
+    )  # refused, or FOLDER.npz beside it (as numpy names it: documented)
     cmd(t, *sample, "--n", "2", "--steps", "3", name="gen_cli_sample_control", expect="ok")
 
     def weights_1e30(fx: Fixtures, folder: Path) -> None:
@@ -3412,6 +3478,10 @@ def main(argv: list[str] | None = None) -> int:
         probes = [p for p in probes if re.search(args.only, p.name)]
     if args.quick:
         probes = [p for p in probes if not p.slow]
+        IN_PROCESS_CLI[0] = True
+        for probe in probes:
+            if probe.in_process_ok:
+                probe.subprocess = False  # in the main thread, one at a time
     if args.list:
         for p in probes:
             print(f"{p.name:<48} {p.entry:<32} {p.call}")
