@@ -2341,7 +2341,11 @@ def cmd(entry: str, *args: object, mentions: Sequence[Pattern] = (), name: str, 
     where = f"cli.transfusor {args[0] if args else ''}".strip() if entry == "transfusor" else f"cli.{entry}"
     shown = options.pop("call", shown)
     # Arguments a probe may check in-process under --quick: not the bombs (limits, files, timeouts).
-    safe = not {"memory_gb", "file_bytes", "timeout"} & set(options) and "{run}" not in text
+    safe = (
+        not {"memory_gb", "file_bytes", "timeout"} & set(options)
+        and "{run}" not in text
+        and options.get("expect", "error") == "error"  # a run that should finish stays a subprocess
+    )
     cli_probe(
         name,
         argv_of,
