@@ -46,7 +46,8 @@ def test_seeded_resets_repeat_their_episodes_step_by_step():
 @pytest.mark.parametrize(
     ("config", "message"),
     [
-        ({"cut_in_share": 1.5}, r'config\["cut_in_share"\] must be a number in \[0, 1\]'),
+        ({"cut_in_share": 1.5}, r'config\["cut_in_share"\] must be in \[0, 1\], got 1.5'),
+        ({"cut_in_share": float("nan")}, r'config\["cut_in_share"\] must be a finite number, got nan'),
         ({"share": 0.5}, r"unknown key\(s\) \['share'\] in config; valid: cut_in_share, traffic, cut_in"),
         ({"traffic": {"observation": {"type": "Kinematics", "vehicles_count": 7}}}, "observation_spaces"),
     ],

@@ -22,6 +22,7 @@ from transfusor_env.envs.cut_in import (
     BENCHMARK_RELATIVE_SPEEDS,
     TransfusorCutInEnv,
 )
+from transfusor_env.envs.settings import check_number, refuse_unknown_keys
 from transfusor_env.envs.transfusor_highway import TransfusorHighwayFastEnv
 
 EPISODE_KINDS = ("traffic", "cut-in")
@@ -80,13 +81,9 @@ class TransfusorCutInMixEnv(gym.Env):
         if config is not None:
             if not isinstance(config, Mapping):
                 raise ValueError(f"config must be a dict, got {config!r}")
-            unknown = sorted(set(config) - set(self.config))
-            if unknown:
-                raise ValueError(f"unknown key(s) {unknown} in config; valid: {', '.join(self.config)}")
+            refuse_unknown_keys(config, self.config, "config")
             self.config = merge_mixture_config(self.config, config)
-        share = self.config["cut_in_share"]
-        if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0.0 <= share <= 1.0:
-            raise ValueError(f'config["cut_in_share"] must be a number in [0, 1], got {share!r}')
+        check_number(self.config["cut_in_share"], 'config["cut_in_share"]', 0.0, 1.0)
         self.render_mode = render_mode
         self.envs = {}
         for kind, key, env_class in (
