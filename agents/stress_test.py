@@ -685,8 +685,11 @@ def _is_within(folder: Path, inner: Path) -> bool:
     return inner == folder or folder in inner.parents
 
 
-def _check_out(out: Path, names: Iterable[str]) -> bool:
+def _check_out(out: Path, names: dict[str, str]) -> bool:
     """Refuse an output folder the results cannot be written to, before any episode runs.
+
+    :param out: the output folder (absolute)
+    :param names: policy name -> policy, as :func:`policy_names` gives them
 
     :returns: whether ``out`` holds a previous stress test, which is moved aside whole when the
         new results are written (so that it lists every sub-folder there)
@@ -700,6 +703,13 @@ def _check_out(out: Path, names: Iterable[str]) -> bool:
             raise ValueError(
                 f"--out {out} holds a previous stress test, which would be moved aside, but it is the "
                 "working folder or holds it; choose another --out"
+            )
+        inside = [policy for policy in names.values() if policy not in REFERENCE_DRIVERS
+                  and _is_within(out.resolve(), Path(policy).resolve())]  # fmt: skip
+        if inside:  # the videos, recorded after the move, would find the policy gone
+            raise ValueError(
+                f"--out {out} holds a previous stress test, which would be moved aside, and the policy "
+                f"folder(s) {', '.join(inside)}; choose another --out"
             )
     else:
         # Each policy's sub-folder (a/ego: both levels) must be a folder where it exists.

@@ -164,6 +164,15 @@ def test_a_failed_write_is_an_error_naming_the_folder(tmp_path, capsys, monkeypa
     assert "Traceback" not in err
 
 
+def test_a_previous_run_holding_a_policy_is_not_moved_from_under_it(tmp_path, capsys, refused_first):
+    out = tmp_path / "o"
+    (out / "stress_test.json").parent.mkdir()
+    (out / "stress_test.json").write_text("{}")
+    policy = _policy_copy(out / "ego")
+    assert main(["--policy", str(policy), *ONE_CELL, "--out", str(out)]) == 2
+    assert f"and the policy folder(s) {policy}; choose another --out" in capsys.readouterr().err
+
+
 # --- #5: bounded counts, lazy tasks ------------------------------------------------------------
 
 
