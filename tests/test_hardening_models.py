@@ -18,6 +18,7 @@ import transfusor_env.generation.checkpoint as checkpoint_module
 from agents import policy_io
 from agents.train import parse_policy_kwargs
 from transfusor_env.cli import main
+from transfusor_env.files import FolderBusyError, run_folder_lock
 from transfusor_env.generation.checkpoint import (
     Normalisation,
     build_model,
@@ -291,3 +292,32 @@ def epochs_logged(out: Path) -> int:
 
 def checkpoint_epochs(out: Path) -> int:
     return json.loads((out / "config.json").read_text())["training"]["epochs"]
+
+
+def test_overwrite_validates_the_new_run_before_moving_the_old_one_aside(tmp_path, capsys):
+    """Issue 26 item 3: `transfusor train --overwrite` with a bad option (here a model too deep)
+    leaves the old run whole; a valid one moves it aside in one rename, still readable."""
+    increments, labels = lane_changes(32)
+    options = TrainOptions(epochs=2, batch_size=32, hyperparameters=TINY, checkpoint_every=1)
+    out = fit(increments, labels, tmp_path / "run", options, progress=False)
+    before = {path.name: path.read_bytes() for path in out.iterdir() if path.is_file()}
+    bad = dataclasses.replace(options, hyperparameters={**TINY, "layers": 10_000})
+    with pytest.raises(ValueError, match="layers"):
+        fit(increments, labels, out, bad, overwrite=True, progress=False)
+    assert {path.name: path.read_bytes() for path in out.iterdir() if path.is_file()} == before
+
+    fit(increments, labels, out, dataclasses.replace(options, epochs=1), overwrite=True, progress=False)
+    aside = tmp_path / "run.replaced-1"
+    assert {path.name: path.read_bytes() for path in aside.iterdir() if path.is_file()} == before
+    assert epochs_logged(out) == 1 == checkpoint_epochs(out)
+    assert str(aside) in capsys.readouterr().err
+
+
+def test_a_run_folder_has_one_writer(tmp_path, capsys):
+    """Issue 26 item 8: a second `transfusor train` into a folder being written is refused at once."""
+    increments, labels = lane_changes(32)
+    options = TrainOptions(epochs=1, batch_size=32, hyperparameters=TINY)
+    out = tmp_path / "run"
+    with run_folder_lock(out), pytest.raises(FolderBusyError, match="another process"):
+        fit(increments, labels, out, options, progress=False)
+    assert not out.exists()

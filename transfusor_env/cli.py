@@ -8,6 +8,7 @@ import sys
 import zipfile
 from collections.abc import Sequence
 
+from transfusor_env.files import FolderBusyError
 from transfusor_env.generation.schedule import SAMPLERS, SPACINGS, check_spacing
 
 
@@ -482,7 +483,7 @@ def build_parser() -> argparse.ArgumentParser:
 # (json.JSONDecodeError is a ValueError; readers turn truncated or foreign files into ValueErrors
 # naming the file, and these catch what the operating system says about a path.)
 USER_ERRORS = (ValueError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError,
-               FileExistsError, zipfile.BadZipFile, EOFError)  # fmt: skip
+               FileExistsError, zipfile.BadZipFile, EOFError, FolderBusyError)  # fmt: skip
 
 
 def _one_line(error: BaseException) -> str:

@@ -36,7 +36,7 @@ from safetensors.torch import load_file
 from torch.optim.swa_utils import AveragedModel
 from tqdm import tqdm
 
-from transfusor_env.files import atomic_write_text, read_json
+from transfusor_env.files import atomic_write_text, move_aside, read_json, run_folder_lock
 from transfusor_env.generation.checkpoint import (
     CONFIG_FILE,
     WEIGHTS_FILE,
@@ -298,24 +298,26 @@ def _checked_arrays(increments: np.ndarray, labels: np.ndarray) -> tuple[np.ndar
     return increments, labels
 
 
+def _run_files(out: Path) -> list[str]:
+    """The files that make ``out`` hold a training run."""
+    return [name for name in (CONFIG_FILE, STATE_JSON, LOSS_LOG) if (out / name).exists()]
+
+
 def _prepare_folder(out: Path, resume: bool, overwrite: bool) -> dict | None:
     """Check ``out`` for the run asked for; the saved training state to resume, None for a fresh run.
 
-    A fresh run in a folder that holds a run needs ``overwrite``, and then removes the old run's
-    training state, so that the fresh run cannot be resumed from it. The state to resume is
-    checked (:func:`_read_state_json`) before anything is written.
+    A fresh run in a folder that holds a run needs ``overwrite``; nothing is removed here: the old
+    run is moved aside whole (:func:`fit`) once the new one has been validated. The state to resume
+    is checked (:func:`_read_state_json`) before anything is written.
     """
     if resume and overwrite:
         raise ValueError("--resume continues the run in --out and --overwrite replaces it: give one")
-    existing = [name for name in (CONFIG_FILE, STATE_JSON, LOSS_LOG) if (out / name).exists()]
-    if existing and not resume:
-        if not overwrite:
-            raise ValueError(
-                f"{out} already holds a training run ({', '.join(existing)}); pass --resume to "
-                "continue it or --overwrite to replace it"
-            )
-        for name in (STATE_JSON, STATE_WEIGHTS):
-            (out / name).unlink(missing_ok=True)
+    existing = _run_files(out)
+    if existing and not resume and not overwrite:
+        raise ValueError(
+            f"{out} already holds a training run ({', '.join(existing)}); pass --resume to "
+            "continue it or --overwrite to replace it"
+        )
     if not resume:
         return None
     if not (out / STATE_JSON).is_file() or not (out / STATE_WEIGHTS).is_file():
@@ -708,6 +710,25 @@ def fit(
     """
     increments, labels = _checked_arrays(increments, labels)
     out = Path(out)
+    with run_folder_lock(out.resolve()):
+        return _fit_locked(
+            increments, labels, out, options, resume, command, data_info, time_step, progress, overwrite
+        )
+
+
+def _fit_locked(
+    increments: np.ndarray,
+    labels: np.ndarray,
+    out: Path,
+    options: TrainOptions,
+    resume: bool,
+    command: str | None,
+    data_info: dict | None,
+    time_step: float,
+    progress: bool,
+    overwrite: bool,
+) -> Path:
+    """:func:`fit` while holding ``out``'s lock: validate everything, then replace or resume."""
     saved_state = _prepare_folder(out, resume, overwrite)
     if saved_state is not None:
         _check_same_data(out, data_info)
@@ -737,5 +758,10 @@ def fit(
                 f"--resume: {out} is already at epoch {run.epoch}, not before --epochs {options.epochs}: "
                 f"nothing to train, its checkpoint is unchanged; give --epochs above {run.epoch} to go on"
             )
+    elif overwrite and _run_files(out):
+        # Only now, with the new run's data, options and model checked: the old run stays whole.
+        run.out = out.resolve()  # a relative out (say '.') would follow the renamed folder
+        aside = move_aside(run.out)
+        print(f"the previous run in {out} was moved to {aside}", file=sys.stderr)
     run.learn(progress)
     return out
