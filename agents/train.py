@@ -11,10 +11,19 @@ mean speed) and ``evaluations.csv`` (greedy episodes every --eval-freq steps); a
 along, and TensorBoard logs when tensorboard is installed (``--tensorboard`` insists on it,
 ``--no-tensorboard`` turns it off). Every --checkpoint-freq steps the run writes a resume state
 (weights, optimizer, counters, DQN's replay buffer: safetensors, npz and JSON, never a pickle) to
-``out/resume``; ``--resume`` continues from it, to a larger --timesteps if asked. The resumed run
-meets new episodes (its environments are seeded past the steps already taken), so it is not
-bit-identical to an uninterrupted one. The policy is saved as safetensors + JSON
-(``agents.policy_io``) with how it was trained.
+``out/resume``; ``--resume`` continues from it, to a larger --timesteps if asked, with the
+hyper-parameters it was trained with (a note lists any that today's file would change). The
+resumed run meets new episodes (its environments, exploration and replay sampling are reseeded
+past the steps already taken), so it is not bit-identical to an uninterrupted one. The policy is
+saved as safetensors + JSON (``agents.policy_io``) with how it was trained.
+
+Nothing in ``out`` is written or replaced before the run is validated: its arguments, its
+hyper-parameters, its env config (one environment is built, reset and stepped in this process,
+before any SubprocVecEnv worker starts) and, to resume, every file of the resume state, the
+learning curves and ``best.json``. ``--overwrite`` then moves the old folder aside whole (one
+rename, to ``OUT.replaced-N``); a run holds its folder's lock while it writes. Bad input is one
+line on stderr and exit status 2; a failed write (a full disk) one line and exit status 1, the
+files left as they were at the last resume state.
 """
 
 from __future__ import annotations
@@ -60,6 +69,7 @@ from transfusor_env.files import (
     FolderBusyError,
     atomic_write_text,
     move_aside,
+    read_json,
     replace_together,
     run_folder_lock,
 )
@@ -301,9 +311,9 @@ def read_training_state(folder: Path) -> dict:
     """
     path = folder / STATE_JSON
     try:
-        meta = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as error:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
-        raise ValueError(f"cannot resume from {path}: it is not a readable JSON state ({error})") from None
+        meta = read_json(path)
+    except (OSError, ValueError) as error:
+        raise ValueError(f"cannot resume from {folder}: {error}") from None  # the error names the file
     if not isinstance(meta, dict):
         raise ValueError(f"cannot resume from {path}: it must hold a JSON object, got {type(meta).__name__}")
     required = (*RESUME_MUST_AGREE, "hyperparameters", *STATE_COUNTERS, "wall_time_s", "param_groups")
@@ -428,9 +438,9 @@ def _read_best(out: Path) -> dict | None:
     if not path.is_file():
         return None
     try:
-        best = json.loads(path.read_text(encoding="utf-8"))
+        best = read_json(path)
     except (OSError, ValueError) as error:
-        raise ValueError(f"cannot resume: {path} is not readable JSON ({error})") from None
+        raise ValueError(f"cannot resume: {error}") from None  # the error names the file
     if not (
         isinstance(best, dict) and type(best.get("timesteps")) is int and best["timesteps"] >= 0
         and _is_number(best.get("mean_reward"))

@@ -18,7 +18,9 @@ of ``agents/hyperparams/{algo}.yml``). A run keeps the policy of its best greedy
 it does not train on). Each run is :func:`agents.train.train` in a process of its
 own, ``--jobs`` at a time (one core each); a run whose folder holds a resume state resumes, one
 that is finished is skipped, so the command can be repeated until every run is done. Runs go to
-``OUT/{setup}_seed{k}/``.
+``OUT/{setup}_seed{k}/``; each holds its folder's lock while it trains, so a second command on
+the same runs fails for them at once instead of writing the same files. A seed or setup named
+twice is refused.
 """
 
 from __future__ import annotations
@@ -32,8 +34,23 @@ from multiprocessing import get_context
 from pathlib import Path
 
 from agents.policy_io import ALGORITHMS
-from agents.train import RESUME, STATE_JSON, load_hyperparams, train
+from agents.train import (
+    RESUME,
+    STATE_JSON,
+    USER_ERRORS,
+    WRITE_ERRORS,
+    check_count,
+    load_hyperparams,
+    read_training_state,
+    train,
+)
 from transfusor_env.envs.cut_in import BENCHMARK_EGO
+from transfusor_env.limits import (
+    MAX_EVAL_EPISODES,
+    MAX_TRAINING_PROCESSES,
+    MAX_TRAINING_SEED,
+    MAX_TRAINING_TIMESTEPS,
+)
 
 HYPERPARAMETER_ENTRY = "TransfusorCutInMix-v0"
 SETUPS: dict[str, tuple[str, dict]] = {
@@ -49,8 +66,6 @@ def run_folder(out: Path, setup: str, seed: int) -> Path:
 def _train_one(
     setup: str, seed: int, algo: str, timesteps: int, out: Path, command: str, eval_episodes: int
 ) -> str:
-    import json
-
     import torch
 
     torch.set_num_threads(1)  # one core a run: --jobs runs share the machine
@@ -59,7 +74,7 @@ def _train_one(
     # The entry's env_kwargs belong to TransfusorCutInMix-v0: the setup states its own config.
     hyperparameters = {**load_hyperparams(algo, HYPERPARAMETER_ENTRY), "env_kwargs": {}}
     state = folder / RESUME / STATE_JSON
-    done = json.loads(state.read_text())["num_timesteps"] if state.is_file() else 0
+    done = read_training_state(folder / RESUME)["num_timesteps"] if state.is_file() else 0
     if done >= timesteps and (folder / "policy.json").is_file():
         return f"{folder}: {done} steps, finished"
     train(
@@ -69,6 +84,24 @@ def _train_one(
         resume=done > 0, keep="best",
     )  # fmt: skip
     return f"{folder}: trained to {timesteps} steps"
+
+
+def check_arguments(args: argparse.Namespace) -> None:
+    """ValueError naming the option, with its valid values, for counts out of range or repeated runs.
+
+    A seed or setup named twice would train one run folder twice, concurrently with --jobs > 1.
+    """
+    check_count(args.jobs, "--jobs", 1, MAX_TRAINING_PROCESSES)
+    check_count(args.timesteps, "--timesteps", 1, MAX_TRAINING_TIMESTEPS)
+    check_count(args.eval_episodes, "--eval-episodes", 1, MAX_EVAL_EPISODES)
+    for seed in args.seeds:
+        check_count(seed, "--seeds", 0, MAX_TRAINING_SEED)
+    for option, values in (("--seeds", args.seeds), ("--setup", args.setup or [])):
+        repeated = sorted({value for value in values if values.count(value) > 1}, key=str)
+        if repeated:
+            raise ValueError(
+                f"{option} names {', '.join(map(str, repeated))} more than once; each run trains once"
+            )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -81,9 +114,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default="runs/egos", help="folder of the runs")
     parser.add_argument("--eval-episodes", type=int, default=10, help="greedy episodes per evaluation")
     args = parser.parse_args(argv)
-    if min(args.jobs, args.timesteps, args.eval_episodes) < 1:
-        print("agents.train_egos: error: --jobs, --timesteps and --eval-episodes must be >= 1",
-              file=sys.stderr)  # fmt: skip
+    try:
+        check_arguments(args)
+    except ValueError as error:
+        print(f"agents.train_egos: error: {error}", file=sys.stderr)
         return 2
     command = shlex.join(["python", "-m", "agents.train_egos", *(sys.argv[1:] if argv is None else argv)])
     runs = [(setup, seed) for seed in args.seeds for setup in (args.setup or list(SETUPS))]
@@ -98,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         for future in as_completed(futures):
             try:
                 print(future.result(), flush=True)
-            except (ValueError, FileNotFoundError) as error:
+            except (*USER_ERRORS, *WRITE_ERRORS) as error:  # one run's failure, told; the others go on
                 failed += 1
                 print(f"agents.train_egos: error in {futures[future]}: {error}", file=sys.stderr, flush=True)
     return 1 if failed else 0
