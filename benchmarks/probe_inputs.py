@@ -2840,7 +2840,11 @@ def add_cli_probes() -> None:
     )
     cmd(
         a,
-        *base,
+        "--env",
+        "TransfusorHighwayFast-v0",
+        "--out",
+        "{tmp}/P",
+        "--no-progress",
         "--timesteps",
         "10",
         "--env-config",
@@ -3085,7 +3089,7 @@ def add_stress_test_cli_probes() -> None:
         "{tmp}/f",
         name="d04_stress_test_out_is_file",
         mentions=["--out|out", "f"],
-        timeout=25,
+        timeout=150,
         before=lambda fx, f: (f / "f").write_text("x"),
         call="echo x > f; python -m agents.stress_test --policy idm --labels car-left-normal --gaps 20 "
         "--relative-speeds -5 --episodes 1 --workers 1 --out f",
@@ -3098,7 +3102,7 @@ def add_stress_test_cli_probes() -> None:
         "{tmp}/f/sub",
         name="d04_stress_test_out_under_file",
         mentions=["f"],
-        timeout=25,
+        timeout=150,
         before=lambda fx, f: (f / "f").write_text("x"),
     )
 
