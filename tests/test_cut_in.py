@@ -189,3 +189,14 @@ def test_an_in_place_edit_that_disables_transfusor_is_refused_at_reset():
     env.unwrapped.config["transfusor"]["enabled"] = False
     with pytest.raises(ValueError, match=r'\["enabled"\] must be True in TransfusorCutIn-v0'):
         env.reset(seed=0)
+
+
+def test_configure_over_an_edited_scenario_checks_every_key():
+    env = gym.make(ENV)
+    core = env.unwrapped
+    core.config["cut_in_scenario"]["gap"] = -5.0  # invalid, then replaced: fine
+    core.configure({"cut_in_scenario": {"gap": 20.0}})
+    assert core.reset(seed=0)[1]["cut_in"]["gap_at_start"] == pytest.approx(20.0)
+    core.config["cut_in_scenario"]["gapp"] = 20.0  # a typo edited in, kept by a later configure
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \['gapp'\] in config\[\"cut_in_scenario\"\]"):
+        core.configure({"cut_in_scenario": {"label": "car-left-over"}})

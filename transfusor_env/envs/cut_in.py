@@ -341,7 +341,14 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
     def configure(self, config: dict | None) -> None:
         if config and isinstance(config, Mapping) and "cut_in_scenario" in config:
             config = dict(config)
-            merged = merge_cut_in_scenario(self.scenario.config, config.pop("cut_in_scenario"))
+            # Over the current dict (edited in place or not), every key of the union checked: a value
+            # the override replaces need not have been valid.
+            current = self.config["cut_in_scenario"]
+            base = current if isinstance(current, Mapping) else {}
+            override = config.pop("cut_in_scenario")
+            if not isinstance(override, Mapping):
+                raise ValueError(f'config["cut_in_scenario"] must be a dict, got {override!r}')
+            merged = merge_cut_in_scenario(CUT_IN_SCENARIO_DEFAULTS, {**base, **override})
             self.config["cut_in_scenario"] = merged
             self._use_scenario(merged, CutInScenario.from_config(merged))
         super().configure(config)
