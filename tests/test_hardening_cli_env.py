@@ -216,3 +216,11 @@ def test_traffic_that_would_leave_the_road_is_warned_of():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         gym.make("TransfusorHighway-v0").reset(seed=0)  # highway-v0's 40 s and 50 vehicles stay on it
+
+
+def test_an_in_place_edit_of_a_count_is_checked_at_reset():
+    """10**7 vehicles edited into the config would hang the reset that builds them."""
+    env = gym.make("TransfusorHighwayFast-v0")
+    env.unwrapped.config["vehicles_count"] = 10**7
+    with pytest.raises(ValueError, match=r"\['vehicles_count'\] must be an int in 0..1000, got 10000000"):
+        env.reset(seed=0)

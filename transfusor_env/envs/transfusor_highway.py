@@ -110,6 +110,9 @@ class TransfusorHighwayEnv(HighwayEnv):
         # earlier episodes left in it: reset(seed=s) reproduces an episode exactly.
         self._reseeded = seed is not None or self._bank is None
         self._episode_speeds = []
+        if not (options and "config" in options):  # else configure() checks the new config
+            # highway-env's users edit self.config in place too: 10**7 vehicles would hang the reset.
+            validate_highway_config(self.config)
         return super().reset(seed=seed, options=options)
 
     def _trajectory_bank(self):
