@@ -1,0 +1,199 @@
+"""Accelerated evaluation: crude Monte Carlo and CE importance sampling on synthetic crash functions.
+
+The statistics are checked with a runner that crashes where x lies in a known region (no
+episodes: milliseconds), whose probability under the exposure is measured from a million draws.
+The stress test's naturalistic suite and the replay of its failures run real episodes, few.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from transfusor_env.data.cut_ins import CutInEvents
+from transfusor_env.evaluation import accelerated as acc
+from transfusor_env.evaluation.exposure import CutInExposure, fit_exposure
+
+LABELS = ["car-left-normal", "car-right-over", "truck-right-normal"]
+
+
+def _exposure(n: int = 600, seed: int = 0) -> CutInExposure:
+    rng = np.random.default_rng(seed)
+    return fit_exposure(
+        CutInEvents(
+            label=rng.choice(LABELS, size=n, p=[0.6, 0.37, 0.03]),
+            gap=rng.gamma(2.0, 10.0, n),
+            relative_speed=rng.normal(-2.0, 3.0, n),
+            ego_speed=rng.normal(28.0, 4.0, n),
+            recording_id=np.zeros(n),
+            vehicle_id=np.arange(n),
+            follower_id=np.arange(n) + n,
+            frame=np.zeros(n),
+            cbt_frame=np.zeros(n),
+            follower_km=150.0,
+        ),
+        150.0,
+        components=1,
+        seed=0,
+        normaliser_samples=100_000,
+    )
+
+
+@pytest.fixture(scope="module")
+def exposure() -> CutInExposure:
+    return _exposure()
+
+
+def _crashes(x: np.ndarray, gap: float, speed: float) -> np.ndarray:
+    return (x[:, 0] < gap) & (x[:, 1] < speed)
+
+
+def synthetic_runner(gap: float, speed: float, calls: list | None = None) -> acc.EpisodeRunner:
+    """Crash iff gap < ``gap`` and relative speed < ``speed``; a TTC that shrinks toward that corner."""
+
+    def run(items):
+        if calls is not None:
+            calls.append(list(items))
+        out = []
+        for scenario, _seed in items:
+            x = np.array([[scenario["gap"], scenario["relative_speed"], scenario["ego_speed"]]])
+            ttc = 0.3 * max(scenario["gap"] - gap, 0.0) + max(scenario["relative_speed"] - speed, 0.0)
+            out.append(
+                {"crashed": bool(_crashes(x, gap, speed)[0]), "min_ttc": ttc, "min_gap": scenario["gap"]}
+            )
+        return out
+
+    return run
+
+
+@pytest.fixture(scope="module")
+def truth(exposure) -> dict:
+    draws = exposure.sample(1_000_000, np.random.default_rng(123))
+    return {region: float(np.mean(_crashes(draws.x, *region))) for region in ((4.0, -2.0), (1.5, -6.0))}
+
+
+def test_crude_monte_carlo_is_the_crash_share_with_a_wilson_interval(exposure, truth):
+    calls: list = []
+    estimate = acc.crude_monte_carlo(exposure, synthetic_runner(4.0, -2.0, calls), 2000, seed=3)
+    assert estimate.episodes == estimate.draws == 2000 == len(calls[0])
+    assert estimate.value == estimate.crashes / 2000
+    assert estimate.interval == acc.wilson(estimate.crashes, 2000)
+    assert estimate.low <= truth[(4.0, -2.0)] <= estimate.high
+    # Crude Monte Carlo against itself: the factor is about 1 (Wilson's interval is not the normal one).
+    assert 0.6 < acc.acceleration_factor(estimate) < 1.6
+
+
+def test_adaptive_estimate_is_unbiased_and_its_interval_covers(exposure, truth):
+    p = truth[(4.0, -2.0)]
+    estimates = [
+        acc.adaptive_importance_sampling(exposure, synthetic_runner(4.0, -2.0), 400, seed=s)
+        for s in range(10)
+    ]
+    covered = sum(e.low <= p <= e.high for e in estimates)
+    assert covered >= 8, [(e.low, e.high) for e in estimates]
+    assert np.mean([e.value for e in estimates]) == pytest.approx(p, rel=0.2)
+    for e in estimates:
+        assert e.episodes <= 440  # the budget, about (the final stage's draws are fixed in advance)
+        assert e.max_weight <= 1 / acc.DEFENSIVE_SHARE + 1e-9  # the defensive component bounds them
+        assert 0 < e.effective_sample_size <= e.draws
+
+
+def test_a_rare_failure_is_estimated_far_faster_than_crude_monte_carlo(exposure, truth):
+    p = truth[(1.5, -6.0)]
+    assert 5e-4 < p < 3e-3
+    estimate = acc.adaptive_importance_sampling(exposure, synthetic_runner(1.5, -6.0), 1500, seed=1)
+    assert estimate.low <= p <= estimate.high
+    assert estimate.relative_half_width < 0.3
+    assert acc.acceleration_factor(estimate) > 20
+    assert estimate.stages[-1]["final"] and len(estimate.stages) >= 2
+
+
+def test_the_final_estimate_uses_only_the_final_stage(exposure):
+    estimate = acc.adaptive_importance_sampling(exposure, synthetic_runner(4.0, -2.0), 200, seed=0)
+    final = [r for r in estimate.records if r["stage"] == estimate.stages[-1]["stage"]]
+    weights = [math.exp(r["log_p"] - r["log_q"]) for r in final if r["outcome"]["crashed"]]
+    assert estimate.value == pytest.approx(sum(weights) / estimate.draws)
+    assert estimate.episodes == len(estimate.records) == sum(s["episodes"] for s in estimate.stages)
+
+
+def test_no_crash_gives_a_zero_estimate_with_an_upper_bound(exposure):
+    estimate = acc.adaptive_importance_sampling(exposure, synthetic_runner(-1.0, -99.0), 100, seed=0)
+    assert estimate.value == estimate.low == 0.0 and estimate.crashes == 0
+    assert 0 < estimate.high <= 1
+    assert acc.acceleration_factor(estimate) is None
+    per_km = acc.crashes_per_km(estimate, exposure)
+    assert per_km["value"] == 0 and per_km["high"] >= estimate.high * exposure.cut_ins_per_km
+
+
+def test_crashes_per_km_is_the_probability_times_the_rate(exposure):
+    estimate = acc.crude_monte_carlo(exposure, synthetic_runner(4.0, -2.0), 300, seed=0)
+    per_km = acc.crashes_per_km(estimate, exposure)
+    assert per_km["value"] == pytest.approx(estimate.value * exposure.cut_ins_per_km)
+    assert per_km["low"] < per_km["value"] < per_km["high"]
+    # Wider than the probability's interval alone: the rate's Poisson error adds to it.
+    rate_only = acc.Z95 * estimate.standard_error * exposure.cut_ins_per_km
+    assert per_km["high"] - per_km["value"] > rate_only
+
+
+def test_the_acceleration_factor_is_crude_episodes_for_the_same_width_over_episodes():
+    estimate = acc.Estimate("adaptive", 1e-3, 0.7e-3, 1.3e-3, 0.3e-3 / acc.Z95, 500, 500, 40, 100.0, 10.0)
+    crude = acc.Z95**2 * (1 - 1e-3) / (1e-3 * 0.3**2)
+    assert acc.acceleration_factor(estimate) == pytest.approx(crude / 500)
+
+
+def test_failures_are_distinct_replayable_and_ranked_by_naturalistic_density(exposure):
+    estimate = acc.adaptive_importance_sampling(exposure, synthetic_runner(4.0, -2.0), 200, seed=0)
+    failures = acc.failure_list([estimate, estimate])
+    assert failures and len(failures) == len(
+        {(tuple(f["cut_in_scenario"].values()), f["seed"]) for f in failures}
+    )
+    density = [f["log_naturalistic_density"] for f in failures]
+    assert density == sorted(density, reverse=True)
+    for failure in failures:
+        scenario = failure["cut_in_scenario"]
+        assert set(scenario) == {"label", "gap", "relative_speed", "ego_speed"}
+        assert scenario["gap"] < 4.0 and scenario["relative_speed"] < -2.0  # each one is a crash
+        assert failure["openscenario"] is None
+        x = [[scenario["gap"], scenario["relative_speed"], scenario["ego_speed"]]]
+        assert failure["naturalistic_density"] == pytest.approx(
+            math.exp(exposure.log_density([scenario["label"]], x)[0])
+        )
+
+
+def test_the_runner_sees_playable_scenarios_and_distinct_seeds(exposure):
+    calls: list = []
+    acc.adaptive_importance_sampling(exposure, synthetic_runner(4.0, -2.0, calls), 120, seed=7)
+    items = [item for call in calls for item in call]
+    seeds = [seed for _, seed in items]
+    assert len(set(seeds)) == len(seeds)
+    x = np.array([[s["gap"], s["relative_speed"], s["ego_speed"]] for s, _ in items])
+    assert exposure.in_support(x).all()
+
+
+def test_a_runner_that_loses_outcomes_is_refused(exposure):
+    with pytest.raises(RuntimeError, match="outcomes"):
+        acc.crude_monte_carlo(exposure, lambda items: [], 10)
+
+
+@pytest.mark.parametrize("budget", [0, 5, 2.5, True])
+def test_bad_budgets_are_refused(exposure, budget):
+    with pytest.raises(ValueError, match="budget"):
+        acc.adaptive_importance_sampling(exposure, synthetic_runner(4.0, -2.0), budget)
+
+
+def test_the_proposal_density_matches_its_draws(exposure):
+    proposal = acc.Proposal(
+        exposure,
+        np.array([0.2, 0.5, 0.3]),
+        np.array([[5.0, -4.0, 28.0]] * 3),
+        np.array([np.diag([9.0, 4.0, 9.0])] * 3),
+    )
+    draws = proposal.sample(200_000, np.random.default_rng(0))
+    log_p = exposure.log_density(draws.labels, draws.x)
+    weights = np.where(
+        np.isfinite(log_p), np.exp(log_p - proposal.log_density(draws.labels, draws.x, log_p)), 0
+    )
+    assert weights.mean() == pytest.approx(1.0, abs=0.02)  # E_q[p/q] = 1: the weights are right
+    assert weights.max() <= 1 / proposal.defensive + 1e-9
