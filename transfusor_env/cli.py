@@ -1,4 +1,4 @@
-"""The `transfusor` command line: synth | extract | stats | train | sample | evaluate | figures."""
+"""The `transfusor` command line: synth | extract | stats | train | sample | evaluate | figures | exposure."""
 
 from __future__ import annotations
 
@@ -468,13 +468,46 @@ def _run_figures(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_exposure(commands: argparse._SubParsersAction) -> None:
+    # Defaults None: transfusor_env.evaluation.exposure.run fills in its own (not imported here: it
+    # imports the environments).
+    parser = commands.add_parser(
+        "exposure", help="fit the naturalistic cut-in exposure (rate and density) of a highD-format corpus"
+    )
+    parser.add_argument(
+        "--highd", default=None,
+        help="folder of highD recordings, or one recording (default: the default synthetic corpus, built "
+        "with its recordings kept unless cached)",
+    )  # fmt: skip
+    parser.add_argument("--out", required=True, help="JSON file for the fitted exposure")
+    parser.add_argument(
+        "--components", type=int, default=None, help="most mixture components per label, BIC picks (4)"
+    )
+    parser.add_argument("--seed", type=int, default=None, help="seed of the fits and the normalisers (0)")
+    parser.add_argument(
+        "--normaliser-samples", type=int, default=None,
+        help="Monte Carlo draws of each label's normaliser (1,000,000)",
+    )  # fmt: skip
+    parser.add_argument("--json", action="store_true", help="print the fitted exposure as JSON")
+    parser.set_defaults(handler=_run_exposure)
+
+
+def _run_exposure(args: argparse.Namespace) -> int:
+    from transfusor_env.evaluation.exposure import run
+
+    return run(args)
+
+
 # --- entry point ---------------------------------------------------------------------------
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="transfusor", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_synth, _add_extract, _add_stats, _add_train, _add_sample, _add_evaluate, _add_figures):
+    for add in (
+        _add_synth, _add_extract, _add_stats, _add_train, _add_sample, _add_evaluate, _add_figures,
+        _add_exposure,
+    ):  # fmt: skip
         add(commands)
     return parser
 

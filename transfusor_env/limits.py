@@ -136,3 +136,9 @@ MAX_WINDOW_DURATION = 300.0  # s
 # output, not a model's tail (an untrained tiny model's tails reach 112 m/s), and the sampler refuses
 # it; single trajectories beyond MAX_TRAJECTORY_SPEED are refused where a vehicle follows them.
 MAX_GENERATED_SPEED = 1000.0
+
+# Naturalistic cut-in exposure (evaluation/exposure.py). Draws one `sample` call may ask for (24 bytes
+# each, plus a label): a crude Monte Carlo run of a million episodes takes days on 2 cores. Mixture
+# components per label: 400,000 lane changes (Zhao et al.'s corpus) need no more than a few dozen.
+MAX_EXPOSURE_SAMPLES = 100_000_000
+MAX_EXPOSURE_COMPONENTS = 32
