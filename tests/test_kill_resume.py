@@ -63,8 +63,21 @@ def run_killed(argv: list[str], cwd: Path, delay: float) -> bool:
             os.killpg(process.pid, signal.SIGKILL)
 
 
-def delays(n: int, low: float, high: float) -> list[float]:
-    return [round(RANDOM.uniform(low, high), 2) for _ in range(n)]
+def delays(n: int, whole: float) -> list[float]:
+    """``n`` seeded kill delays between a quarter of ``whole`` (a full run's seconds) and nearly all of it.
+
+    Scaled by a run measured on this machine, so that on a loaded one the kills still fall
+    during the work, not all during the imports.
+    """
+    return [round(RANDOM.uniform(0.25, 0.95) * whole, 2) for _ in range(n)]
+
+
+def timed(argv: list[str], cwd: Path) -> float:
+    """Run a command to completion (it must succeed); its wall time in seconds."""
+    started = time.perf_counter()
+    done = run(argv, cwd)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return time.perf_counter() - started
 
 
 def _csv_rows(path: Path) -> list[list[str]]:
@@ -123,25 +136,26 @@ def check_agents_run_readable(out: Path) -> int:
 
 
 def test_agents_train_killed_anywhere_stays_readable_and_resumes(tmp_path):
-    out = tmp_path / "RUN"
+    whole = timed([*AGENTS, "--timesteps", "60", "--out", str(tmp_path / "A")], tmp_path)
+    assert check_agents_run_readable(tmp_path / "A") == 60
+    # A fresh run killed: what it wrote is readable, and it resumes (or, killed before its first
+    # resume state, starts afresh) to completion.
+    out = tmp_path / "B"
     fresh = [*AGENTS, "--timesteps", "60", "--out", str(out)]
-    for delay in delays(2, 2.0, 9.0):
-        run_killed(
-            [*fresh, "--resume"] if (out / "resume" / "state.json").exists() else fresh, tmp_path, delay
-        )
+    for delay in delays(1, whole):
+        run_killed(fresh, tmp_path, delay)
         check_agents_run_readable(out)
-    resume = (out / "resume" / "state.json").exists()  # else killed before its first one: start afresh
-    finished = run([*fresh, "--resume"] if resume else fresh, tmp_path)
+    finished = run([*fresh, "--resume"] if (out / "resume" / "state.json").exists() else fresh, tmp_path)
     assert finished.returncode == 0, finished.stderr[-2000:]
     assert check_agents_run_readable(out) == 60
     # A finished run extended and killed keeps its policy readable, then resumes to the new target.
-    longer = [*AGENTS, "--timesteps", "90", "--resume", "--out", str(out)]
-    for delay in delays(1, 2.0, 7.0):
+    longer = [*AGENTS, "--timesteps", "90", "--resume", "--out", str(tmp_path / "A")]
+    for delay in delays(2, whole):
         run_killed(longer, tmp_path, delay)
-        assert check_agents_run_readable(out) >= 60 and (out / "policy.json").is_file()
+        assert check_agents_run_readable(tmp_path / "A") >= 60 and (tmp_path / "A" / "policy.json").is_file()
     finished = run(longer, tmp_path)
     assert finished.returncode == 0, finished.stderr[-2000:]
-    assert check_agents_run_readable(out) == 90
+    assert check_agents_run_readable(tmp_path / "A") == 90
 
 
 # --- transfusor train -------------------------------------------------------------------------------
@@ -183,10 +197,11 @@ def test_transfusor_train_killed_anywhere_stays_readable_and_resumes(lane_change
     from transfusor_env.generation.train import TrainOptions, train
 
     out = tmp_path / "TR"
-    # A tiny model (as the tests train them), one epoch; `transfusor train --resume` keeps its options.
+    # A tiny model (as the tests train them), one epoch; `transfusor train --resume` keeps its options
+    # (a checkpoint every epoch: most kills fall between a checkpoint's files or inside one).
     options = TrainOptions(epochs=1, checkpoint_every=1, batch_size=64, hyperparameters=dict(TINY))
     train(lane_changes, out, options, progress=False, command="test")
-    resume = [
+    command = [
         str(BIN / "transfusor"),
         "train",
         "--data",
@@ -194,18 +209,19 @@ def test_transfusor_train_killed_anywhere_stays_readable_and_resumes(lane_change
         "--out",
         str(out),
         "--resume",
-        "--epochs",
-        "150",
         "--no-progress",
+        "--epochs",
     ]
+    whole = timed([*command, "40"], tmp_path)
     epochs = [check_transfusor_run_readable(out)]
-    for delay in delays(3, 3.0, 9.0):
-        run_killed(resume, tmp_path, delay)
+    assert epochs == [40]
+    for delay in delays(2, whole):
+        run_killed([*command, "80"], tmp_path, delay)
         epochs.append(check_transfusor_run_readable(out))
     assert epochs == sorted(epochs), f"a kill lost epochs already checkpointed: {epochs}"
-    finished = run(resume, tmp_path)
+    finished = run([*command, "80"], tmp_path)
     assert finished.returncode == 0, finished.stderr[-2000:]
-    assert check_transfusor_run_readable(out) == 150
+    assert check_transfusor_run_readable(out) == 80
 
 
 # --- python -m agents.stress_test -------------------------------------------------------------------
@@ -242,20 +258,21 @@ def readable_stress_tests(out: Path) -> list[dict]:
     return documents
 
 
-def _supports_resume(argv: list[str]) -> bool:
-    helped = run([*argv[:3], "--help"], Path.cwd(), timeout=120)
-    return "--resume" in helped.stdout
+def _supports_resume() -> bool:
+    import inspect
+
+    from agents import stress_test
+
+    return '"--resume"' in inspect.getsource(stress_test.main)
 
 
 def test_stress_test_killed_anywhere_keeps_the_previous_results_and_reruns(tmp_path):
     out = tmp_path / "S"
-    first = run([*STRESS, "--episodes", "1", "--out", str(out)], tmp_path)
-    assert first.returncode == 0, first.stderr[-2000:]
+    whole = timed([*STRESS, "--episodes", "1", "--out", str(out)], tmp_path)
     assert readable_stress_tests(out)
-    again = [*STRESS, "--episodes", "2", "--out", str(out)]
-    if _supports_resume(again):
-        again.append("--resume")
-    for delay in delays(2, 2.0, 10.0):
+    # The stress test keeps no resume state (a --resume is used if it gets one): a rerun goes on.
+    again = [*STRESS, "--episodes", "2", "--out", str(out), *(["--resume"] if _supports_resume() else [])]
+    for delay in delays(2, 1.5 * whole):
         run_killed(again, tmp_path, delay)
         documents = readable_stress_tests(out)
         assert documents, "a kill left no readable stress test: the previous results are lost"
