@@ -10,6 +10,13 @@ the label's vehicle type and starts in the lane beside the ego's (right of it fo
 The rest is TransfusorHighway traffic with lane changes off, so that this cut-in is the only one;
 the ego's lane is clear ahead of the cutter and around both.
 
+``config["cut_in_scenario"]["trajectory"]`` replaces the sampled trajectory with a recorded one
+(envs/recorded_trajectories.py: an array or a .npz/.csv file of lane changes in the dataset's
+frame): the cutter follows it from its lateral onset at its own speed, as it would a sample. The
+environment's ``cutter_trajectory`` is the (15, 2) trajectory an episode's cutter followed (sampled
+or recorded) and :meth:`TransfusorCutInEnv.replay_scenario` the ``cut_in_scenario`` dict that, with
+the same seed, policy and config, replays the episode bit for bit.
+
 The episode ends at the ego's crash, or ``settle_time`` seconds after the cutter is centred in
 the ego's lane. ``info["cut_in"]`` reports the event: label, gap and relative speed at the start,
 minimum 2D TTC, minimum gap, peak ego deceleration, time with TTC below 1.5 s, and whether the ego
@@ -31,6 +38,7 @@ from highway_env import utils
 
 from transfusor_env.envs.label_mix import check_weight, check_weight_total
 from transfusor_env.envs.planner import LaneChangePlanner, time_to_collision_and_gap
+from transfusor_env.envs.recorded_trajectories import load_trajectories
 from transfusor_env.envs.settings import check_number, number_range, refuse_unknown_keys
 from transfusor_env.envs.transfusor_highway import TransfusorHighwayEnv
 from transfusor_env.envs.vehicles import (
@@ -67,6 +75,9 @@ CUT_IN_SCENARIO_DEFAULTS: dict = {
     "ego_speed": 25.0,  # m/s of the ego at the start
     "settle_time": 3.0,  # s the episode goes on after the cutter is centred in the ego's lane
     "truck_length": 14.0,  # m, the length of a truck cutter (one length: exposure stays controlled)
+    # None: sampled. Else recorded lane change(s) the cutter follows (one drawn per episode where
+    # several fit the label's direction): an array (15, 2) / (N, 15, 2) or a .npz/.csv file.
+    "trajectory": None,
 }
 
 
@@ -121,6 +132,8 @@ class CutInScenario:
     :param ego_speed: the ego's speed at the start, m/s
     :param settle_time: s the episode lasts after the cut-in is complete
     :param truck_length: m, length of a truck cutter
+    :param trajectories: (N, 15, 2) recorded lane changes the cutter follows, None: sampled ones
+    :param followable: direction -> indices of the trajectories the cutter can follow that way
     """
 
     labels: tuple[str, ...]
@@ -130,6 +143,8 @@ class CutInScenario:
     ego_speed: float
     settle_time: float
     truck_length: float
+    trajectories: np.ndarray | None = field(default=None, compare=False, repr=False)
+    followable: Mapping[str, tuple[int, ...]] = field(default_factory=dict, compare=False, repr=False)
     config: dict = field(compare=False, repr=False, default_factory=dict)
 
     @classmethod
@@ -165,6 +180,7 @@ class CutInScenario:
                 f'config["cut_in_scenario"]: the cutter\'s speed ego_speed + relative_speed must stay in '
                 f"[1, 45] m/s, got {ego_speed:g} + {list(relative_speed)}"
             )
+        trajectories, followable = _recorded(section.get("trajectory"), labels, weights)  # a new key
         return cls(
             labels=tuple(labels),
             weights=tuple(float(w) / sum(weights) for w in weights),
@@ -173,6 +189,8 @@ class CutInScenario:
             ego_speed=ego_speed,
             settle_time=_number(section["settle_time"], "settle_time", 0.0, 60.0),
             truck_length=_number(section["truck_length"], "truck_length", *TRUCK_LENGTH),
+            trajectories=trajectories,
+            followable=followable,
             config=copy.deepcopy(dict(section)),
         )
 
@@ -180,6 +198,61 @@ class CutInScenario:
         """(label, gap, relative speed) of one episode."""
         label = self.labels[int(rng.choice(len(self.labels), p=self.weights))]
         return label, float(rng.uniform(*self.gap)), float(rng.uniform(*self.relative_speed))
+
+
+def _recorded(
+    source: object, labels: list[str], weights: list[float]
+) -> tuple[np.ndarray | None, dict[str, tuple[int, ...]]]:
+    """The recorded trajectories of ``config["cut_in_scenario"]["trajectory"]`` and, per direction,
+    those the cutter can follow (from the lateral onset, as a sample);
+    every label that may be drawn needs one of its direction."""
+    if source is None:
+        return None, {}
+    where = _where("trajectory")
+    trajectories = load_trajectories(source, where)
+    followable = {
+        direction: tuple(
+            index for index, trajectory in enumerate(trajectories)
+            if LaneChangePlanner._match_speed(from_lateral_onset(trajectory, direction), 1.0, direction)
+            is not None
+        )
+        for direction in ("left", "right")
+    }  # fmt: skip
+    drawn = [label for label, weight in zip(labels, weights, strict=True) if weight > 0]
+    if HIGHWAY_ENV_LABEL in drawn:
+        raise ValueError(
+            f'{where} is given, but config["cut_in_scenario"]["label"] may draw {HIGHWAY_ENV_LABEL!r}, '
+            "whose cutter follows highway-env's controller, not a trajectory: name class labels"
+        )
+    for label in drawn:
+        direction = label_direction(label)
+        if not followable[direction]:
+            raise ValueError(
+                f"{where} holds no {direction} lane change the cutter can follow for label {label!r}: each "
+                f"must move forward (> 0.5 m/s over its first step from the lateral onset) and end further "
+                f"{direction} than it starts moving sideways (+y is the driver's left)"
+            )
+    return trajectories, followable
+
+
+def same_scenario_section(a: object, b: object) -> bool:
+    """Whether two ``config["cut_in_scenario"]`` dicts are equal (a recorded trajectory may be an array)."""
+    if not (isinstance(a, Mapping) and isinstance(b, Mapping)) or a.keys() != b.keys():
+        return a == b
+    for key, value in a.items():
+        other = b[key]
+        if isinstance(value, np.ndarray) or isinstance(other, np.ndarray):
+            same = (
+                type(value) is type(other)
+                and value.shape == other.shape
+                and value.dtype == other.dtype
+                and np.array_equal(value, other)
+            )
+        else:
+            same = value == other
+        if not same:
+            return False
+    return True
 
 
 def merge_cut_in_scenario(base: Mapping, override: Mapping) -> dict:
@@ -320,6 +393,10 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
         self._scenario_source: object = None  # the config["cut_in_scenario"] it was built from
         self.cutter: TrafficVehicle | None = None
         self.event: CutInOutcome | None = None
+        # The (15, 2) dataset-frame trajectory the episode's cutter follows (None for highway-env's
+        # controller), and the episode's (label, gap, relative speed).
+        self.cutter_trajectory: np.ndarray | None = None
+        self._drawn: tuple[str, float, float] | None = None
         super().__init__(config, render_mode)
 
     @property
@@ -330,7 +407,7 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
         and used at the next reset; keys left out of it keep their defaults.
         """
         section = self.config["cut_in_scenario"]
-        if self._scenario is None or section != self._scenario_source:
+        if self._scenario is None or not same_scenario_section(section, self._scenario_source):
             merged = merge_cut_in_scenario(CUT_IN_SCENARIO_DEFAULTS, section)
             self._use_scenario(section, CutInScenario.from_config(merged))
         return self._scenario
@@ -395,6 +472,7 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
                 if isinstance(vehicle, TransfusorVehicle):
                     vehicle.planner = self.planner
         label, gap, relative_speed = self.scenario.draw(self.np_random)
+        self._drawn, self.cutter_trajectory = (label, gap, relative_speed), None
         ego = self.vehicle
         ego.speed = self.scenario.ego_speed
         if hasattr(ego, "speed_to_index"):  # a DiscreteMetaAction ego tracks the nearest target speed
@@ -451,15 +529,50 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
         self.cutter, self.event = cutter, event
 
     def _onset_trajectory(self, label: str, speed: float, attempts: int = 20) -> np.ndarray:
-        """A trajectory of the label sampled at the cutter's speed, from its lateral onset on."""
+        """A trajectory of the label sampled at the cutter's speed (or the recorded one), from its
+        lateral onset on; the whole trajectory is kept as :attr:`cutter_trajectory`."""
         direction = Label.parse(label).direction
+        scenario = self.scenario
+        if scenario.trajectories is not None:
+            # After every other draw of the episode: a replay's random stream is the original's until here.
+            candidates = scenario.followable[direction]
+            index = (
+                candidates[0]
+                if len(candidates) == 1
+                else candidates[int(self.np_random.integers(len(candidates)))]
+            )
+            trajectory = scenario.trajectories[index]
+            self.cutter_trajectory = np.array(trajectory, dtype=np.float64)
+            return self.planner._match_speed(from_lateral_onset(trajectory, direction), speed, direction)
         sample_speed = float(np.clip(speed, 1.0, 60.0)) if self.planner.speed_conditioned else None
         for _ in range(attempts):
             trajectory = self.planner.draw(label, sample_speed)
             matched = self.planner._match_speed(from_lateral_onset(trajectory, direction), speed, direction)
             if matched is not None:
+                # float64 holds a float32 sample exactly: replayed from it, the episode is the same.
+                self.cutter_trajectory = np.array(trajectory, dtype=np.float64)
                 return matched
         raise RuntimeError(f"{attempts} samples of {label} at {speed:.1f} m/s in a row were degenerate")
+
+    def replay_scenario(self) -> dict:
+        """The ``config["cut_in_scenario"]`` that replays the last reset's episode bit for bit.
+
+        The scenario as configured with the episode's label, gap and relative speed as drawn, and
+        the cutter's trajectory as followed (a JSON-ready list): with the same seed, the rest of the
+        config and the same ego policy, ``reset(seed=...)`` gives the same states, even with another
+        checkpoint. highway-env's controller's cut-in has no trajectory: its replay needs the same seed.
+        """
+        if self._drawn is None:
+            raise RuntimeError("replay_scenario() describes an episode: call reset() first")
+        label, gap, relative_speed = self._drawn
+        trajectory = None if self.cutter_trajectory is None else self.cutter_trajectory.tolist()
+        return {
+            **copy.deepcopy({k: v for k, v in self.scenario.config.items() if k != "trajectory"}),
+            "label": label,
+            "gap": gap,
+            "relative_speed": relative_speed,
+            "trajectory": trajectory,
+        }
 
     def _clear_traffic(self, lane_index, start: float, end: float) -> None:
         lane = self.road.network.get_lane(lane_index)

@@ -128,7 +128,13 @@ class Manoeuvre:
     cut_in: CutInEvent | None = None
 
 
-def check_trajectory(trajectory: np.ndarray, what: str) -> None:
+# check_trajectory's likely cause of a trajectory no vehicle can follow, for a sampled one.
+GARBAGE_SAMPLE = (
+    "the checkpoint that sampled it gives garbage (its weights or normalisation statistics are corrupt)"
+)
+
+
+def check_trajectory(trajectory: np.ndarray, what: str, cause: str = GARBAGE_SAMPLE) -> None:
     """Refuse a sampled lane change that no vehicle can follow, before one does.
 
     A corrupt checkpoint (finite but garbage weights or normalisation) samples NaN or positions
@@ -138,6 +144,7 @@ def check_trajectory(trajectory: np.ndarray, what: str) -> None:
     one time step along either axis.
 
     :param what: what the trajectory is, for the message (e.g. "a car-left-over lane change")
+    :param cause: the likely cause, for the message (a sample's: a corrupt checkpoint)
     """
     points = np.asarray(trajectory)
     if points.ndim != 2 or points.shape[1] != 2 or len(points) == 0:
@@ -151,10 +158,7 @@ def check_trajectory(trajectory: np.ndarray, what: str) -> None:
         if fastest > MAX_TRAJECTORY_SPEED:
             problem = f"a step at {fastest:.3g} m/s, beyond {MAX_TRAJECTORY_SPEED:g} m/s"
     if problem is not None:
-        raise ValueError(
-            f"{what} cannot be followed: {problem}; the checkpoint that sampled it gives garbage "
-            "(its weights or normalisation statistics are corrupt)"
-        )
+        raise ValueError(f"{what} cannot be followed: {problem}; {cause}")
 
 
 def complete_lane_change(

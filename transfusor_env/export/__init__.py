@@ -1,0 +1,1 @@
+"""Exports of episodes to other simulators' formats (OpenSCENARIO / OpenDRIVE)."""
