@@ -220,6 +220,9 @@ def _tampered(exposure, tmp_path, change) -> Path:
         (lambda d: d["labels"][0].update(normaliser=1.5), r"labels\[0\]\.normaliser"),
         (lambda d: d["labels"][0].update(label="car-left-fast"), r"labels\[0\]\.label"),
         (lambda d: d.update(format="something"), "key format"),
+        (lambda d: d["labels"][2].update(normaliser=0.5), r"labels\[2\]\.normaliser: .* mass in the support"),
+        (lambda d: d["labels"][0].update(weights=[1.0]), r"labels\[0\]\.means: must have shape"),
+        (lambda d: d.update(cut_ins=d["cut_ins"] + 1), "key cut_ins"),
     ],
 )
 def test_load_refuses_a_broken_file_naming_it_and_the_key(exposure, tmp_path, change, message):

@@ -79,6 +79,7 @@ UNITS: tuple[str, ...] = ("m", "m/s", "m/s")
 SCENARIO_LIMITS: tuple[tuple[float, float], ...] = ((0.0, 200.0), (-40.0, 20.0), (1.0, 40.0))
 CUTTER_SPEED_RANGE: tuple[float, float] = (1.0, 45.0)
 NORMALISER_SAMPLES = 1_000_000
+CHECK_SAMPLES = 20_000  # draws with which load() checks each stored normaliser
 EVENTS_PER_COMPONENT = 25  # cut-ins per mixture component at least
 MIN_FIT_EVENTS = 4  # a full 3 x 3 covariance needs 4 points
 MIN_EVENTS = 30  # fewer cut-ins than this: the label's density is fitted on a pool
@@ -258,13 +259,19 @@ class CutInExposure:
 
     def _draw_truncated(self, density: LabelDensity, n: int, rng: np.random.Generator) -> np.ndarray:
         kept: list[np.ndarray] = []
-        have = 0
+        have = drawn = 0
+        enough = 20 * n / density.normaliser + 100_000  # far beyond what Z promises
         while have < n:
-            batch = int((n - have) / density.normaliser * 1.1) + 16
+            if drawn > enough:
+                raise ValueError(
+                    f"{have} of {drawn} draws of {'+'.join(density.fitted_on)}'s mixture lie in the support, "
+                    f"but its stored normaliser says {density.normaliser:g}: the exposure is inconsistent"
+                )
+            batch = min(int((n - have) / density.normaliser * 1.1) + 16, 1_000_000)
             draws = density.draw_mixture(batch, rng)
             draws = draws[_in_support(draws, self.bounds)]
             kept.append(draws)
-            have += len(draws)
+            have, drawn = have + len(draws), drawn + batch
         return np.concatenate(kept)[:n] if kept else np.empty((0, 3))
 
     def _label_indices(self, labels: Sequence[str], n: int) -> np.ndarray:
@@ -475,6 +482,17 @@ def _from_json(document: object, where: str) -> CutInExposure:
             "cut_ins",
             f"is {cut_ins}, but the labels' cut_ins sum to {sum(d.cut_ins for d in densities)}",
         )
+    # The stored normaliser is the mixture's mass in the support: a quick Monte Carlo check.
+    for i, (label, density) in enumerate(zip(labels, densities, strict=True)):
+        mass = float(
+            np.mean(_in_support(density.draw_mixture(CHECK_SAMPLES, np.random.default_rng(i)), bounds))
+        )
+        z = density.normaliser
+        if abs(mass - z) > 6 * math.sqrt(max(z * (1 - z), 1e-4) / CHECK_SAMPLES) + 1e-3:
+            raise _fail(
+                where, f"labels[{i}].normaliser",
+                f"{label}'s is {z!r}, but its mixture puts {mass:.4f} of its mass in the support",
+            )  # fmt: skip
     order = np.argsort([LABELS.index(label) for label in labels], kind="stable")
     return CutInExposure(
         labels=tuple(labels[i] for i in order),
