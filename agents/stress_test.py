@@ -44,7 +44,6 @@ from importlib.resources import files
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import binomtest, norm
 
 from agents.reference_drivers import REFERENCE_DRIVERS
 from transfusor_env.envs.cut_in import (
@@ -60,6 +59,18 @@ from transfusor_env.envs.cut_in import (
     label_vehicle_type,
     merge_cut_in_scenario,
 )
+from transfusor_env.evaluation.accelerated import (
+    Z95,
+    EpisodeRunner,
+    Estimate,
+    adaptive_importance_sampling,
+    crude_monte_carlo,
+    final_stage,
+    wilson,
+)
+from transfusor_env.evaluation.accelerated import summary as accelerated_summary
+from transfusor_env.evaluation.exposure import DEFAULT_PATH as DEFAULT_EXPOSURE
+from transfusor_env.evaluation.exposure import CutInExposure, load_exposure
 from transfusor_env.files import (
     FolderBusyError,
     atomic_savefig,
@@ -82,7 +93,7 @@ CUT_IN_ENV = "transfusor_env:TransfusorCutIn-v0"
 # highway-fast-v0's scenes, exactly, on the accelerated core (config["transfusor"]["enabled"] False).
 PLAIN_ENV = "transfusor_env:TransfusorHighwayFast-v0"
 PLAIN_CONFIG: dict = {"transfusor": {"enabled": False}, **BENCHMARK_EGO}
-SUITES = ("cut-in", "plain", "all")
+SUITES = ("cut-in", "plain", "all", "naturalistic")
 BACKENDS = ("local", "ray")
 GAPS, RELATIVE_SPEEDS = BENCHMARK_GAPS, BENCHMARK_RELATIVE_SPEEDS
 DEFAULT_EPISODES = 2  # per cell (and per plain run: N episodes)
@@ -97,7 +108,14 @@ TOP_LEVEL_OUTPUTS = ("stress_test.json", "comparison.md", "min_ttc.png")
 # episodes would be gigabytes of tasks), and a chunk this long keeps the workers idle at its end
 # for under 2 % of it.
 TASKS_PER_WORKER_PER_CHUNK = 64
-Z95 = float(norm.ppf(0.975))
+# Progress (issue 22 item 6): every suite reports each policy's mean speed, share of time below
+# SLOW_SPEED and distance, and a policy whose mean speed is below PROGRESS_FLOOR of the idm
+# driver's in the same suite (of the ego's mean starting speed, idm's desired speed, where idm is
+# not in the run) is flagged "not comparable" rather than ranked: standing still is no safety.
+SLOW_SPEED = 10.0  # m/s (36 km/h)
+PROGRESS_FLOOR = 0.5
+DEFAULT_BUDGET = 600  # episodes of the naturalistic suite per policy: about 10 minutes on 2 cores
+NATURALISTIC_METHODS = ("adaptive", "crude")
 
 
 def benchmark_action_space() -> dict:
@@ -118,6 +136,7 @@ class Task:
     relative_speed: float | None
     episode: int
     seed: int
+    ego_speed: float | None = None  # the naturalistic suite's draw; None: the scenario's (25 m/s)
 
 
 _worker: dict = {}
@@ -171,10 +190,12 @@ def run_episode(task: Task, record_to: Path | None = None) -> dict:
     options = None
     if task.suite == "cut-in":
         scenario = {"label": task.label, "gap": task.gap, "relative_speed": task.relative_speed}
+        if task.ego_speed is not None:
+            scenario["ego_speed"] = task.ego_speed
         options = {"config": {"cut_in_scenario": scenario}}
     obs, info = env.reset(seed=task.seed, options=options)
     ego = env.unwrapped.vehicle
-    start_x, speeds, done = float(ego.position[0]), [], False
+    start_x, start_speed, speeds, done = float(ego.position[0]), float(ego.speed), [], False
     frames = [env.render()] if record_to else []
     while not done:
         obs, _, terminated, truncated, info = env.step(actor(obs))
@@ -189,6 +210,8 @@ def run_episode(task: Task, record_to: Path | None = None) -> dict:
         "crashed": bool(ego.crashed),
         "distance_km": (float(ego.position[0]) - start_x) / 1000.0,
         "mean_speed": float(np.mean(speeds)),
+        "start_speed": start_speed,
+        "share_below_slow_speed": float(np.mean(np.asarray(speeds) < SLOW_SPEED)),
         "cpu_s": time.process_time() - started,
     }
     if task.suite == "cut-in":
@@ -210,12 +233,6 @@ def _write_gif(path: Path, frames: list[np.ndarray], milliseconds: float) -> Non
     atomic_write(path, lambda temporary: images[0].save(
         temporary, format="GIF", save_all=True, append_images=images[1:], duration=milliseconds, loop=0
     ))  # fmt: skip
-
-
-def wilson(successes: int, trials: int) -> dict:
-    """A proportion with its 95 % Wilson interval."""
-    interval = binomtest(successes, trials).proportion_ci(confidence_level=0.95, method="wilson")
-    return {"value": successes / trials, "low": float(interval.low), "high": float(interval.high)}
 
 
 def _quantiles(values: Sequence[float]) -> dict:
@@ -375,7 +392,88 @@ def policy_document(
     plain = [r for r in results if r["suite"] == "plain"]
     if plain:
         document["plain"] = summarise_plain(plain)
+    document["progress"] = {
+        suite: progress(rows)
+        for suite in ("cut-in", "plain")
+        if (rows := [r for r in results if r["suite"] == suite])
+    }
     return document
+
+
+def progress(episodes: Sequence[dict], weights: Sequence[float] | None = None) -> dict:
+    """Mean speed, share of time below SLOW_SPEED, distance (per episode and in all), start speed.
+
+    :param episodes: run_episode's outcomes
+    :param weights: importance weights p/q (the naturalistic suite's final stage): naturalistic
+        means, self-normalised; None: plain means
+    """
+    weights = None if weights is None else np.asarray(weights, dtype=np.float64)
+
+    def mean(key: str) -> float:
+        return float(np.average([e[key] for e in episodes], weights=weights))
+
+    return {
+        "episodes": len(episodes),
+        "mean_speed": mean("mean_speed"),
+        "share_below_slow_speed": mean("share_below_slow_speed"),
+        "slow_speed": SLOW_SPEED,
+        "distance_km_per_episode": mean("distance_km"),
+        "distance_km": float(sum(e["distance_km"] for e in episodes)),
+        "start_speed": mean("start_speed"),
+        "weighted": weights is not None,
+    }
+
+
+def apply_progress_floor(documents: dict[str, dict]) -> None:
+    """Mark each policy's progress per suite against the floor; ``comparable`` False below it.
+
+    The floor is PROGRESS_FLOOR times the ``idm`` driver's mean speed in the same suite where idm
+    runs, else times the policy's own mean starting speed (idm's desired speed, which it holds
+    where nothing cuts in). A policy below the floor in any suite is not comparable: its crash
+    rate is reported, not ranked (comparison_table says so).
+    """
+    reference = documents.get("idm", {}).get("progress", {})
+    for document in documents.values():
+        for suite, row in document.get("progress", {}).items():
+            if suite in reference:
+                row["floor_speed"] = PROGRESS_FLOOR * reference[suite]["mean_speed"]
+                row["floor_from"] = f"{PROGRESS_FLOOR:g} x idm's mean speed"
+            else:
+                row["floor_speed"] = PROGRESS_FLOOR * row["start_speed"]
+                row["floor_from"] = f"{PROGRESS_FLOOR:g} x the mean starting speed"
+            row["comparable"] = bool(row["mean_speed"] >= row["floor_speed"])
+        document["comparable"] = all(row["comparable"] for row in document.get("progress", {}).values())
+
+
+def pool_runner(pool, policy: str, bar, workers: int) -> EpisodeRunner:
+    """The accelerated estimators' episode runner on the stress test's pool (one policy).
+
+    A list of (cut_in_scenario, seed) becomes Tasks run by run_episode, in order; each outcome is
+    run_episode's dict (crashed, min_ttc, min_gap, progress...).
+    """
+
+    def run(items: Sequence[tuple[dict, int]]) -> list[dict]:
+        tasks = enumerate(
+            Task(policy, "cut-in", s["label"], s["gap"], s["relative_speed"], k, seed, s["ego_speed"])
+            for k, (s, seed) in enumerate(items)
+        )
+        outcomes: list[dict] = [{}] * len(items)
+        for chunk in _chunks(tasks, TASKS_PER_WORKER_PER_CHUNK * workers):
+            for index, result in pool.imap(_indexed, chunk):
+                outcomes[index] = result
+                bar.update()
+        return outcomes
+
+    return run
+
+
+def naturalistic_document(estimate: Estimate, exposure: CutInExposure, exposure_path: str) -> dict:
+    """A policy's naturalistic suite: the estimate, its failures, its naturalistic progress."""
+    outcomes, weights = final_stage(estimate)
+    return {
+        "naturalistic": {**accelerated_summary(estimate, exposure), "exposure": exposure_path},
+        "progress": {"naturalistic": progress(outcomes, weights)} if outcomes else {},
+    }
 
 
 def _finite(value):
@@ -391,6 +489,11 @@ def _finite(value):
 
 def _interval(p: dict) -> str:
     return f"{p['value']:.2f} [{p['low']:.2f}, {p['high']:.2f}]"
+
+
+def _probability(p: dict) -> str:
+    # Two decimals hide a naturalistic probability of 1e-3: three significant digits below 0.01.
+    return _interval(p) if p["high"] >= 0.01 else f"{p['value']:.2g} [{p['low']:.2g}, {p['high']:.2g}]"
 
 
 def _ttc(value: float | None) -> str:
@@ -419,11 +522,31 @@ def markdown_tables(name: str, document: dict) -> str:
     if "naturalistic" in document:
         nat = document["naturalistic"]
         per_km = nat["crashes_per_km"]
+        factor = nat["acceleration_factor"]
+        p = nat["crash_probability_per_cut_in"]
         lines.append(
-            f"naturalistic: crash probability per cut-in {_interval(nat['crash_probability_per_cut_in'])}; "
-            f"crashes per km {per_km['value']:.4f} [{per_km['low']:.4f}, {per_km['high']:.4f}]; "
-            f"acceleration factor {nat['acceleration_factor']:.1f}"
+            f"naturalistic{' (' + nat['method'] + ')' if 'method' in nat else ''}: crash probability per "
+            f"cut-in {p['value']:.3g} [{p['low']:.3g}, {p['high']:.3g}]; crashes per km "
+            f"{per_km['value']:.4g} [{per_km['low']:.4g}, {per_km['high']:.4g}]; acceleration factor "
+            + ("n/a (no crash)" if factor is None else f"{factor:.1f}")
         )
+        if "failures" in nat:
+            lines.append(
+                f"{nat['episodes']} episodes, effective sample size {nat['effective_sample_size']:.1f}, "
+                f"{len(nat['failures'])} distinct failures listed"
+            )
+        lines.append("")
+    for suite, row in document.get("progress", {}).items():
+        flag = ""
+        if not row.get("comparable", True):
+            flag = f"; NOT COMPARABLE: below the progress floor {row['floor_speed']:.1f} m/s"
+            flag += f" ({row['floor_from']})"
+        lines.append(
+            f"progress ({suite}{', naturalistic weights' if row['weighted'] else ''}): mean speed "
+            f"{row['mean_speed']:.1f} m/s, {100 * row['share_below_slow_speed']:.0f} % of the time below "
+            f"{row['slow_speed']:g} m/s, {row['distance_km_per_episode']:.3f} km per episode{flag}"
+        )  # fmt: skip
+    if document.get("progress"):
         lines.append("")
     if "plain" in document:
         plain = document["plain"]
@@ -445,10 +568,31 @@ def comparison_table(documents: dict[str, dict]) -> str:
         ("plain traffic", lambda d: d.get("plain", {}).get("crash_probability")),
     ]
     lines = ["| crash probability [95% CI] | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    # A policy below the progress floor is reported, not ranked: its crash rates are marked.
+    marks = ["" if documents[n].get("comparable", True) else " (not comparable)" for n in names]
     for title, pick in rows:
         cells = [pick(documents[n]) for n in names]
         if any(cells):
-            lines.append(f"| {title} | " + " | ".join(_interval(c) if c else "n/a" for c in cells) + " |")
+            lines.append(
+                f"| {title} | "
+                + " | ".join(
+                    _probability(c) + mark if c else "n/a" for c, mark in zip(cells, marks, strict=True)
+                )
+                + " |"
+            )
+    suites = [suite for suite in ("cut-in", "plain", "naturalistic")
+              if any(suite in documents[n].get("progress", {}) for n in names)]  # fmt: skip
+    for suite in suites:
+        rows_of = [documents[n].get("progress", {}).get(suite) for n in names]
+        for title, show in (
+            (f"mean speed (m/s), {suite}", lambda r: f"{r['mean_speed']:.1f}"),
+            (f"time below {SLOW_SPEED:g} m/s, {suite}",
+             lambda r: f"{100 * r['share_below_slow_speed']:.0f} %"),
+            (f"distance per episode (km), {suite}", lambda r: f"{r['distance_km_per_episode']:.3f}"),
+            (f"progress floor (m/s), {suite}", lambda r: f"{r['floor_speed']:.1f} "
+             + ("ok" if r["comparable"] else "**not comparable**") if "floor_speed" in r else "n/a"),
+        ):  # fmt: skip
+            lines.append(f"| {title} | " + " | ".join(show(r) if r else "n/a" for r in rows_of) + " |")
     medians = [documents[n].get("by_aggressiveness") for n in names]
     if any(medians):
         for level in LEVELS:
@@ -747,6 +891,9 @@ def stress_test(
     backend: str = "local",
     address: str | None = None,
     plain_episodes: int | None = None,
+    budget: int = DEFAULT_BUDGET,
+    method: str = "adaptive",
+    exposure: str | Path | None = None,
 ) -> dict:
     """Run the benchmark for every policy; write the outputs into ``out``; return the JSON document.
 
@@ -756,7 +903,8 @@ def stress_test(
 
     :param policies: policy folders, shipped policy names or reference drivers ('idm', 'constant');
         each is named after its folder (see :func:`policy_names`)
-    :param suite: 'cut-in', 'plain' or 'all'
+    :param suite: 'cut-in', 'plain', 'all' (both) or 'naturalistic' (cut-ins drawn from the
+        naturalistic exposure, crash probability per cut-in by crude or adaptive Monte Carlo)
     :param episodes: episodes per cell (cut-in), and of the plain suite unless plain_episodes says
     :param out: output folder (one sub-folder per policy); None writes nothing
     :param seed: base seed; episode k of cell i has seed + 1000 i + k, whatever the policy
@@ -773,6 +921,11 @@ def stress_test(
     :param address: with backend 'ray', the cluster to join ('auto', 'ray://head:10001'); None starts
         a local Ray with ``workers`` CPUs
     :param plain_episodes: episodes of the plain suite (default: ``episodes``)
+    :param budget: the naturalistic suite's episodes per policy (adaptive: about, every stage counted)
+    :param method: the naturalistic suite's estimator, 'adaptive' (cross-entropy importance
+        sampling) or 'crude' (crude Monte Carlo); transfusor_env/evaluation/accelerated.py
+    :param exposure: the naturalistic cut-in exposure JSON of the naturalistic suite (default: the
+        shipped one, transfusor_env/envs/cut_in_exposure.json)
     :raises ValueError: for a bad argument or output folder
     :raises FolderBusyError: when another stress test or training writes ``out``
     """
@@ -788,6 +941,9 @@ def stress_test(
     for name, count in (("episodes", episodes), ("plain_episodes", plain_episodes)):
         _check_count(count, name, MAX_STRESS_TEST_EPISODES)
     _check_count(seed, "seed", MAX_SEED, low=0)
+    if method not in NATURALISTIC_METHODS:
+        raise ValueError(f"unknown method {method!r}; valid: {', '.join(NATURALISTIC_METHODS)}")
+    _check_count(budget, "budget", MAX_STRESS_TEST_EPISODES, low=20 if method == "adaptive" else 1)
     workers = _check_workers(workers, backend, address)
     resolved = policy_names(policies)
     gaps, relative_speeds = _check_grid(gaps, "gaps"), _check_grid(relative_speeds, "relative_speeds")
@@ -795,7 +951,8 @@ def stress_test(
     env_overrides = dict(env_overrides or {})
     _check_scenario_grid(env_overrides, gaps, relative_speeds)
     cells = [(label, gap, speed) for label in labels for gap in gaps for speed in relative_speeds]
-    per_policy = len(cells) * episodes * (suite != "plain") + plain_episodes * (suite != "cut-in")
+    grid, plain = suite in ("cut-in", "all"), suite in ("plain", "all")
+    per_policy = len(cells) * episodes * grid + plain_episodes * plain + budget * (suite == "naturalistic")
     total = len(resolved) * per_policy
     if total > MAX_STRESS_TEST_EPISODES:
         raise ValueError(
@@ -804,7 +961,17 @@ def stress_test(
         )
     # The naturalistic estimate weighs every label: a grid over a subset of labels has none.
     full_grid = set(labels) == set(CUT_IN_LABELS)
-    measurement = load_naturalistic(naturalistic) if suite != "plain" and full_grid else None
+    measurement = load_naturalistic(naturalistic) if suite in ("cut-in", "all") and full_grid else None
+    natural = None
+    if suite == "naturalistic":
+        exposure_path = str(exposure if exposure is not None else DEFAULT_EXPOSURE)
+        try:
+            natural = load_exposure(exposure_path)
+        except FileNotFoundError:
+            raise ValueError(
+                f"no naturalistic cut-in exposure at {exposure_path}: write one with `transfusor exposure "
+                "--out FILE` and pass it (--exposure FILE)"
+            ) from None
     if out is not None:
         out = Path(os.path.abspath(out))
         if not out.name:  # the run folder's lock lies beside it, in its parent
@@ -813,6 +980,15 @@ def stress_test(
     with run_folder_lock(out) if out is not None else contextlib.nullcontext():
         previous = out is not None and _check_out(out, resolved)  # again: another run may have written it
         started = time.perf_counter()
+        if suite == "naturalistic":
+            document = _naturalistic_suite(
+                resolved, natural, exposure_path, budget, method, seed, workers, backend, env_overrides,
+                address, progress,
+            )  # fmt: skip
+            document["timing"]["wall_s"] = round(time.perf_counter() - started, 1)
+            document, by_policy = _finite(document), {}
+            _write_results(out, document, by_policy, resolved, False, seed, previous)
+            return document
         results: list[dict] = [{}] * total
         tasks = enumerate(_tasks(resolved.values(), suite, cells, episodes, plain_episodes, seed))
         with _pool(backend, workers, env_overrides, address) as pool, tqdm(
@@ -841,19 +1017,61 @@ def stress_test(
             "timing": {"workers": workers, "wall_s": round(time.perf_counter() - started, 1),
                        "episode_cpu_s": round(sum(r["cpu_s"] for r in results), 1)},
         }  # fmt: skip
+        apply_progress_floor(document["policies"])
         document = _finite(document)
-        if out is not None:
-            if previous:
-                aside = move_aside(out)
-                print(f"agents.stress_test: the previous stress test in {out} is now {aside}",
-                      file=sys.stderr)  # fmt: skip
-            try:
-                _write_outputs(out, document, by_policy, resolved, video, seed)
-            except OSError as error:  # a full disk: name the folder, not a temporary file in it
-                raise OSError(
-                    error.errno, f"writing the results into {out} failed: {error.strerror or error}"
-                ) from error
+        _write_results(out, document, by_policy, resolved, video, seed, previous)
     return document
+
+
+def _write_results(
+    out: Path | None, document: dict, by_policy: dict, resolved: dict, video: bool, seed: int, previous: bool
+) -> None:
+    if out is None:
+        return
+    if previous:
+        aside = move_aside(out)
+        print(f"agents.stress_test: the previous stress test in {out} is now {aside}", file=sys.stderr)
+    try:
+        _write_outputs(out, document, by_policy, resolved, video, seed)
+    except OSError as error:  # a full disk: name the folder, not a temporary file in it
+        message = f"writing the results into {out} failed: {error.strerror or error}"
+        raise OSError(error.errno, message) from error
+
+
+def _naturalistic_suite(
+    resolved: dict[str, str], exposure: CutInExposure, exposure_path: str, budget: int, method: str,
+    seed: int, workers: int, backend: str, env_overrides: dict, address: str | None, show_progress: bool,
+) -> dict:  # fmt: skip
+    """Each policy's crash probability per naturalistic cut-in (accelerated.py), on the pool.
+
+    Policies run one after another (CE's stages are sequential), each stage's episodes in parallel;
+    every policy starts from the same seed, so crude Monte Carlo gives each the same cut-ins.
+    """
+    from tqdm import tqdm
+
+    estimator = adaptive_importance_sampling if method == "adaptive" else crude_monte_carlo
+    documents = {}
+    cpu_s = 0.0
+    with _pool(backend, workers, env_overrides, address) as pool, tqdm(
+        total=len(resolved) * budget, desc=f"naturalistic episodes ({method})", file=sys.stderr,
+        disable=not show_progress, unit="ep",
+    ) as bar:  # fmt: skip
+        for name, policy in resolved.items():
+            estimate = estimator(exposure, pool_runner(pool, policy, bar, workers), budget, seed)
+            documents[name] = naturalistic_document(estimate, exposure, exposure_path)
+            cpu_s += sum(r["outcome"]["cpu_s"] for r in estimate.records)
+    apply_progress_floor(documents)
+    return {
+        "suite": "naturalistic",
+        "naturalistic": {
+            "method": method, "budget": budget, "seed": seed, "exposure": exposure_path,
+            "exposure_source": exposure.source, "cut_ins_per_km": exposure.cut_ins_per_km,
+            "env_overrides": env_overrides,
+        },
+        "action_space": {"cut-in": benchmark_action_space()},
+        "policies": documents,
+        "timing": {"workers": workers, "episode_cpu_s": round(cpu_s, 1)},
+    }  # fmt: skip
 
 
 def _pool(backend: str, workers: int, env_overrides: dict, address: str | None):
@@ -875,7 +1093,7 @@ def _write_outputs(
     out: Path, document: dict, by_policy: dict, resolved: dict, video: bool, seed: int
 ) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    grid = document["grid"]
+    grid = document.get("grid")
     for name, policy_doc in document["policies"].items():
         folder = out / name
         folder.mkdir(parents=True, exist_ok=True)
@@ -931,6 +1149,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--video", action="store_true", help="record one cut-in per aggressiveness level")
     parser.add_argument("--backend", default="local", help=f"{' | '.join(BACKENDS)} (default local)")
     parser.add_argument("--address", default=None, help="with --backend ray: the Ray cluster to join")
+    parser.add_argument(
+        "--budget",
+        type=int,
+        default=DEFAULT_BUDGET,
+        help=f"episodes per policy of the naturalistic suite (default {DEFAULT_BUDGET})",
+    )
+    parser.add_argument(
+        "--method",
+        default="adaptive",
+        help=f"the naturalistic suite's estimator: {' | '.join(NATURALISTIC_METHODS)} "
+        "(default adaptive: cross-entropy importance sampling)",
+    )
+    parser.add_argument("--exposure", default=None,
+                        help="naturalistic cut-in exposure JSON (default: the shipped one; "
+                             "`transfusor exposure --out FILE` writes one)")  # fmt: skip
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     parser.add_argument("--json", action="store_true", help="print the JSON document on stdout")
     args = parser.parse_args(argv)
@@ -938,7 +1171,8 @@ def main(argv: list[str] | None = None) -> int:
         document = stress_test(
             args.policy, args.suite, args.episodes, args.out, args.seed, args.workers, args.gaps,
             args.relative_speeds, args.labels, args.video, not args.no_progress, backend=args.backend,
-            address=args.address, plain_episodes=args.plain_episodes,
+            address=args.address, plain_episodes=args.plain_episodes, budget=args.budget,
+            method=args.method, exposure=args.exposure,
         )  # fmt: skip
     except (ValueError, OSError, ImportError, FolderBusyError) as error:
         # OSError: a full disk or a folder that became unwritable while the episodes ran.

@@ -7,6 +7,7 @@ The stress test's naturalistic suite and the replay of its failures run real epi
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -197,3 +198,91 @@ def test_the_proposal_density_matches_its_draws(exposure):
     )
     assert weights.mean() == pytest.approx(1.0, abs=0.02)  # E_q[p/q] = 1: the weights are right
     assert weights.max() <= 1 / proposal.defensive + 1e-9
+
+
+# --- the stress test's naturalistic suite (real episodes, few) -----------------------------------
+
+
+def _dangerous_exposure(path) -> str:
+    """Cut-ins 2-20 m ahead and about 5 m/s slower: the constant driver crashes in most (much slower
+    cutters it drives past before they move over)."""
+    rng = np.random.default_rng(1)
+    n = 200
+    exposure = fit_exposure(
+        CutInEvents(
+            label=rng.choice(LABELS[:2], size=n), gap=rng.uniform(2.0, 20.0, n),
+            relative_speed=rng.normal(-5.0, 0.5, n), ego_speed=rng.normal(25.0, 1.0, n),
+            recording_id=np.zeros(n), vehicle_id=np.arange(n), follower_id=np.arange(n) + n,
+            frame=np.zeros(n), cbt_frame=np.zeros(n), follower_km=20.0,
+        ),
+        20.0, components=1, seed=0, normaliser_samples=20_000,
+    )  # fmt: skip
+    exposure.save(path)
+    return str(path)
+
+
+def test_the_naturalistic_suite_reports_the_estimate_and_failures_that_replay(tmp_path):
+    import gymnasium as gym
+
+    import transfusor_env  # noqa: F401  (registers the environments)
+    from agents.stress_test import main, make_actor
+
+    exposure = _dangerous_exposure(tmp_path / "exposure.json")
+    out = tmp_path / "out"
+    argv = ["--policy", "constant", "--suite", "naturalistic", "--budget", "20", "--exposure", exposure,
+            "--workers", "1", "--out", str(out), "--no-progress", "--json"]  # fmt: skip
+    assert main(argv) == 0
+    document = json.loads((out / "stress_test.json").read_text())
+    natural = document["policies"]["constant"]["naturalistic"]
+    p = natural["crash_probability_per_cut_in"]
+    assert 0 <= p["low"] <= p["value"] <= p["high"] <= 1 and p["value"] > 0.2
+    assert natural["crashes_per_km"]["value"] == pytest.approx(p["value"] * 10.0, rel=1e-6)  # 200 in 20 km
+    assert natural["episodes"] >= 20 and natural["effective_sample_size"] > 0
+    assert natural["acceleration_factor"] is not None
+    progress = document["policies"]["constant"]["progress"]["naturalistic"]
+    assert progress["mean_speed"] > 0 and "comparable" in progress
+    assert "naturalistic" in (out / "comparison.md").read_text()
+    failures = natural["failures"]
+    assert failures and all(f["openscenario"] is None for f in failures)
+    # The first (most naturalistic) failure replays: the same crash from the scenario and seed alone.
+    failure = failures[0]
+    env = gym.make("TransfusorCutIn-v0", config={"cut_in_scenario": failure["cut_in_scenario"]})
+    actor = make_actor("constant", env)
+    obs, info = env.reset(seed=failure["seed"])
+    done = False
+    while not done:
+        obs, _, terminated, truncated, info = env.step(actor(obs))
+        done = terminated or truncated
+    assert env.unwrapped.vehicle.crashed
+    assert info["cut_in"]["min_gap"] == pytest.approx(failure["min_gap"])
+    env.close()
+
+
+def test_a_policy_below_the_progress_floor_is_not_comparable():
+    from agents.stress_test import apply_progress_floor, comparison_table
+
+    def document(speed: float) -> dict:
+        row = {
+            "mean_speed": speed,
+            "share_below_slow_speed": 0.0,
+            "slow_speed": 10.0,
+            "start_speed": 25.0,  # fmt: skip
+            "distance_km_per_episode": 0.3,
+            "distance_km": 3.0,
+            "episodes": 10,
+            "weighted": False,
+        }
+        crash = {"value": 0.1, "low": 0.05, "high": 0.2}
+        return {"by_aggressiveness": {"over": {"crash_probability": crash}}, "progress": {"cut-in": row}}
+
+    documents = {"idm": document(20.0), "slow": document(2.8), "fine": document(12.0)}
+    apply_progress_floor(documents)
+    assert [documents[n]["comparable"] for n in documents] == [True, False, True]
+    assert documents["slow"]["progress"]["cut-in"]["floor_speed"] == pytest.approx(10.0)
+    table = comparison_table(documents)
+    assert "0.10 [0.05, 0.20] (not comparable)" in table and "**not comparable**" in table
+    assert "| mean speed (m/s), cut-in | 20.0 | 2.8 | 12.0 |" in table
+    alone = {"slow": document(2.8)}  # no idm in the run: half the starting speed
+    apply_progress_floor(alone)
+    assert alone["slow"]["progress"]["cut-in"]["floor_speed"] == pytest.approx(12.5)
+    assert not alone["slow"]["comparable"]

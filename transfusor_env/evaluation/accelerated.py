@@ -74,6 +74,7 @@ __all__ = [
     "danger_score",
     "effective_sample_size",
     "failure_list",
+    "final_stage",
     "wilson",
 ]
 
@@ -113,14 +114,15 @@ def danger_score(outcome: Mapping) -> float:
 
     A crash scores :data:`CRASH_SCORE`; otherwise 1 / (1 + minimum TTC) (0 when never on a
     collision course) plus 0.01 / (1 + minimum gap), which orders the many episodes that share an
-    infinite TTC by how close they came.
+    infinite TTC by how close they came. A negative minimum gap is an ego that drove past the
+    cutter before it moved over (much slower cutters): no near miss, no gap term.
     """
     if outcome["crashed"]:
         return CRASH_SCORE
     ttc = outcome.get("min_ttc")
     ttc = math.inf if ttc is None else float(ttc)
     gap = outcome.get("min_gap")
-    gap = math.inf if gap is None else max(float(gap), 0.0)
+    gap = math.inf if gap is None or gap < 0 else float(gap)
     return (0.0 if math.isinf(ttc) else 1.0 / (1.0 + max(ttc, 0.0))) + (
         0.0 if math.isinf(gap) else 0.01 / (1.0 + gap)
     )
@@ -545,16 +547,12 @@ def summary(estimate: Estimate, exposure: CutInExposure, failures: int = MAX_FAI
     }
 
 
-def weighted_progress(estimate: Estimate) -> dict | None:
-    """Naturalistic progress (mean speed, share of time slow, km per episode) of the final stage.
+def final_stage(estimate: Estimate) -> tuple[list[dict], np.ndarray]:
+    """The final stage's episode outcomes and their weights p/q (crude Monte Carlo: all 1).
 
-    Self-normalised importance weights p/q turn the proposal's episodes into naturalistic means
-    (consistent, not unbiased); None where the outcomes carry no progress.
+    Averages of any outcome with these weights, self-normalised, are naturalistic means
+    (consistent, not unbiased): the stress test's progress of the naturalistic suite.
     """
-    final = [r for r in estimate.records if r["stage"] == estimate.stages[-1]["stage"]]
-    if not final or "mean_speed" not in final[0]["outcome"]:
-        return None
-    w = np.exp(np.array([r["log_p"] - r["log_q"] for r in final]))
-    keys = [k for k in ("mean_speed", "share_below_slow_speed", "distance_km", "start_speed")
-            if k in final[0]["outcome"]]  # fmt: skip
-    return {k: float(np.average([r["outcome"][k] for r in final], weights=w)) for k in keys}
+    last = estimate.stages[-1]["stage"]
+    final = [r for r in estimate.records if r["stage"] == last]
+    return [r["outcome"] for r in final], np.exp(np.array([r["log_p"] - r["log_q"] for r in final]))
