@@ -409,7 +409,9 @@ def progress(episodes: Sequence[dict], weights: Sequence[float] | None = None) -
     """
     weights = None if weights is None else np.asarray(weights, dtype=np.float64)
 
-    def mean(key: str) -> float:
+    def mean(key: str) -> float | None:  # None where an outcome lacks the key (a stand-in runner's)
+        if not episodes or any(key not in e for e in episodes):
+            return None
         return float(np.average([e[key] for e in episodes], weights=weights))
 
     return {
@@ -418,7 +420,7 @@ def progress(episodes: Sequence[dict], weights: Sequence[float] | None = None) -
         "share_below_slow_speed": mean("share_below_slow_speed"),
         "slow_speed": SLOW_SPEED,
         "distance_km_per_episode": mean("distance_km"),
-        "distance_km": float(sum(e["distance_km"] for e in episodes)),
+        "distance_km": float(sum(e.get("distance_km", 0.0) for e in episodes)),
         "start_speed": mean("start_speed"),
         "weighted": weights is not None,
     }
@@ -435,13 +437,19 @@ def apply_progress_floor(documents: dict[str, dict]) -> None:
     reference = documents.get("idm", {}).get("progress", {})
     for document in documents.values():
         for suite, row in document.get("progress", {}).items():
-            if suite in reference:
+            if suite in reference and reference[suite]["mean_speed"] is not None:
                 row["floor_speed"] = PROGRESS_FLOOR * reference[suite]["mean_speed"]
                 row["floor_from"] = f"{PROGRESS_FLOOR:g} x idm's mean speed"
-            else:
+            elif row["start_speed"] is not None:
                 row["floor_speed"] = PROGRESS_FLOOR * row["start_speed"]
                 row["floor_from"] = f"{PROGRESS_FLOOR:g} x the mean starting speed"
-            row["comparable"] = bool(row["mean_speed"] >= row["floor_speed"])
+            else:  # outcomes without speeds: nothing to judge, nothing flagged
+                row["floor_speed"], row["floor_from"] = None, "unknown"
+            row["comparable"] = (
+                row["floor_speed"] is None
+                or row["mean_speed"] is None
+                or row["mean_speed"] >= row["floor_speed"]
+            )
         document["comparable"] = all(row["comparable"] for row in document.get("progress", {}).values())
 
 
@@ -491,6 +499,13 @@ def _interval(p: dict) -> str:
     return f"{p['value']:.2f} [{p['low']:.2f}, {p['high']:.2f}]"
 
 
+def _shown(show: Callable[[dict], str], row: dict | None) -> str:
+    try:
+        return show(row) if row else "n/a"
+    except (TypeError, KeyError):  # a value that is None or missing (outcomes without it, no floor)
+        return "n/a"
+
+
 def _probability(p: dict) -> str:
     # Two decimals hide a naturalistic probability of 1e-3: three significant digits below 0.01.
     return _interval(p) if p["high"] >= 0.01 else f"{p['value']:.2g} [{p['low']:.2g}, {p['high']:.2g}]"
@@ -537,6 +552,8 @@ def markdown_tables(name: str, document: dict) -> str:
             )
         lines.append("")
     for suite, row in document.get("progress", {}).items():
+        if row["mean_speed"] is None or row["share_below_slow_speed"] is None:
+            continue
         flag = ""
         if not row.get("comparable", True):
             flag = f"; NOT COMPARABLE: below the progress floor {row['floor_speed']:.1f} m/s"
@@ -590,9 +607,9 @@ def comparison_table(documents: dict[str, dict]) -> str:
              lambda r: f"{100 * r['share_below_slow_speed']:.0f} %"),
             (f"distance per episode (km), {suite}", lambda r: f"{r['distance_km_per_episode']:.3f}"),
             (f"progress floor (m/s), {suite}", lambda r: f"{r['floor_speed']:.1f} "
-             + ("ok" if r["comparable"] else "**not comparable**") if "floor_speed" in r else "n/a"),
+             + ("ok" if r["comparable"] else "**not comparable**")),
         ):  # fmt: skip
-            lines.append(f"| {title} | " + " | ".join(show(r) if r else "n/a" for r in rows_of) + " |")
+            lines.append(f"| {title} | " + " | ".join(_shown(show, r) for r in rows_of) + " |")
     medians = [documents[n].get("by_aggressiveness") for n in names]
     if any(medians):
         for level in LEVELS:

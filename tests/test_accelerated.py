@@ -273,7 +273,10 @@ def test_a_policy_below_the_progress_floor_is_not_comparable():
             "weighted": False,
         }
         crash = {"value": 0.1, "low": 0.05, "high": 0.2}
-        return {"by_aggressiveness": {"over": {"crash_probability": crash}}, "progress": {"cut-in": row}}
+        return {
+            "by_aggressiveness": {"over": {"crash_probability": crash, "min_ttc": {"0.5": 1.0}}},
+            "progress": {"cut-in": row},
+        }
 
     documents = {"idm": document(20.0), "slow": document(2.8), "fine": document(12.0)}
     apply_progress_floor(documents)
