@@ -9,6 +9,10 @@ face the same limits as a learned policy:
   whose tracking gives IDM's acceleration (target = speed + acceleration x the controller's time
   constant), one step of the target-speed grid at a time; it never changes lanes.
 - ``constant``: keeps its lane and target speed (always IDLE): the floor a policy must beat.
+- ``idm_cautious``: ``idm`` with a 3 s time headway (TrafficVehicle's is 1.5 s) and a harder
+  comfortable deceleration (-6 m/s^2): it brakes earlier and harder for a cutter, the safe driver
+  the accelerated evaluation's efficiency target needs (a crash probability per naturalistic cut-in
+  of 1e-3 or less; benchmarks/bench_accelerated.py measures it).
 """
 
 from __future__ import annotations
@@ -20,7 +24,9 @@ from highway_env.vehicle.controller import ControlledVehicle
 
 from transfusor_env.envs.vehicles import TrafficVehicle
 
-REFERENCE_DRIVERS: tuple[str, ...] = ("idm", "constant")
+REFERENCE_DRIVERS: tuple[str, ...] = ("idm", "constant", "idm_cautious")
+CAUTIOUS_TIME_HEADWAY = 3.0  # s
+CAUTIOUS_COMFORT_DECELERATION = -6.0  # m/s^2
 
 
 def _meta_action(env: gym.Env) -> DiscreteMetaAction:
@@ -52,9 +58,18 @@ class IDMDriver:
     :param env: the environment it drives in (its ego is read from ``env.unwrapped.vehicle``)
     :param desired_speed: IDM's desired speed in m/s; None: the ego's speed at the first decision
         of each episode
+    :param time_headway: IDM's desired time headway in s; None: TrafficVehicle's
+    :param comfort_deceleration: IDM's comfortable deceleration (negative) in m/s^2; None: TrafficVehicle's
     """
 
-    def __init__(self, env: gym.Env, desired_speed: float | None = None) -> None:
+    def __init__(
+        self,
+        env: gym.Env,
+        desired_speed: float | None = None,
+        time_headway: float | None = None,
+        comfort_deceleration: float | None = None,
+    ) -> None:
+        self.time_headway, self.comfort_deceleration = time_headway, comfort_deceleration
         self.env = env.unwrapped
         indexes = _meta_action(env).actions_indexes
         self.idle, self.faster, self.slower = indexes["IDLE"], indexes["FASTER"], indexes["SLOWER"]
@@ -75,6 +90,10 @@ class IDMDriver:
         front, _ = road.neighbour_vehicles(ego, ego.lane_index)
         model = TrafficVehicle(road, ego.position, ego.heading, ego.speed, target_speed=self._desired(ego))
         model.LENGTH, model.WIDTH = ego.LENGTH, ego.WIDTH
+        if self.time_headway is not None:
+            model.TIME_WANTED = self.time_headway
+        if self.comfort_deceleration is not None:
+            model.COMFORT_ACC_MIN = self.comfort_deceleration
         return float(np.clip(model.acceleration(model, front), -model.ACC_MAX, model.ACC_MAX))
 
     def __call__(self, observation: np.ndarray) -> int:
@@ -94,4 +113,8 @@ def reference_driver(name: str, env: gym.Env):
         return IDMDriver(env)
     if name == "constant":
         return ConstantDriver(env)
+    if name == "idm_cautious":
+        return IDMDriver(
+            env, time_headway=CAUTIOUS_TIME_HEADWAY, comfort_deceleration=CAUTIOUS_COMFORT_DECELERATION
+        )
     raise ValueError(f"unknown reference driver {name!r}; valid: {', '.join(REFERENCE_DRIVERS)}")

@@ -1,0 +1,145 @@
+"""Accelerated evaluation against crude Monte Carlo: unbiasedness, efficiency, acceleration, wall time.
+
+For every policy: one crude Monte Carlo run of ``--crude-budget`` naturalistic episodes (the
+reference), then ``--repetitions`` independent adaptive (cross-entropy importance sampling) runs
+of ``--budget`` episodes each, seeds apart. Reports per policy the crude estimate with its Wilson
+interval, in how many repetitions the adaptive 95 % interval covers the crude estimate, the
+adaptive estimates' mean, their relative half-widths and acceleration factors (median), and the
+wall time of each. Prints one JSON document (and writes it to --out).
+
+Usage: python benchmarks/bench_accelerated.py [--policy P ...] [--budget N] [--crude-budget M]
+       [--repetitions R] [--workers W] [--exposure FILE] [--out FILE] [--quick]
+
+Targets (issue 22; 2 cores):
+- unbiased: for ``constant``, ``idm`` and a policy with p near 1e-2, the adaptive interval covers the
+  crude estimate (tight: thousands of episodes) in at least 9 of 10 repetitions;
+- efficient: for a driver with p <= 1e-3 (``idm_cautious``, agents/reference_drivers.py), a relative
+  95 % half-width of at most 30 % at an acceleration factor of at least 100 (aim 1,000);
+- the acceleration factor of every shipped policy and reference driver;
+- the naturalistic suite of one policy (``--budget``, default 600) in at most 10 minutes.
+
+``--quick`` (2 repetitions of 60 episodes against 200 crude ones, constant and idm) checks that the
+script runs; its numbers are no measurement. Crude Monte Carlo for p = 1e-3 to a relative
+half-width of 30 % needs about 43,000 episodes (10 hours on 2 cores): where the crude run is not
+that tight, the coverage column compares against a loose reference, and says so (crude_relative_half_width).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from agents.policy_io import shipped_policies
+from agents.reference_drivers import REFERENCE_DRIVERS
+from agents.stress_test import _pool, policy_names, pool_runner
+from transfusor_env.evaluation.accelerated import (
+    acceleration_factor,
+    adaptive_importance_sampling,
+    crude_monte_carlo,
+)
+from transfusor_env.evaluation.exposure import load_exposure
+
+UNBIASED_COVERAGE = 9  # of 10 repetitions
+EFFICIENT_HALF_WIDTH = 0.3
+EFFICIENT_FACTOR = 100
+SUITE_TARGET_S = 600
+
+
+def run(
+    policies: list[str],
+    budget: int,
+    crude_budget: int,
+    repetitions: int,
+    workers: int,
+    exposure_path: str | None,
+) -> dict:
+    exposure = load_exposure(exposure_path)
+    names = policy_names(policies)
+    results = {}
+    total = len(names) * (crude_budget + repetitions * budget)
+    with _pool("local", workers, {}, None) as pool, tqdm(total=total, file=sys.stderr, unit="ep") as bar:
+        for name, policy in names.items():
+            runner = pool_runner(pool, policy, bar, workers)
+            started = time.perf_counter()
+            crude = crude_monte_carlo(exposure, runner, crude_budget, seed=10_000_000)
+            crude_s = time.perf_counter() - started
+            runs = []
+            for repetition in range(repetitions):
+                started = time.perf_counter()
+                estimate = adaptive_importance_sampling(
+                    exposure, runner, budget, seed=1_000_000 * (repetition + 1)
+                )
+                runs.append({
+                    "value": estimate.value, "low": estimate.low, "high": estimate.high,
+                    "episodes": estimate.episodes, "relative_half_width": estimate.relative_half_width,
+                    "acceleration_factor": acceleration_factor(estimate),
+                    "effective_sample_size": estimate.effective_sample_size, "crashes": estimate.crashes,
+                    "wall_s": round(time.perf_counter() - started, 1),
+                })  # fmt: skip
+            covered = sum(r["low"] <= crude.value <= r["high"] for r in runs)
+            factors = [r["acceleration_factor"] for r in runs if r["acceleration_factor"] is not None]
+            widths = [r["relative_half_width"] for r in runs if np.isfinite(r["relative_half_width"])]
+            results[name] = {
+                "crude": {**crude.interval, "episodes": crude.episodes, "crashes": crude.crashes,
+                          "relative_half_width": crude.relative_half_width, "wall_s": round(crude_s, 1)},
+                "adaptive": runs,
+                "covered": f"{covered} of {repetitions}",
+                "mean_adaptive": float(np.mean([r["value"] for r in runs])),
+                "median_relative_half_width": float(np.median(widths)) if widths else None,
+                "median_acceleration_factor": float(np.median(factors)) if factors else None,
+                "median_wall_s": float(np.median([r["wall_s"] for r in runs])),
+            }  # fmt: skip
+            print(f"{name}: {json.dumps(results[name]['crude'])} covered {results[name]['covered']}, "
+                  f"factor {results[name]['median_acceleration_factor']}", file=sys.stderr)  # fmt: skip
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policy", action="append", default=None,
+                        help="default: every reference driver and shipped policy")  # fmt: skip
+    parser.add_argument("--budget", type=int, default=600, help="episodes per adaptive run")
+    parser.add_argument("--crude-budget", type=int, default=5000, help="episodes of the crude reference")
+    parser.add_argument("--repetitions", type=int, default=10)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--exposure", default=None, help="exposure JSON (default: the shipped one)")
+    parser.add_argument("--out", default=None, help="also write the JSON here")
+    parser.add_argument("--quick", action="store_true", help="a smoke run: its numbers are no measurement")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.policy = args.policy or ["constant", "idm"]
+        args.budget, args.crude_budget, args.repetitions = 60, 200, 2
+    policies = args.policy or [*REFERENCE_DRIVERS, *shipped_policies()]
+    started = time.perf_counter()
+    results = run(policies, args.budget, args.crude_budget, args.repetitions, args.workers, args.exposure)
+    document = {
+        "command": " ".join(["python benchmarks/bench_accelerated.py", *(argv or sys.argv[1:])]),
+        "machine": {"python": platform.python_version(), "workers": args.workers},
+        "quick": args.quick,
+        "budget": args.budget,
+        "crude_budget": args.crude_budget,
+        "repetitions": args.repetitions,
+        "targets": {
+            "unbiased_coverage": f"{UNBIASED_COVERAGE} of 10",
+            "efficient": f"half-width <= {EFFICIENT_HALF_WIDTH}, factor >= {EFFICIENT_FACTOR}, p <= 1e-3",
+            "suite_wall_s": SUITE_TARGET_S,
+        },
+        "policies": results,
+        "wall_s": round(time.perf_counter() - started, 1),
+    }
+    text = json.dumps(document, indent=2, default=lambda v: None)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
