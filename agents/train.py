@@ -768,9 +768,9 @@ def train(
             f"{source}: policy must be 'MlpPolicy' (policies are saved as MLPs), got {hyper['policy']!r}"
         )
     if timesteps is None:
-        timesteps = check_count(
-            int(hyper.get("n_timesteps", 0)), f"{source}: n_timesteps", 1, MAX_TRAINING_TIMESTEPS
-        )
+        planned = hyper.get("n_timesteps")  # rl-zoo3 files write it as a float: !!float 2e4
+        planned = int(planned) if isinstance(planned, float) and planned.is_integer() else planned
+        timesteps = check_count(planned, f"{source}: n_timesteps", 1, MAX_TRAINING_TIMESTEPS)
     env_kwargs = hyper.get("env_kwargs") or {}
     if not isinstance(env_kwargs, dict) or not isinstance(env_kwargs.get("config", {}), dict):
         raise ValueError(f"{source}: env_kwargs must be a mapping with a config mapping, got {env_kwargs!r}")
