@@ -79,6 +79,21 @@ def test_a_known_cut_in_is_found_with_its_exact_gap_and_speeds(tmp_path):
     assert events.total_km == pytest.approx((25 + 30 + 30 + 25) * 299 / 25 / 1000, rel=1e-3)
 
 
+def test_a_follower_entering_the_view_after_the_onset_is_traced_back_to_it(tmp_path):
+    tracked = find_cut_ins(_recording(tmp_path / "tracked"))
+    onset, cbt = int(tracked.frame[0]), int(tracked.cbt_frame[0])
+    first = (onset + cbt) // 2  # the follower is first seen between the onset and the CBT
+    changer = vehicle_track(1, logistic_lane_change(FRAMES, 150, 4.0, 4.0), UPPER, 10.5, speed=25.0)
+    follower = vehicle_track(2, np.zeros(FRAMES - first + 1), UPPER, 14.5, speed=30.0, first_frame=first)
+    follower["x"] += 40.0 - 30.0 * (first - 1) / 25.0  # on the same line as in _recording
+    write_test_recording(tmp_path / "late", [changer, follower])
+    late = find_cut_ins(tmp_path / "late")
+    assert late.extrapolated.tolist() == [True] and tracked.extrapolated.tolist() == [False]
+    assert late.frame.tolist() == [onset] and late.follower_id.tolist() == [2]
+    assert late.gap[0] == pytest.approx(tracked.gap[0], abs=0.02)
+    assert late.relative_speed[0] == pytest.approx(-5.0, abs=1e-6)
+
+
 def test_a_lane_change_into_an_empty_lane_is_no_cut_in(tmp_path):
     _recording(tmp_path, with_follower=False)
     with pytest.warns(UserWarning, match="no cut-in"):

@@ -692,7 +692,10 @@ def exposure_from_corpus(
     else:
         folder = Path(highd)
         source = {"corpus": str(highd)}
+    import sklearn
+
     events = find_cut_ins(folder)
+    source["versions"] = {"numpy": np.__version__, "scikit-learn": sklearn.__version__}
     source["command"] = "transfusor exposure" + ("" if highd is None else f" --highd {highd}")
     source["counts_found"] = events.counts()
     source["extrapolated_followers"] = int(np.sum(events.extrapolated))
