@@ -24,7 +24,10 @@ from highway_env.vehicle.controller import ControlledVehicle
 
 from transfusor_env.envs.vehicles import TrafficVehicle
 
-REFERENCE_DRIVERS: tuple[str, ...] = ("idm", "constant", "idm_cautious")
+REFERENCE_DRIVERS: tuple[str, ...] = ("idm", "constant")
+# Drivers for the accelerated evaluation's targets, usable as policies too (not the benchmark's floor).
+SAFE_DRIVERS: tuple[str, ...] = ("idm_cautious",)
+DRIVERS: tuple[str, ...] = (*REFERENCE_DRIVERS, *SAFE_DRIVERS)
 CAUTIOUS_TIME_HEADWAY = 3.0  # s
 CAUTIOUS_COMFORT_DECELERATION = -6.0  # m/s^2
 
@@ -108,7 +111,7 @@ class IDMDriver:
 
 
 def reference_driver(name: str, env: gym.Env):
-    """The reference driver ``name`` ('idm' or 'constant') on ``env``: a callable observation -> action."""
+    """The driver ``name`` (one of DRIVERS) on ``env``: a callable observation -> action."""
     if name == "idm":
         return IDMDriver(env)
     if name == "constant":
@@ -117,4 +120,4 @@ def reference_driver(name: str, env: gym.Env):
         return IDMDriver(
             env, time_headway=CAUTIOUS_TIME_HEADWAY, comfort_deceleration=CAUTIOUS_COMFORT_DECELERATION
         )
-    raise ValueError(f"unknown reference driver {name!r}; valid: {', '.join(REFERENCE_DRIVERS)}")
+    raise ValueError(f"unknown reference driver {name!r}; valid: {', '.join(DRIVERS)}")

@@ -1,7 +1,8 @@
 """The cut-in benchmark: ego policies against controlled cut-ins of every label, counted per event.
 
-    python -m agents.stress_test --policy P [--policy Q ...] [--suite cut-in|plain|all]
-        [--episodes N] [--plain-episodes M] [--json] [--out DIR] [--video] [--backend local|ray]
+    python -m agents.stress_test --policy P [--policy Q ...] [--suite cut-in|plain|all|naturalistic]
+        [--episodes N] [--plain-episodes M] [--budget B] [--method adaptive|crude] [--exposure FILE]
+        [--json] [--out DIR] [--video] [--backend local|ray]
 
 ``cut-in`` (the default) runs TransfusorCutIn-v0 over a grid of bumper gaps x relative speeds
 (cutter minus ego, at the start of the cutter's lateral movement) x the 12 labels and
@@ -12,7 +13,16 @@ estimate that weights the cells by how often each kind of cut-in happens in Tran
 default traffic (importance sampling), per cut-in and per driven kilometre, with NADE's
 acceleration factor. ``plain`` runs highway-fast-v0's traffic (its scenes, on the accelerated
 core), N episodes, with the benchmark's action space and frequencies: crash probability and mean
-speed.
+speed. ``naturalistic`` draws the cut-ins (label, gap, relative speed and the ego's speed) from the
+naturalistic exposure (transfusor_env/evaluation/exposure.py) and estimates each policy's crash
+probability per naturalistic cut-in and per km with its 95 % interval, by cross-entropy importance
+sampling (``--method adaptive``, B episodes in all stages) or crude Monte Carlo (transfusor_env/
+evaluation/accelerated.py), with the acceleration factor, the effective sample size and the failures
+it found, most naturalistic first, each with the ``cut_in_scenario`` and seed that replay it. (The
+grid suite's ``naturalistic`` estimate, the grid's cells weighted by the measured cut-ins, stays as
+it was.) Every suite reports each policy's progress beside its crash rate: mean speed, share of time
+below SLOW_SPEED, distance; a policy slower than PROGRESS_FLOOR of idm's mean speed is marked "not
+comparable" in the comparison table (see :func:`apply_progress_floor`).
 
 A policy is a policy folder, a shipped policy name, or a reference driver (``idm``, ``constant``).
 Every policy meets the same episodes: episode k of cell i has seed + 1000 i + k. Episodes run in
@@ -45,7 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.reference_drivers import REFERENCE_DRIVERS
+from agents.reference_drivers import DRIVERS, REFERENCE_DRIVERS, SAFE_DRIVERS
 from transfusor_env.envs.cut_in import (
     BENCHMARK_EGO,
     BENCHMARK_GAPS,
@@ -169,7 +179,7 @@ def make_actor(policy: str, env) -> Callable[[np.ndarray], int]:
     from agents.policy_io import load_policy, predict
     from agents.reference_drivers import reference_driver
 
-    if policy in REFERENCE_DRIVERS:
+    if policy in DRIVERS:
         return reference_driver(policy, env)
     model = load_policy(policy, env)
     return lambda observation: predict(model, observation)
@@ -687,12 +697,14 @@ def resolve_policy_name(policy: str | Path) -> str:
     """A reference driver name as it is, or a checked policy folder (shipped names resolve)."""
     from agents.policy_io import read_policy_config, resolve_policy
 
-    if str(policy) in REFERENCE_DRIVERS:
+    if str(policy) in DRIVERS:
         return str(policy)
     try:
         folder = resolve_policy(policy)
     except FileNotFoundError as error:
-        raise FileNotFoundError(f"{error}, nor a reference driver ({', '.join(REFERENCE_DRIVERS)})") from None
+        raise FileNotFoundError(
+            f"{error}, nor a reference driver ({', '.join(REFERENCE_DRIVERS)}) or {', '.join(SAFE_DRIVERS)}"
+        ) from None
     read_policy_config(folder)  # a missing or foreign policy fails here, before any worker starts
     return str(folder)
 
@@ -794,7 +806,7 @@ def policy_names(policies: Sequence[str | Path]) -> dict[str, str]:
                 f"{_option('policies')} names one policy twice: {policy!s}{both}; give each policy once"
             )
         given[resolved] = policy
-    parts = {p: (p,) if p in REFERENCE_DRIVERS else Path(os.path.normpath(p)).parts[1:] for p in given}
+    parts = {p: (p,) if p in DRIVERS else Path(os.path.normpath(p)).parts[1:] for p in given}
     depth = dict.fromkeys(given, 1)
 
     def name(policy: str) -> str:
@@ -865,7 +877,7 @@ def _check_out(out: Path, names: dict[str, str]) -> bool:
                 f"--out {out} holds a previous stress test, which would be moved aside, but it is the "
                 "working folder or holds it; choose another --out"
             )
-        inside = [policy for policy in names.values() if policy not in REFERENCE_DRIVERS
+        inside = [policy for policy in names.values() if policy not in DRIVERS
                   and _is_within(out.resolve(), Path(policy).resolve())]  # fmt: skip
         if inside:  # the videos, recorded after the move, would find the policy gone
             raise ValueError(
@@ -911,6 +923,7 @@ def stress_test(
     budget: int = DEFAULT_BUDGET,
     method: str = "adaptive",
     exposure: str | Path | None = None,
+    export_failures: int = 0,
 ) -> dict:
     """Run the benchmark for every policy; write the outputs into ``out``; return the JSON document.
 
@@ -943,6 +956,9 @@ def stress_test(
         sampling) or 'crude' (crude Monte Carlo); transfusor_env/evaluation/accelerated.py
     :param exposure: the naturalistic cut-in exposure JSON of the naturalistic suite (default: the
         shipped one, transfusor_env/envs/cut_in_exposure.json)
+    :param export_failures: the naturalistic suite writes each policy's first this many failures as
+        OpenSCENARIO (transfusor_env/export/openscenario.py) into out/<policy>/openscenario, their
+        ``openscenario`` the .xosc's path relative to ``out``; 0: none (``openscenario`` null)
     :raises ValueError: for a bad argument or output folder
     :raises FolderBusyError: when another stress test or training writes ``out``
     """
@@ -989,6 +1005,13 @@ def stress_test(
                 f"no naturalistic cut-in exposure at {exposure_path}: write one with `transfusor exposure "
                 "--out FILE` and pass it (--exposure FILE)"
             ) from None
+    _check_count(export_failures, "export_failures", MAX_STRESS_TEST_EPISODES, low=0)
+    if export_failures and out is None:
+        raise ValueError("export_failures (--export-failures) writes into --out: give one")
+    if export_failures:
+        from transfusor_env.export.openscenario import _xosc
+
+        _xosc()  # the optional extra is missing: say so before any episode runs
     if out is not None:
         out = Path(os.path.abspath(out))
         if not out.name:  # the run folder's lock lies beside it, in its parent
@@ -1002,9 +1025,15 @@ def stress_test(
                 resolved, natural, exposure_path, budget, method, seed, workers, backend, env_overrides,
                 address, progress,
             )  # fmt: skip
+            if out is not None and previous:  # the exports go into the new run's folder
+                print(f"agents.stress_test: the previous stress test in {out} is now {move_aside(out)}",
+                      file=sys.stderr)  # fmt: skip
+                previous = False
+            if export_failures:
+                _export_failures(out, document, resolved, export_failures, env_overrides)
             document["timing"]["wall_s"] = round(time.perf_counter() - started, 1)
-            document, by_policy = _finite(document), {}
-            _write_results(out, document, by_policy, resolved, False, seed, previous)
+            document = _finite(document)
+            _write_results(out, document, {}, resolved, False, seed, previous)
             return document
         results: list[dict] = [{}] * total
         tasks = enumerate(_tasks(resolved.values(), suite, cells, episodes, plain_episodes, seed))
@@ -1053,6 +1082,21 @@ def _write_results(
     except OSError as error:  # a full disk: name the folder, not a temporary file in it
         message = f"writing the results into {out} failed: {error.strerror or error}"
         raise OSError(error.errno, message) from error
+
+
+def _export_failures(out: Path, document: dict, resolved: dict, count: int, env_overrides: dict) -> None:
+    """Each policy's first ``count`` failures as OpenSCENARIO + OpenDRIVE, replayed with the policy."""
+    from transfusor_env.export.openscenario import export_cut_in
+
+    _init_worker(env_overrides)  # make_actor's torch threads, as in the pool
+    for name, policy in resolved.items():
+        folder = out.joinpath(*name.split("/")) / "openscenario"
+        for failure in document["policies"][name]["naturalistic"]["failures"][:count]:
+            path = export_cut_in(
+                failure["cut_in_scenario"], failure["seed"], folder, env_config=env_overrides or None,
+                make_actor=lambda env, policy=policy: make_actor(policy, env),
+            )  # fmt: skip
+            failure["openscenario"] = str(Path(path).relative_to(out))
 
 
 def _naturalistic_suite(
@@ -1143,7 +1187,7 @@ def _record_videos(out: Path, resolved: dict, grid: dict, seed: int) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m agents.stress_test", description=__doc__.splitlines()[0])
-    drivers = ", ".join(REFERENCE_DRIVERS)
+    drivers = ", ".join(DRIVERS)
     parser.add_argument(
         "--policy", required=True, action="append",
         help=f"policy folder, shipped name or reference driver ({drivers}); repeat to compare",
@@ -1181,6 +1225,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--exposure", default=None,
                         help="naturalistic cut-in exposure JSON (default: the shipped one; "
                              "`transfusor exposure --out FILE` writes one)")  # fmt: skip
+    parser.add_argument("--export-failures", type=int, default=0,
+                        help="naturalistic suite: write each policy's first N failures as OpenSCENARIO "
+                             "into OUT/<policy>/openscenario (the export extra; default 0)")  # fmt: skip
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     parser.add_argument("--json", action="store_true", help="print the JSON document on stdout")
     args = parser.parse_args(argv)
@@ -1189,7 +1236,7 @@ def main(argv: list[str] | None = None) -> int:
             args.policy, args.suite, args.episodes, args.out, args.seed, args.workers, args.gaps,
             args.relative_speeds, args.labels, args.video, not args.no_progress, backend=args.backend,
             address=args.address, plain_episodes=args.plain_episodes, budget=args.budget,
-            method=args.method, exposure=args.exposure,
+            method=args.method, exposure=args.exposure, export_failures=args.export_failures,
         )  # fmt: skip
     except (ValueError, OSError, ImportError, FolderBusyError) as error:
         # OSError: a full disk or a folder that became unwritable while the episodes ran.

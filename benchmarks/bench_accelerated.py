@@ -37,7 +37,7 @@ import numpy as np
 from tqdm import tqdm
 
 from agents.policy_io import shipped_policies
-from agents.reference_drivers import REFERENCE_DRIVERS
+from agents.reference_drivers import DRIVERS
 from agents.stress_test import _pool, policy_names, pool_runner
 from transfusor_env.evaluation.accelerated import (
     acceleration_factor,
@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.quick:
         args.policy = args.policy or ["constant", "idm"]
         args.budget, args.crude_budget, args.repetitions = 60, 200, 2
-    policies = args.policy or [*REFERENCE_DRIVERS, *shipped_policies()]
+    policies = args.policy or [*DRIVERS, *shipped_policies()]
     started = time.perf_counter()
     results = run(policies, args.budget, args.crude_budget, args.repetitions, args.workers, args.exposure)
     document = {

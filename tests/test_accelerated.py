@@ -7,6 +7,7 @@ The stress test's naturalistic suite and the replay of its failures run real epi
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 
@@ -231,7 +232,11 @@ def test_the_naturalistic_suite_reports_the_estimate_and_failures_that_replay(tm
     out = tmp_path / "out"
     argv = ["--policy", "constant", "--suite", "naturalistic", "--budget", "20", "--exposure", exposure,
             "--workers", "1", "--out", str(out), "--no-progress", "--json"]  # fmt: skip
-    assert main(argv) == 0
+    # The OpenSCENARIO export (transfusor_env/export, the optional extra) fills the first failure's slot.
+    export = all(
+        importlib.util.find_spec(m) for m in ("transfusor_env.export.openscenario", "scenariogeneration")
+    )
+    assert main([*argv, "--export-failures", "1"] if export else argv) == 0
     document = json.loads((out / "stress_test.json").read_text())
     natural = document["policies"]["constant"]["naturalistic"]
     p = natural["crash_probability_per_cut_in"]
@@ -243,7 +248,9 @@ def test_the_naturalistic_suite_reports_the_estimate_and_failures_that_replay(tm
     assert progress["mean_speed"] > 0 and "comparable" in progress
     assert "naturalistic" in (out / "comparison.md").read_text()
     failures = natural["failures"]
-    assert failures and all(f["openscenario"] is None for f in failures)
+    assert failures and all(f["openscenario"] is None for f in failures[1 if export else 0 :])
+    if export:
+        assert failures[0]["openscenario"].endswith(".xosc") and (out / failures[0]["openscenario"]).is_file()
     # The first (most naturalistic) failure replays: the same crash from the scenario and seed alone.
     failure = failures[0]
     env = gym.make("TransfusorCutIn-v0", config={"cut_in_scenario": failure["cut_in_scenario"]})
