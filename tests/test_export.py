@@ -176,3 +176,28 @@ def test_an_external_ego_has_its_initial_state_only(failure, tmp_path):
 def test_bad_export_arguments_are_refused(failure, tmp_path, kwargs, message):
     with pytest.raises(ValueError, match=message):
         write_openscenario(failure, tmp_path, **{"name": "x", **kwargs})
+
+
+def test_the_command_line_exports_a_failure_record(failure, tmp_path, capsys):
+    from transfusor_env.cli import main
+
+    record = {"cut_in_scenario": failure.metadata["cut_in_scenario"], "seed": SEED}
+    (tmp_path / "failure.json").write_text(json.dumps(record))
+    out = tmp_path / "out"
+    argv = ["export-scenario", "--scenario", str(tmp_path / "failure.json"), "--out", str(out)]
+    assert main([*argv, "--policy", "constant", "--osc-version", "1.3", "--name", "failure"]) == 0
+    assert f"openscenario: {out / 'failure.xosc'}" in capsys.readouterr().out
+    assert schema_errors(out / "failure.xosc") == [] and schema_errors(out / "failure.xodr") == []
+    parameters = {
+        p.get("name"): p.get("value")
+        for p in ET.parse(out / "failure.xosc").getroot().iter("ParameterDeclaration")
+    }
+    assert parameters["Crashed"] == "true"
+    assert main(["export-scenario", "--scenario", json.dumps(FAILURE), "--out", str(out)]) == 2
+    assert "--seed is needed" in capsys.readouterr().err
+    assert (
+        main(["export-scenario", "--scenario", json.dumps(FAILURE), "--seed", "-1", "--out", str(out)]) == 2
+    )
+    bad = {**FAILURE, "trajectory": [[1.0, 2.0]]}
+    assert main(["export-scenario", "--scenario", json.dumps(bad), "--seed", "0", "--out", str(out)]) == 2
+    assert "trajectory" in capsys.readouterr().err

@@ -1,4 +1,5 @@
-"""The `transfusor` command line: synth | extract | stats | train | sample | evaluate | figures | exposure."""
+"""The `transfusor` command line: synth | extract | stats | train | sample | evaluate | figures | exposure |
+export-scenario."""
 
 from __future__ import annotations
 
@@ -498,6 +499,72 @@ def _run_exposure(args: argparse.Namespace) -> int:
     return run(args)
 
 
+def _add_export_scenario(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "export-scenario",
+        help="write a TransfusorCutIn-v0 episode (e.g. a stress test failure) as OpenSCENARIO + OpenDRIVE",
+    )
+    parser.add_argument(
+        "--scenario", required=True,
+        help="config['cut_in_scenario'] as JSON text or a JSON file; a failure record of the stress test "
+        '({"cut_in_scenario": ..., "seed": ...}) too',
+    )  # fmt: skip
+    parser.add_argument("--seed", type=int, default=None, help="the reset's seed (default: the record's)")
+    parser.add_argument("--out", required=True, help="folder for the .xosc and .xodr files")
+    parser.add_argument(
+        "--policy", default=None,
+        help="the ego: a reference driver (idm, constant) or a policy folder (default: keeps its lane and "
+        "target speed)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--ego", choices=("recorded", "external"), default="recorded",
+        help="replay the ego's recorded path, or write its initial state only (for another driver)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--osc-version", choices=("1.0", "1.1", "1.2", "1.3"), default="1.0", help="OpenSCENARIO version"
+    )
+    parser.add_argument("--name", default=None, help="the files' stem (default: label, seed and a digest)")
+    parser.set_defaults(handler=_run_export_scenario)
+
+
+def _run_export_scenario(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from transfusor_env.envs.settings import check_count
+    from transfusor_env.export.openscenario import INSTALL, export_cut_in
+    from transfusor_env.files import read_json
+    from transfusor_env.limits import MAX_SEED
+
+    try:
+        import scenariogeneration  # noqa: F401
+    except ImportError:
+        raise ValueError(INSTALL) from None
+
+    text = args.scenario.strip()
+    document = json.loads(text) if text.startswith("{") else read_json(text)
+    if not isinstance(document, dict):
+        raise ValueError(f"--scenario must hold a JSON object, got {type(document).__name__}")
+    seed = args.seed
+    if "cut_in_scenario" in document:  # a failure record
+        seed = document.get("seed") if seed is None else seed
+        document = document["cut_in_scenario"]
+    if seed is None:
+        raise ValueError("--seed is needed (the scenario is not a failure record holding one)")
+    check_count(seed, "--seed", MAX_SEED, low=0)
+    make_actor = None
+    if args.policy is not None:
+        from agents.stress_test import make_actor as actor_of
+
+        make_actor = lambda env: actor_of(args.policy, env)  # noqa: E731
+    path = export_cut_in(
+        document, seed, Path(args.out), make_actor=make_actor, ego=args.ego, name=args.name,
+        osc_minor_version=int(args.osc_version.split(".")[1]),
+    )  # fmt: skip
+    print(f"openscenario: {path}")
+    print(f"opendrive: {path.with_suffix('.xodr')}")
+    return 0
+
+
 # --- entry point ---------------------------------------------------------------------------
 
 
@@ -506,7 +573,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
     for add in (
         _add_synth, _add_extract, _add_stats, _add_train, _add_sample, _add_evaluate, _add_figures,
-        _add_exposure,
+        _add_exposure, _add_export_scenario,
     ):  # fmt: skip
         add(commands)
     return parser
