@@ -327,3 +327,13 @@ def test_cli_writes_an_exposure_from_a_highd_folder(tmp_path):
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert refused.returncode == 2 and "does not exist" in refused.stderr
+    for bad, message in (
+        (["--components", "0"], "--components must be"),
+        (["--out", str(out.parent)], "folder"),
+    ):
+        refused = subprocess.run(
+            [sys.executable, "-m", "transfusor_env.cli", "exposure", "--highd", str(tmp_path / "highd"),
+             "--out", str(out), *bad],
+            capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        assert refused.returncode == 2 and message in refused.stderr, refused.stderr

@@ -754,12 +754,20 @@ def run(args) -> int:
     def given(value, default):
         return default if value is None else value
 
-    exposure = exposure_from_corpus(
-        args.highd,
-        components=given(args.components, DEFAULT_COMPONENTS),
-        seed=given(args.seed, 0),
-        normaliser_samples=given(args.normaliser_samples, NORMALISER_SAMPLES),
+    # Checked before the corpus is read (minutes for the default one).
+    components = _check_int(
+        given(args.components, DEFAULT_COMPONENTS), "--components", 1, MAX_EXPOSURE_COMPONENTS
     )
+    seed = _check_int(given(args.seed, 0), "--seed", 0, MAX_SEED)
+    samples = _check_int(
+        given(args.normaliser_samples, NORMALISER_SAMPLES), "--normaliser-samples", 1000, MAX_EXPOSURE_SAMPLES
+    )
+    if args.highd is not None:
+        from transfusor_env.data.highd import recording_files
+
+        if out.resolve() in {path.resolve() for path in recording_files(args.highd)}:
+            raise ValueError(f"--out would overwrite the input {out}; choose another file")
+    exposure = exposure_from_corpus(args.highd, components=components, seed=seed, normaliser_samples=samples)
     exposure.save(out)
     if args.json:
         json.dump(exposure.to_json(), sys.stdout, indent=1)
