@@ -17,11 +17,13 @@ range on both sides) intersected with what TransfusorCutIn-v0's ``cut_in_scenari
 :data:`CUTTER_SPEED_RANGE`). Cut-ins outside what the environment accepts (e.g. a negative gap: the
 cutter was still beside the follower when it started to move over) cannot be simulated: they are
 counted under ``excluded`` and left out of the density and of the rate, so that the rate times a
-crash probability per simulated cut-in is crashes per km. Nothing is clipped to an edge: a draw
-lies where the data lies.
+crash probability per simulated cut-in is crashes per km from the cut-ins the environment can play
+(in the default corpus 515 of 5,335 are excluded, 293 of them because the follower drove faster than
+the environment's 40 m/s). Nothing is clipped to an edge: a draw lies where the data lies.
 
 Z = P_mix(support) is estimated once, by Monte Carlo with :data:`NORMALISER_SAMPLES` draws (its
-standard error is about 2e-4), and stored with the fit.
+standard error is about 2e-4), and stored with the fit; :meth:`CutInExposure.load` checks it with
+:data:`CHECK_SAMPLES` draws.
 
 A label with fewer than ``min_events`` cut-ins keeps its own share but borrows the shape of its
 density from a pool: the cut-ins of the same vehicle type and direction (all aggressiveness
