@@ -630,21 +630,35 @@ def sampler():
     return TrajectorySampler.from_checkpoint("transfusor")
 
 
+def _mostly(valid: st.SearchStrategy, bad: st.SearchStrategy) -> st.SearchStrategy:
+    """Valid values four times in five, so that calls with every argument valid come up too."""
+    return st.one_of(valid, valid, valid, valid, bad)
+
+
 SAMPLE_ARGUMENTS = {
-    "labels": st.one_of(
-        st.sampled_from([*LABELS, "car-up-normal", "", 5, None, b"car-left-normal", 1.5]),
-        st.lists(st.sampled_from([*LABELS[:3], 5, "nope"]), min_size=0, max_size=3),
+    "labels": _mostly(
+        st.one_of(st.sampled_from(LABELS), st.lists(st.sampled_from(LABELS), min_size=1, max_size=3)),
+        st.one_of(
+            st.sampled_from(["car-up-normal", "", 5, None, b"car-left-normal", 1.5]),
+            st.lists(st.sampled_from([*LABELS[:3], 5, "nope"]), min_size=0, max_size=3),
+        ),
     ),
-    "n": st.one_of(st.none(), st.integers(-2, 4), st.sampled_from([1.7, float("nan"), "2", True, 2.0])),
-    "seed": st.one_of(st.none(), st.integers(0, 2**32), st.sampled_from([-1, 1.5, "7", float("nan"), 2**70])),
-    "steps": st.one_of(st.none(), st.integers(-1, 12), st.sampled_from([2.5, float("nan"), "3"])),
-    "guidance": st.one_of(
-        st.none(), st.floats(0, 5), st.sampled_from([float("nan"), float("inf"), -1.0, 1e30, "2"])
+    "n": _mostly(
+        st.one_of(st.none(), st.integers(1, 4)), st.sampled_from([0, -2, 1.7, float("nan"), "2", True, 2.0])
     ),
-    "initial_speed": st.one_of(
-        st.none(), st.floats(5, 40), st.sampled_from([-1.0, float("nan"), 1e9, "fast"])
+    "seed": _mostly(
+        st.one_of(st.none(), st.integers(0, 2**32)), st.sampled_from([-1, 1.5, "7", float("nan"), 2**70])
     ),
-    "batch_size": st.one_of(st.integers(1, 4), st.sampled_from([0, -1, 2.5])),
+    "steps": _mostly(
+        st.one_of(st.none(), st.integers(2, 12)), st.sampled_from([0, -1, 2.5, float("nan"), "3"])
+    ),
+    "guidance": _mostly(
+        st.one_of(st.none(), st.floats(0, 5)), st.sampled_from([float("nan"), float("inf"), -1.0, 1e30, "2"])
+    ),
+    "initial_speed": _mostly(
+        st.one_of(st.none(), st.floats(5, 40)), st.sampled_from([-1.0, float("nan"), 1e9, "fast"])
+    ),
+    "batch_size": _mostly(st.integers(1, 4), st.sampled_from([0, -1, 2.5])),
 }
 
 
