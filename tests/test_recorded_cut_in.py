@@ -190,3 +190,19 @@ def test_a_missing_file_a_highway_env_label_and_a_dynamic_window_are_refused(tmp
     path = dataset.save(tmp_path / "dynamic.npz")
     with pytest.raises(ValueError, match="dynamic window"):
         gym.make(ENV, config={"cut_in_scenario": {"label": "car-left-less", "trajectory": str(path)}})
+
+
+def test_one_of_several_recorded_lane_changes_is_drawn_per_episode():
+    shapes = np.stack([_trajectory() * [1.0, scale] for scale in (0.9, 1.0, 1.1)])  # three left changes
+    env = gym.make(ENV, config={"cut_in_scenario": {"label": "car-left-normal", "trajectory": shapes}})
+    chosen = []
+    for seed in range(8):
+        env.reset(seed=seed)
+        matches = [k for k in range(3) if np.array_equal(env.unwrapped.cutter_trajectory, shapes[k])]
+        assert len(matches) == 1
+        chosen.append(matches[0])
+    assert len(set(chosen)) > 1
+    env.reset(seed=3)
+    again = env.unwrapped.cutter_trajectory
+    env.reset(seed=3)
+    np.testing.assert_array_equal(env.unwrapped.cutter_trajectory, again)  # drawn from the seeded stream
