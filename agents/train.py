@@ -97,6 +97,7 @@ BEST_WEIGHTS, BEST_JSON = "best_policy.safetensors", "best.json"  # the best gre
 KEEP = ("last", "best")  # which weights a run's policy folder keeps
 EVAL_SEED_OFFSET = 10_000  # evaluation episodes are seeded apart from the training ones
 REPLAY_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
+
 # What a resumed run must share with its state; its hyper-parameters are kept from the state (with a note).
 RESUME_MUST_AGREE = ("algo", "env_id", "env_config", "seed", "n_envs")
 STATE_COUNTERS = ("num_timesteps", "n_updates", "episode_num", "n_calls")
@@ -108,6 +109,11 @@ CONFIG_ERRORS = (ValueError, TypeError, KeyError, IndexError, AttributeError, As
 USER_ERRORS = (ValueError, FileNotFoundError, FolderBusyError, PermissionError, IsADirectoryError,
                NotADirectoryError, FileExistsError)  # fmt: skip
 WRITE_ERRORS = (OSError, SafetensorError)
+
+
+def replay_arrays(buffer) -> tuple[str, ...]:
+    """The replay buffer's arrays to save: optimize_memory_usage leaves next_observations None."""
+    return tuple(name for name in REPLAY_ARRAYS if getattr(buffer, name, None) is not None)
 
 
 def check_count(value: object, name: str, low: int, high: int) -> int:
@@ -402,12 +408,12 @@ def _read_replay_buffer(path: Path, buffer, done: int) -> dict[str, np.ndarray]:
     """The replay buffer's arrays from ``path``, checked against ``buffer``: shapes, dtypes, position."""
     try:
         with np.load(path, allow_pickle=False) as saved:
-            arrays = {name: saved[name] for name in (*REPLAY_ARRAYS, "position")}
+            arrays = {name: saved[name] for name in (*replay_arrays(buffer), "position")}
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as error:
         raise ValueError(
             f"cannot resume from {path}: it is not a readable replay buffer ({type(error).__name__}: {error})"
         ) from None
-    for name in REPLAY_ARRAYS:
+    for name in replay_arrays(buffer):
         array, expected = arrays[name], getattr(buffer, name)
         if array.shape != expected.shape or array.dtype != expected.dtype:
             raise ValueError(
@@ -622,7 +628,7 @@ def save_training_state(model: BaseAlgorithm, folder: Path, record: dict) -> Non
     }
     buffer = getattr(model, "replay_buffer", None)
     if buffer is not None:
-        arrays = {name: getattr(buffer, name) for name in REPLAY_ARRAYS}
+        arrays = {name: getattr(buffer, name) for name in replay_arrays(buffer)}
         arrays["position"] = np.array([buffer.pos, int(buffer.full)])
         # Before state.json in the dict, so that it is renamed into place before the JSON a reader checks.
         files = {folder / STATE_WEIGHTS: files[folder / STATE_WEIGHTS],
@@ -668,7 +674,7 @@ def load_training_state(model: BaseAlgorithm, folder: Path, meta: dict) -> None:
     if hasattr(model, "_n_calls"):
         model._n_calls = meta["n_calls"]
     if buffer is not None:
-        for name in REPLAY_ARRAYS:
+        for name in replay_arrays(buffer):
             setattr(buffer, name, arrays[name])
         buffer.pos, buffer.full = int(arrays["position"][0]), bool(arrays["position"][1])
 
