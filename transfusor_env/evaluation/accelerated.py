@@ -143,6 +143,9 @@ class Estimate:
     :param effective_sample_size: Kish's (sum w)^2 / sum w^2 of the final stage's weights
     :param max_weight: the final stage's largest weight p/q
     :param stages: per stage: draws, episodes, crashes, level gamma, elites
+    :param defensive_share_of_estimate: the share of ``value`` from crashes where the Gaussians
+        hardly reach (weight above half its bound 1/a): near 1, the proposal missed the failure
+        region and the estimate rests on the defensive draws alone, its interval not to be trusted
     :param records: every simulated episode: label, x, seed, stage, log p, log q, outcome
     """
 
@@ -158,6 +161,7 @@ class Estimate:
     max_weight: float
     stages: list[dict] = field(default_factory=list)
     records: list[dict] = field(default_factory=list, repr=False)
+    defensive_share_of_estimate: float = 0.0
 
     @property
     def interval(self) -> dict:
@@ -467,6 +471,7 @@ def adaptive_importance_sampling(
     crashed[[r["index"] for r in final if r["outcome"]["crashed"]]] = True
     y = crashed * weights
     value = float(np.mean(y))
+    missed = float(np.sum(y[weights > 0.5 / defensive]) / np.sum(y)) if value > 0 else 0.0
     crashes = int(crashed.sum())
     se = float(np.std(y, ddof=1) / math.sqrt(n)) if n > 1 else math.inf
     if crashes > 0:
@@ -482,7 +487,7 @@ def adaptive_importance_sampling(
         method="adaptive", value=value, low=low, high=min(high, 1.0), standard_error=se,
         episodes=used + len(final), draws=n, crashes=crashes,
         effective_sample_size=effective_sample_size(weights), max_weight=float(weights.max(initial=0.0)),
-        stages=stages, records=records,
+        stages=stages, records=records, defensive_share_of_estimate=missed,
     )  # fmt: skip
 
 
@@ -536,6 +541,7 @@ def summary(estimate: Estimate, exposure: CutInExposure, failures: int = MAX_FAI
         "episodes": estimate.episodes,
         "effective_sample_size": estimate.effective_sample_size,
         "relative_half_width": estimate.relative_half_width,
+        "defensive_share_of_estimate": estimate.defensive_share_of_estimate,
         "final_stage": {
             "draws": estimate.draws,
             "crashes": estimate.crashes,
