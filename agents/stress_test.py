@@ -560,6 +560,11 @@ def markdown_tables(name: str, document: dict) -> str:
                 f"{nat['episodes']} episodes, effective sample size {nat['effective_sample_size']:.1f}, "
                 f"{len(nat['failures'])} distinct failures listed"
             )
+            if (nat.get("defensive_share_of_estimate") or 0) > 0.5:
+                lines.append(
+                    f"caution: {100 * nat['defensive_share_of_estimate']:.0f} % of the estimate comes from "
+                    "crashes the fitted proposal hardly reaches: it missed a failure region; raise --budget"
+                )
         lines.append("")
     for suite, row in document.get("progress", {}).items():
         if row["mean_speed"] is None or row["share_below_slow_speed"] is None:
