@@ -1,0 +1,287 @@
+"""Parity and speed of the batched cut-in engine against TransfusorCutIn-v0, side by side in one run.
+
+Prints one JSON document (and writes it with --out):
+
+- ``parity``: the stress test's cut-in episodes (its grid of labels x gaps x relative speeds,
+  episode k of cell i with seed + 1000 i + k, cells first), ``--episodes`` of them split between
+  the ``idm`` and ``constant`` reference drivers and the shipped policy ``--policy``, each run by
+  the per-episode env and by the engine: the crash outcome (targets: identical in >= 99 %), the
+  minimum TTC (within 1 % where finite) and the observations over the first 20 decisions (equal
+  to 1e-6), every mismatch listed with its seed;
+- ``speed``: episodes per CPU second (per core) of both engines on ``--speed-episodes`` grid
+  episodes with the ``idm`` driver (target >= 10x), and the share of the engine's time spent in
+  the per-episode resets it starts each episode from.
+
+Usage: python benchmarks/bench_batched.py [--episodes 1000] [--speed-episodes 300] [--batch 256]
+       [--policy ego_highway] [--seed 0] [--skip parity|speed] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # per-core figures: one thread everywhere
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import transfusor_env  # noqa: E402, F401  (registers the environments)
+from agents.reference_drivers import REFERENCE_DRIVERS, reference_driver  # noqa: E402
+from transfusor_env.envs.batched.drivers import batched_driver  # noqa: E402
+from transfusor_env.envs.batched.engine import BatchedCutInEngine  # noqa: E402
+from transfusor_env.envs.cut_in import BENCHMARK_GAPS, BENCHMARK_RELATIVE_SPEEDS, CUT_IN_LABELS  # noqa: E402
+
+CUT_IN_ENV = "transfusor_env:TransfusorCutIn-v0"
+OBSERVED_DECISIONS = 20
+OBS_TOLERANCE = 1e-6
+TTC_TOLERANCE = 0.01
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One benchmark episode: a grid cell and its seed."""
+
+    label: str
+    gap: float
+    relative_speed: float
+    seed: int
+
+    @property
+    def options(self) -> dict:
+        scenario = {"label": self.label, "gap": self.gap, "relative_speed": self.relative_speed}
+        return {"config": {"cut_in_scenario": scenario}}
+
+
+@dataclass
+class Outcome:
+    """What parity compares: the crash, the cut-in's measures, the first observations."""
+
+    crashed: bool
+    cut_in: dict
+    observations: list = field(default_factory=list)
+
+
+def grid_episodes(count: int, seed: int = 0) -> list[Episode]:
+    """``count`` stress-test episodes: episode 0 of every cell, then episode 1, ... (its seeds)."""
+    cells = [(label, gap, speed) for label in CUT_IN_LABELS for gap in BENCHMARK_GAPS
+             for speed in BENCHMARK_RELATIVE_SPEEDS]  # fmt: skip
+    return [
+        Episode(*cells[j % len(cells)], seed + 1000 * (j % len(cells)) + j // len(cells))
+        for j in range(count)
+    ]
+
+
+def _policy_actor(policy: str, env):
+    from agents.policy_io import load_policy
+
+    model = load_policy(policy, env)
+
+    def act(observations: np.ndarray) -> np.ndarray:
+        actions, _ = model.predict(observations, deterministic=True)
+        return np.asarray(actions).reshape(-1)
+
+    return act
+
+
+def run_per_episode(episodes: list[Episode], driver: str, record: bool = True) -> list[Outcome]:
+    """Each episode on TransfusorCutIn-v0, as agents.stress_test.run_episode runs it."""
+    env = gym.make(CUT_IN_ENV)
+    if driver in REFERENCE_DRIVERS:
+        actor = reference_driver(driver, env)
+    else:
+        batch_actor = _policy_actor(driver, env)
+
+        def actor(observation):
+            return int(batch_actor(observation[None])[0])
+
+    outcomes = []
+    for episode in episodes:
+        obs, info = env.reset(seed=episode.seed, options=episode.options)
+        observed, done = [obs] if record else [], False
+        while not done:
+            obs, _, terminated, truncated, info = env.step(actor(obs))
+            done = terminated or truncated
+            if record and len(observed) <= OBSERVED_DECISIONS:
+                observed.append(obs)
+        outcomes.append(Outcome(bool(env.unwrapped.vehicle.crashed), info["cut_in"], observed))
+    env.close()
+    return outcomes
+
+
+def run_batched(
+    episodes: list[Episode], driver: str, batch: int, record: bool = True
+) -> tuple[list[Outcome], BatchedCutInEngine]:
+    """The same episodes on the batched engine, ``batch`` at a time (slots refill from the list)."""
+    queue = list(range(len(episodes)))
+    running: dict[int, int] = {}
+
+    def source(slot: int):
+        if not queue:
+            return None
+        running[slot] = queue.pop(0)
+        episode = episodes[running[slot]]
+        return episode.seed, episode.options
+
+    engine = BatchedCutInEngine(min(batch, len(episodes)), source)
+    if driver in REFERENCE_DRIVERS:
+        actor = batched_driver(driver, engine)
+    else:
+        actor = _policy_actor(driver, gym.make(CUT_IN_ENV))
+    outcomes: list[Outcome | None] = [None] * len(episodes)
+    observed: dict[int, list] = {}
+    obs = engine.reset()
+    for slot in range(engine.n):
+        if engine.active[slot]:
+            observed[running[slot]] = [obs[slot]] if record else []
+    while engine.active.any():
+        before = dict(running)
+        active = engine.active.copy()
+        obs, _, terminated, truncated, infos = engine.step(actor(obs))
+        for slot in np.flatnonzero(active):
+            index, info = before[slot], infos[slot]
+            ended = terminated[slot] or truncated[slot]
+            last = info["final_observation"] if ended else obs[slot]
+            if record and len(observed[index]) <= OBSERVED_DECISIONS:
+                observed[index].append(last)
+            if ended:
+                outcomes[index] = Outcome(info["crashed"], info["cut_in"], observed.pop(index))
+                if engine.active[slot]:
+                    observed[running[slot]] = [obs[slot]] if record else []
+    return outcomes, engine
+
+
+def _ttc_close(a: float, b: float) -> bool:
+    if math.isinf(a) or math.isinf(b):
+        return a == b
+    return abs(a - b) <= TTC_TOLERANCE * max(abs(a), abs(b), 1e-12)
+
+
+def compare(episodes: list[Episode], reference: list[Outcome], batched: list[Outcome]) -> dict:
+    """Crash, min TTC and observation parity; every mismatch with its seed."""
+    mismatches, differences = [], []
+    crash_same = ttc_same = obs_same = 0
+    for episode, ref, bat in zip(episodes, reference, batched, strict=True):
+        problems = []
+        crash_same += ref.crashed == bat.crashed
+        if ref.crashed != bat.crashed:
+            problems.append(f"crashed {ref.crashed} vs {bat.crashed}")
+        ttc_ok = _ttc_close(ref.cut_in["min_ttc"], bat.cut_in["min_ttc"])
+        ttc_same += ttc_ok
+        if not ttc_ok:
+            problems.append(f"min_ttc {ref.cut_in['min_ttc']} vs {bat.cut_in['min_ttc']}")
+        count = min(len(ref.observations), len(bat.observations))
+        pairs = zip(ref.observations[:count], bat.observations[:count], strict=True)
+        worst = max((float(np.abs(a - b).max()) for a, b in pairs), default=0.0)
+        differences.append(worst)
+        obs_ok = worst <= OBS_TOLERANCE and len(ref.observations) == len(bat.observations)
+        obs_same += obs_ok
+        if not obs_ok:
+            problems.append(
+                f"observations differ by {worst:.3g} ({len(ref.observations)} vs {len(bat.observations)})"
+            )
+        if problems:
+            mismatches.append({"seed": episode.seed, "label": episode.label, "gap": episode.gap,
+                               "relative_speed": episode.relative_speed, "problems": problems})  # fmt: skip
+    n = len(episodes)
+    return {
+        "episodes": n,
+        "crash_identical": crash_same / n,
+        "min_ttc_within_1_percent": ttc_same / n,
+        "observations_within_1e-6": obs_same / n,
+        "max_observation_difference": max(differences, default=0.0),
+        "crashes_per_episode_engine": sum(r.crashed for r in reference),
+        "cut_in_identical": sum(r.cut_in == b.cut_in for r, b in zip(reference, batched, strict=True)) / n,
+        "mismatches": mismatches,
+    }
+
+
+def parity(episodes: int, policy: str, batch: int, seed: int) -> dict:
+    drivers = ("idm", "constant", policy)
+    grid = grid_episodes(episodes, seed)
+    result = {}
+    for k, driver in enumerate(drivers):
+        chosen = grid[k :: len(drivers)]
+        reference = run_per_episode(chosen, driver)
+        batched, _ = run_batched(chosen, driver, batch)
+        result[driver] = compare(chosen, reference, batched)
+    total = sum(r["episodes"] for r in result.values())
+    result["all"] = {
+        key: sum(r[key] * r["episodes"] for r in result.values()) / total
+        for key in ("crash_identical", "min_ttc_within_1_percent", "observations_within_1e-6")
+    }
+    result["all"]["episodes"] = total
+    result["all"]["passes"] = (
+        result["all"]["crash_identical"] >= 0.99
+        and result["all"]["min_ttc_within_1_percent"] >= 0.99
+        and result["all"]["observations_within_1e-6"] >= 0.99
+    )
+    return result
+
+
+def speed(episodes: int, batch: int, seed: int) -> dict:
+    """Episodes per CPU second of both engines with the idm driver, on the same grid episodes."""
+    grid = grid_episodes(episodes, seed + 7)
+    run_per_episode(grid[:2], "idm", record=False)  # warm-up: the sampler's checkpoint is loaded once
+    started = time.process_time()
+    run_per_episode(grid, "idm", record=False)
+    per_episode_s = time.process_time() - started
+    started = time.process_time()
+    _, engine = run_batched(grid, "idm", batch, record=False)
+    batched_s = time.process_time() - started
+    return {
+        "episodes": episodes,
+        "batch": batch,
+        "driver": "idm",
+        "per_episode_engine": {
+            "cpu_s": round(per_episode_s, 2),
+            "episodes_per_cpu_s": episodes / per_episode_s,
+        },
+        "batched_engine": {
+            "cpu_s": round(batched_s, 2),
+            "episodes_per_cpu_s": episodes / batched_s,
+            "reset_share": engine.reset_s / batched_s,
+        },
+        "ratio": per_episode_s / batched_s,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--episodes", type=int, default=1000, help="parity episodes, split over the 3 drivers"
+    )
+    parser.add_argument("--speed-episodes", type=int, default=300, help="episodes of the speed comparison")
+    parser.add_argument("--batch", type=int, default=256, help="episodes the engine runs at once")
+    parser.add_argument("--policy", default="ego_highway", help="the shipped policy of the parity runs")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--skip", default="", help="comma-separated sections to skip: parity, speed")
+    parser.add_argument("--out", default=None, help="also write the JSON document here")
+    args = parser.parse_args(argv)
+    skip = set(filter(None, args.skip.split(",")))
+    import torch
+
+    torch.set_num_threads(1)
+    document: dict = {}
+    if "speed" not in skip:
+        document["speed"] = speed(args.speed_episodes, args.batch, args.seed)
+    if "parity" not in skip:
+        document["parity"] = parity(args.episodes, args.policy, args.batch, args.seed)
+    text = json.dumps(document, indent=2)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
