@@ -13,6 +13,7 @@ one its slot's source gives (auto-reset); a slot whose source is exhausted goes 
 from __future__ import annotations
 
 import copy
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -21,6 +22,7 @@ from highway_env import utils
 from highway_env.envs.common.action import DiscreteMetaAction
 from highway_env.vehicle.controller import ControlledVehicle
 
+from transfusor_env.envs.batched.builder import BuilderEnv, resolve_paths
 from transfusor_env.envs.batched.collision import handle_collisions
 from transfusor_env.envs.batched.control import front_vehicles, gather, idm_acceleration, steering_control
 from transfusor_env.envs.batched.geometry import StraightRoad
@@ -35,6 +37,7 @@ from transfusor_env.envs.batched.state import (
     PathArrays,
     VehicleArrays,
     load_episode,
+    load_path,
 )
 from transfusor_env.envs.cut_in import CENTRED, CutInOutcome, TransfusorCutInEnv
 
@@ -58,14 +61,20 @@ class BatchedCutInEngine:
     :param n: episodes at once (slots)
     :param source: slot -> the next (seed, reset options) for it, or None
     :param config: the per-episode env's config (TransfusorCutIn-v0's defaults under it)
+    :param batch_sampling: sample the cutters' trajectories of the episodes that start together in
+        one batch (builder.py; the same draws, floats that may differ in the last bits); False:
+        each start is the per-episode env's reset, bit for bit
     """
 
-    def __init__(self, n: int, source: EpisodeSource, config: dict | None = None) -> None:
+    def __init__(
+        self, n: int, source: EpisodeSource, config: dict | None = None, batch_sampling: bool = True
+    ) -> None:
         if n < 1:
             raise ValueError(f"n must be >= 1, got {n}")
         self.n = n
         self.source = source
-        self.env = TransfusorCutInEnv(config=copy.deepcopy(config) if config else None)
+        kind = BuilderEnv if batch_sampling else TransfusorCutInEnv
+        self.env = kind(config=copy.deepcopy(config) if config else None)
         self.env.reset(seed=0)  # sets the observation's lazily defined feature ranges
         cfg = self.env.config
         action_type = self.env.action_type
@@ -97,32 +106,40 @@ class BatchedCutInEngine:
         self.reset_s = 0.0  # process time spent in the per-episode resets, for the benchmark
 
     # --- episodes -------------------------------------------------------------------------
-    def start(self, slot: int) -> bool:
-        """Load the slot's next episode from its source; False (slot idle) when there is none."""
-        import time
+    def start(self, slots) -> np.ndarray:
+        """Load each slot's next episode from its source (idle where there is none); the started slots.
 
-        task = self.source(slot)
-        if task is None:
-            self.active[slot] = False
-            self.vehicles.present[slot] = False
-            return False
-        seed, options = task
-        started = time.process_time()
-        self.env.reset(seed=seed, options=options)
-        self.reset_s += time.process_time() - started
-        env = self.env
-        self.cutter[slot] = load_episode(env, self.road, self.vehicles, self.path, self.event, slot)
-        self.speed_index[slot] = env.vehicle.speed_index
-        self.time[slot] = env.time
-        self.start_speed[slot] = env.vehicle.speed
-        self.active[slot] = True
-        self.records[slot] = EpisodeRecord(seed, env.event.label, env.scenario.settle_time)
-        return True
+        The per-episode env resets one start after the other; with batch sampling the cutters'
+        trajectories of all of them are then sampled together and their paths copied in.
+        """
+        started_at = time.process_time()
+        started, pending = [], []
+        for slot in slots:
+            task = self.source(slot)
+            if task is None:
+                self.active[slot] = False
+                self.vehicles.present[slot] = False
+                continue
+            seed, options = task
+            env = self.env
+            env.reset(seed=seed, options=options)
+            self.cutter[slot] = load_episode(env, self.road, self.vehicles, self.path, self.event, slot)
+            self.speed_index[slot] = env.vehicle.speed_index
+            self.time[slot] = env.time
+            self.start_speed[slot] = env.vehicle.speed
+            self.active[slot] = True
+            self.records[slot] = EpisodeRecord(seed, env.event.label, env.scenario.settle_time)
+            started.append(slot)
+            if getattr(env, "pending", None) is not None:
+                pending.append((slot, env.pending))
+        for (slot, _), manoeuvre in zip(pending, resolve_paths([p for _, p in pending]), strict=True):
+            load_path(self.path, slot, manoeuvre)
+        self.reset_s += time.process_time() - started_at
+        return np.array(started, dtype=np.int64)
 
     def reset(self) -> np.ndarray:
         """Start every slot; the observations (idle slots: zeros)."""
-        for slot in range(self.n):
-            self.start(slot)
+        self.start(range(self.n))
         return self.observe()
 
     def observe(self, rows: np.ndarray | None = None) -> np.ndarray:
@@ -341,8 +358,8 @@ class BatchedCutInEngine:
         for slot in ended:
             infos[slot]["final_observation"] = observations[slot].copy()
             infos[slot]["final_info"] = dict(infos[slot])
-            if self.start(slot):
-                observations[slot] = self.observe(np.array([slot]))[0]
-            else:
-                observations[slot] = 0.0
+            observations[slot] = 0.0
+        started = self.start(ended)
+        if len(started):
+            observations[started] = self.observe(started)
         return observations, reward, terminated, truncated, infos

@@ -15,7 +15,7 @@ from highway_env.vehicle.controller import MDPVehicle
 
 from transfusor_env.envs.batched.geometry import StraightRoad
 from transfusor_env.envs.cut_in import ControllerCutInVehicle, TransfusorCutInEnv
-from transfusor_env.envs.vehicles import TrafficVehicle, TransfusorVehicle
+from transfusor_env.envs.vehicles import Manoeuvre, TrafficVehicle, TransfusorVehicle
 
 # What drives a vehicle: the ego (MDPVehicle), IDM (TrafficVehicle), the Transfusor cutter (its
 # fitted path, then IDM) and highway-env's lane-change controller cutter (IDM toward the ego's lane).
@@ -133,6 +133,15 @@ class EventArrays:
         return cls(**arrays)
 
 
+def load_path(path: PathArrays, row: int, manoeuvre: Manoeuvre) -> None:
+    """Copy a cutter's manoeuvre (its path at every simulation step) into ``row``."""
+    k = len(manoeuvre.positions)
+    path.grow(k)
+    path.x[row, :k], path.y[row, :k] = manoeuvre.positions[:, 0], manoeuvre.positions[:, 1]
+    path.heading[row, :k], path.speed[row, :k] = manoeuvre.headings, manoeuvre.speeds
+    path.size[row], path.step[row] = k, manoeuvre.step
+
+
 def _check_vehicle(vehicle) -> int:
     kind = KINDS.get(type(vehicle))
     if kind is None:
@@ -204,11 +213,7 @@ def load_episode(
     path.following[row] = manoeuvre is not None
     path.size[row] = path.step[row] = 0
     if manoeuvre is not None:
-        k = len(manoeuvre.positions)
-        path.grow(k)
-        path.x[row, :k], path.y[row, :k] = manoeuvre.positions[:, 0], manoeuvre.positions[:, 1]
-        path.heading[row, :k], path.speed[row, :k] = manoeuvre.headings, manoeuvre.speeds
-        path.size[row], path.step[row] = k, manoeuvre.step
+        load_path(path, row, manoeuvre)
     outcome = env.event
     for f in fields(EventArrays):
         if f.name == "elapsed":

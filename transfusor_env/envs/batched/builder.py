@@ -1,0 +1,100 @@
+"""Episode starts for the batch: TransfusorCutIn-v0's reset, its cutter's sampling deferred to one batch.
+
+:class:`BuilderEnv` is TransfusorCutIn-v0 whose bank is a LazyTrajectoryBank: its reset makes every
+draw a per-episode reset makes (traffic, scenario, the bank's fill and pick), but the Transfusor
+cutter gets a placeholder path and a :class:`PendingPath` that says which sampled row it drew.
+Nothing after that draw uses the generator, and the cutter's path depends only on its state
+at the start, so :func:`resolve_paths` can sample the rows of many starts in one batch and plan
+each path then (a degenerate row draws the next one from the same bank, as the reset would have).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from transfusor_env.envs.batched.sampling import LazyRow, LazyTrajectoryBank, generate_rows
+from transfusor_env.envs.cut_in import TransfusorCutInEnv, from_lateral_onset
+from transfusor_env.envs.planner import LaneChangePlanner
+from transfusor_env.envs.vehicles import Manoeuvre, TrafficVehicle, plan_manoeuvre
+from transfusor_env.labels import Label
+
+
+@dataclass
+class PendingPath:
+    """A cutter whose trajectory is drawn but not sampled yet."""
+
+    cutter: TrafficVehicle
+    label: str
+    speed: float
+    sample_speed: float | None
+    bank: LazyTrajectoryBank
+    row: LazyRow
+    attempts_left: int
+    target_lane_index: tuple
+    dt: float
+
+
+class BuilderEnv(TransfusorCutInEnv):
+    """TransfusorCutIn-v0 whose reset defers the cutter's sampling (``self.pending``)."""
+
+    pending: PendingPath | None = None
+
+    def _trajectory_bank(self):
+        bank = super()._trajectory_bank()
+        if not isinstance(bank, LazyTrajectoryBank):
+            bank = self._bank = LazyTrajectoryBank.from_bank(bank)
+        return bank
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        self.pending = None
+        return super().reset(seed=seed, options=options)
+
+    def _onset_trajectory(self, label: str, speed: float, attempts: int = 20) -> np.ndarray:
+        # The first of TransfusorCutInEnv._onset_trajectory's draws now; its sampling later.
+        sample_speed = float(np.clip(speed, 1.0, 60.0)) if self.planner.speed_conditioned else None
+        row = self.planner.bank.draw(label, sample_speed)
+        self.pending = PendingPath(
+            None, label, speed, sample_speed, self.planner.bank, row, attempts - 1, self.vehicle.lane_index,
+            self.planner.dt,
+        )  # fmt: skip
+        return _placeholder(Label.parse(label).direction, speed)
+
+    def _create_vehicles(self) -> None:
+        super()._create_vehicles()
+        if self.pending is not None:
+            self.pending.cutter = self.cutter
+
+
+def _placeholder(direction: str, speed: float) -> np.ndarray:
+    """A plain lane change at the cutter's speed: the path it follows until its own is planned."""
+    steps = np.arange(1, 16)
+    side = 1.0 if direction == "left" else -1.0
+    return np.stack([speed * 0.4 * steps, side * 3.5 * steps / 15], axis=1)
+
+
+def resolve_paths(pending: list[PendingPath]) -> list[Manoeuvre]:
+    """The cutters' manoeuvres: their rows sampled in one batch, then planned as the reset plans them."""
+    if not pending:
+        return []
+    sampler = pending[0].bank.sampler
+    trajectories = generate_rows(sampler, [p.row for p in pending])
+    manoeuvres = []
+    for p, trajectory in zip(pending, trajectories, strict=True):
+        direction = Label.parse(p.label).direction
+        matched = _onset_match(trajectory, p.speed, direction)
+        attempts = p.attempts_left
+        while matched is None:
+            if attempts <= 0:
+                raise RuntimeError(f"samples of {p.label} at {p.speed:.1f} m/s in a row were degenerate")
+            attempts -= 1
+            row = p.bank.draw(p.label, p.sample_speed)
+            matched = _onset_match(generate_rows(sampler, [row])[0], p.speed, direction)
+        manoeuvres.append(plan_manoeuvre(p.cutter, matched, p.target_lane_index, p.dt, Label.parse(p.label)))
+    return manoeuvres
+
+
+def _onset_match(trajectory: np.ndarray, speed: float, direction: str) -> np.ndarray | None:
+    """_onset_trajectory's test of a draw: from its lateral onset, matched to the speed (None: degenerate)."""
+    return LaneChangePlanner._match_speed(from_lateral_onset(trajectory, direction), speed, direction)
