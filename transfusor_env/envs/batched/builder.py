@@ -18,7 +18,7 @@ from transfusor_env.envs.batched.sampling import LazyRow, LazyTrajectoryBank, ge
 from transfusor_env.envs.cut_in import TransfusorCutInEnv, from_lateral_onset
 from transfusor_env.envs.planner import LaneChangePlanner
 from transfusor_env.envs.vehicles import Manoeuvre, TrafficVehicle, plan_manoeuvre
-from transfusor_env.labels import Label
+from transfusor_env.labels import TIME_STEP, Label
 
 
 @dataclass
@@ -40,6 +40,15 @@ class BuilderEnv(TransfusorCutInEnv):
     """TransfusorCutIn-v0 whose reset defers the cutter's sampling (``self.pending``)."""
 
     pending: PendingPath | None = None
+    _spaces: tuple[str, str] | None = None
+
+    def define_spaces(self) -> None:
+        # A reset defines the spaces twice (3 % of it); a start's options change the scenario only,
+        # and the observation and action types read the ego from the env when they act.
+        key = (repr(self.config["observation"]), repr(self.config["action"]))
+        if key != self._spaces:
+            super().define_spaces()
+            self._spaces = key
 
     def _trajectory_bank(self):
         bank = super()._trajectory_bank()
@@ -59,7 +68,8 @@ class BuilderEnv(TransfusorCutInEnv):
             None, label, speed, sample_speed, self.planner.bank, row, attempts - 1, self.vehicle.lane_index,
             self.planner.dt,
         )  # fmt: skip
-        return _placeholder(Label.parse(label).direction, speed)
+        width = self.road.network.get_lane(self.vehicle.lane_index).width
+        return _placeholder(Label.parse(label).direction, speed, width)
 
     def _create_vehicles(self) -> None:
         super()._create_vehicles()
@@ -67,11 +77,10 @@ class BuilderEnv(TransfusorCutInEnv):
             self.pending.cutter = self.cutter
 
 
-def _placeholder(direction: str, speed: float) -> np.ndarray:
-    """A plain lane change at the cutter's speed: the path it follows until its own is planned."""
-    steps = np.arange(1, 16)
-    side = 1.0 if direction == "left" else -1.0
-    return np.stack([speed * 0.4 * steps, side * 3.5 * steps / 15], axis=1)
+def _placeholder(direction: str, speed: float, width: float) -> np.ndarray:
+    """The path the cutter holds until its own is planned: one step straight into the next lane's
+    centre, the cheapest path plan_manoeuvre fits (it is never driven)."""
+    return np.array([[speed * TIME_STEP, width if direction == "left" else -width]])
 
 
 def resolve_paths(pending: list[PendingPath]) -> list[Manoeuvre]:
