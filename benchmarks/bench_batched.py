@@ -39,6 +39,7 @@ import transfusor_env  # noqa: E402, F401  (registers the environments)
 from agents.reference_drivers import REFERENCE_DRIVERS, reference_driver  # noqa: E402
 from transfusor_env.envs.batched.drivers import batched_driver  # noqa: E402
 from transfusor_env.envs.batched.engine import BatchedCutInEngine  # noqa: E402
+from transfusor_env.envs.batched.runner import run_episodes  # noqa: E402
 from transfusor_env.envs.cut_in import BENCHMARK_GAPS, BENCHMARK_RELATIVE_SPEEDS, CUT_IN_LABELS  # noqa: E402
 
 CUT_IN_ENV = "transfusor_env:TransfusorCutIn-v0"
@@ -122,42 +123,14 @@ def run_batched(
     episodes: list[Episode], driver: str, batch: int, record: bool = True
 ) -> tuple[list[Outcome], BatchedCutInEngine]:
     """The same episodes on the batched engine, ``batch`` at a time (slots refill from the list)."""
-    queue = list(range(len(episodes)))
-    running: dict[int, int] = {}
-
-    def source(slot: int):
-        if not queue:
-            return None
-        running[slot] = queue.pop(0)
-        episode = episodes[running[slot]]
-        return episode.seed, episode.options
-
-    engine = BatchedCutInEngine(min(batch, len(episodes)), source)
     if driver in REFERENCE_DRIVERS:
-        actor = batched_driver(driver, engine)
+        actor = lambda engine: batched_driver(driver, engine)  # noqa: E731
     else:
-        actor = _policy_actor(driver, gym.make(CUT_IN_ENV))
-    outcomes: list[Outcome | None] = [None] * len(episodes)
-    observed: dict[int, list] = {}
-    obs = engine.reset()
-    for slot in range(engine.n):
-        if engine.active[slot]:
-            observed[running[slot]] = [obs[slot]] if record else []
-    while engine.active.any():
-        before = dict(running)
-        active = engine.active.copy()
-        obs, _, terminated, truncated, infos = engine.step(actor(obs))
-        for slot in np.flatnonzero(active):
-            index, info = before[slot], infos[slot]
-            ended = terminated[slot] or truncated[slot]
-            last = info["final_observation"] if ended else obs[slot]
-            if record and len(observed[index]) <= OBSERVED_DECISIONS:
-                observed[index].append(last)
-            if ended:
-                outcomes[index] = Outcome(info["crashed"], info["cut_in"], observed.pop(index))
-                if engine.active[slot]:
-                    observed[running[slot]] = [obs[slot]] if record else []
-    return outcomes, engine
+        policy = _policy_actor(driver, gym.make(CUT_IN_ENV))
+        actor = lambda engine: policy  # noqa: E731
+    tasks = [(e.seed, e.options) for e in episodes]
+    outcomes, engine = run_episodes(tasks, actor, batch, record=OBSERVED_DECISIONS if record else 0)
+    return [Outcome(o.crashed, o.cut_in, o.observations) for o in outcomes], engine
 
 
 def _ttc_close(a: float, b: float) -> bool:

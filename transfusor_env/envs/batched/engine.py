@@ -350,6 +350,7 @@ class BatchedCutInEngine:
                     "crashed": bool(v.crashed[slot, 0]),
                     "is_success": not bool(v.crashed[slot, 0]),
                     "speed": float(v.speed[slot, 0]),
+                    "x": float(v.x[slot, 0]),
                     "seed": self.records[slot].seed,
                     "decisions": self.records[slot].decisions,
                 }

@@ -1,0 +1,106 @@
+"""The batched cut-in engine against TransfusorCutIn-v0: a few episodes, small batches."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import transfusor_env  # noqa: F401  (registers the environments)
+from agents.reference_drivers import reference_driver
+from transfusor_env.envs.batched.drivers import batched_driver
+from transfusor_env.envs.batched.engine import BatchedCutInEngine
+from transfusor_env.envs.batched.runner import run_episodes
+
+ENV = "TransfusorCutIn-v0"
+# A crash into the cutter, a highway-env cutter, a truck, a clear cut-in (seeds of the stress test's kind).
+TASKS = [
+    (11, {"label": "car-left-over", "gap": 5.0, "relative_speed": -20.0}),
+    (12, {"label": "highway-env", "gap": 10.0, "relative_speed": -10.0}),
+    (13, {"label": "truck-right-normal", "gap": 20.0, "relative_speed": -5.0}),
+    (14, {"label": "car-right-less", "gap": 40.0, "relative_speed": 0.0}),
+]
+
+
+def options(scenario: dict) -> dict:
+    return {"config": {"cut_in_scenario": scenario}}
+
+
+def per_episode(seed: int, scenario: dict, driver: str, decisions: int = 20):
+    env = gym.make(ENV)
+    act = reference_driver(driver, env)
+    obs, info = env.reset(seed=seed, options=options(scenario))
+    observed, done = [obs], False
+    while not done:
+        obs, _, terminated, truncated, info = env.step(act(obs))
+        done = terminated or truncated
+        if len(observed) <= decisions:
+            observed.append(obs)
+    return bool(env.unwrapped.vehicle.crashed), info["cut_in"], observed
+
+
+@pytest.mark.parametrize("driver", ["constant", "idm"])
+def test_exact_starts_give_the_per_episode_episodes_bit_for_bit(driver):
+    tasks = [(seed, options(scenario)) for seed, scenario in TASKS]
+    outcomes, _ = run_episodes(
+        tasks, lambda engine: batched_driver(driver, engine), batch=3, record=20, batch_sampling=False
+    )
+    for (seed, scenario), outcome in zip(TASKS, outcomes, strict=True):
+        crashed, cut_in, observed = per_episode(seed, scenario, driver)
+        assert outcome.crashed == crashed
+        assert outcome.cut_in == cut_in
+        assert len(outcome.observations) == len(observed)
+        for a, b in zip(outcome.observations, observed, strict=True):
+            np.testing.assert_array_equal(a, b)
+    assert any(o.crashed for o in outcomes) and not all(o.crashed for o in outcomes)
+
+
+def test_batch_sampled_starts_match_to_the_benchmarks_tolerances():
+    tasks = [(seed, options(scenario)) for seed, scenario in TASKS]
+    outcomes, _ = run_episodes(tasks, lambda engine: batched_driver("idm", engine), batch=4, record=20)
+    for (seed, scenario), outcome in zip(TASKS, outcomes, strict=True):
+        crashed, cut_in, observed = per_episode(seed, scenario, "idm")
+        assert outcome.crashed == crashed
+        if np.isfinite(cut_in["min_ttc"]):
+            assert outcome.cut_in["min_ttc"] == pytest.approx(cut_in["min_ttc"], rel=0.01)
+        for a, b in zip(outcome.observations, observed, strict=True):
+            np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def test_ended_episodes_restart_in_place_from_their_own_seeds():
+    seeds = iter([21, 22, 23, 24, 25])
+    scenario = {"label": "car-left-over", "gap": 5.0, "relative_speed": -20.0}  # short episodes
+
+    def source(slot):
+        seed = next(seeds, None)
+        return None if seed is None else (seed, options(scenario))
+
+    engine = BatchedCutInEngine(2, source, batch_sampling=False)
+    engine.reset()
+    reference = gym.make(ENV)
+    started, finished = [r.seed for r in engine.records], []
+    for _ in range(200):
+        if not engine.active.any():
+            break
+        obs, _, terminated, truncated, infos = engine.step(np.ones(2, dtype=int))
+        for slot in np.flatnonzero(terminated | truncated):
+            finished.append(infos[slot]["seed"])
+            if engine.active[slot]:
+                seed = engine.records[slot].seed
+                started.append(seed)
+                expected, _ = reference.reset(seed=seed, options=options(scenario))
+                np.testing.assert_array_equal(obs[slot], expected)  # the new episode's first observation
+                assert "final_observation" in infos[slot]
+    assert sorted(started) == sorted(finished) == [21, 22, 23, 24, 25]
+    assert not engine.active.any()
+
+
+def test_info_cut_in_has_the_per_episode_keys():
+    seed, scenario = TASKS[1]
+    env = gym.make(ENV)
+    env.reset(seed=seed, options=options(scenario))
+    _, _, _, _, reference = env.step(1)
+    tasks = iter([(seed, options(scenario))])
+    engine = BatchedCutInEngine(1, lambda slot: next(tasks, None), batch_sampling=False)
+    engine.reset()
+    _, _, _, _, infos = engine.step(np.array([1]))
+    assert set(infos[0]["cut_in"]) == set(reference["cut_in"])
+    assert infos[0]["cut_in"] == reference["cut_in"]
