@@ -104,3 +104,39 @@ def test_info_cut_in_has_the_per_episode_keys():
     _, _, _, _, infos = engine.step(np.array([1]))
     assert set(infos[0]["cut_in"]) == set(reference["cut_in"])
     assert infos[0]["cut_in"] == reference["cut_in"]
+
+
+def test_vector_env_steps_the_batch_and_resets_in_the_same_step():
+    from transfusor_env.envs.batched.vector_env import BatchedCutInVectorEnv
+
+    scenario = {"label": "car-left-over", "gap": 5.0, "relative_speed": -20.0}
+    envs = BatchedCutInVectorEnv(3, config={"cut_in_scenario": scenario}, batch_sampling=False)
+    obs, _ = envs.reset(seed=5)
+    assert obs.shape == (3, *envs.single_observation_space.shape)
+    reference = gym.make(ENV, config={"cut_in_scenario": scenario})
+    np.testing.assert_array_equal(obs[1], reference.reset(seed=6)[0])  # episode k has seed + k
+    for _ in range(80):  # the cutter's path ends after 13.6 s, the episode 3 s later
+        obs, rewards, terminated, truncated, infos = envs.step(np.ones(3, dtype=int))
+        if (terminated | truncated).any():
+            slot = int(np.flatnonzero(terminated | truncated)[0])
+            assert infos["_final_obs"][slot] and infos["final_obs"][slot].shape == obs[slot].shape
+            assert rewards.shape == (3,)
+            break
+    else:
+        pytest.fail("no episode ended")
+    envs.close()
+
+
+def test_sb3_dqn_learns_on_the_batched_vec_env():
+    from stable_baselines3 import DQN
+
+    from transfusor_env.envs.batched.vector_env import BatchedCutInVecEnv
+
+    env = BatchedCutInVecEnv(4, config={"cut_in_scenario": {"label": "car-left-over"}})
+    env.seed(3)
+    model = DQN("MlpPolicy", env, learning_starts=8, buffer_size=500, batch_size=8, train_freq=1,
+                policy_kwargs={"net_arch": [16]}, device="cpu", seed=3)  # fmt: skip
+    model.learn(total_timesteps=48)
+    assert model.num_timesteps >= 48
+    actions, _ = model.predict(env.reset(), deterministic=True)  # one forward pass for the batch
+    assert actions.shape == (4,)
