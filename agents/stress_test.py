@@ -61,6 +61,7 @@ PLAIN_ENV = "transfusor_env:TransfusorHighwayFast-v0"
 PLAIN_CONFIG: dict = {"transfusor": {"enabled": False}, **BENCHMARK_EGO}
 SUITES = ("cut-in", "plain", "all")
 BACKENDS = ("local", "ray")
+ENGINES = ("episode", "batched")  # the cut-in suite's: TransfusorCutIn-v0 (the reference), or batched
 GAPS, RELATIVE_SPEEDS = BENCHMARK_GAPS, BENCHMARK_RELATIVE_SPEEDS
 DEFAULT_EPISODES = 2  # per cell (and per plain run: N episodes)
 QUANTILES = ("0.1", "0.5", "0.9")
@@ -531,6 +532,7 @@ def stress_test(
     backend: str = "local",
     address: str | None = None,
     plain_episodes: int | None = None,
+    engine: str = "episode",
 ) -> dict:
     """Run the benchmark for every policy; write the outputs into ``out``; return the JSON document.
 
@@ -552,11 +554,15 @@ def stress_test(
     :param address: with backend 'ray', the cluster to join ('auto', 'ray://head:10001'); None starts
         a local Ray with ``workers`` CPUs
     :param plain_episodes: episodes of the plain suite (default: ``episodes``)
+    :param engine: the cut-in suite's engine: 'episode' (TransfusorCutIn-v0, the reference) or
+        'batched' (agents/batched_stress.py: the same episodes, many at once per worker)
     """
     from tqdm import tqdm
 
     if suite not in SUITES:
         raise ValueError(f"unknown suite {suite!r}; valid: {', '.join(SUITES)}")
+    if engine not in ENGINES:
+        raise ValueError(f"unknown engine {engine!r}; valid: {', '.join(ENGINES)}")
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
     if address is not None and backend != "ray":
@@ -597,9 +603,18 @@ def stress_test(
     with _pool(backend, workers, env_overrides, address) as pool, tqdm(
         total=len(tasks), desc="stress test episodes", file=sys.stderr, disable=not progress, unit="ep"
     ) as bar:  # fmt: skip
-        for index, result in pool.imap(_indexed, list(enumerate(tasks))):
+        batched = [(i, t) for i, t in enumerate(tasks) if engine == "batched" and t.suite == "cut-in"]
+        single = [(i, t) for i, t in enumerate(tasks) if not (engine == "batched" and t.suite == "cut-in")]
+        for index, result in pool.imap(_indexed, single):
             results[index] = result
             bar.update()
+        if batched:
+            from agents.batched_stress import chunks
+
+            for chunk in pool.imap(_indexed_chunk, chunks(batched, workers)):
+                for index, result in chunk:
+                    results[index] = result
+                bar.update(len(chunk))
     by_policy = {name: [r for r in results if r["policy"] == folder] for name, folder in resolved.items()}
     document = {
         "suite": suite,
@@ -616,7 +631,7 @@ def stress_test(
             for name, rows in by_policy.items()
         },
         # CPU seconds the episodes took, to size runs on a machine that others share.
-        "timing": {"workers": workers, "wall_s": round(time.perf_counter() - started, 1),
+        "timing": {"workers": workers, "engine": engine, "wall_s": round(time.perf_counter() - started, 1),
                    "episode_cpu_s": round(sum(r["cpu_s"] for r in results), 1)},
     }  # fmt: skip
     document = _finite(document)
@@ -638,6 +653,12 @@ def _pool(backend: str, workers: int, env_overrides: dict, address: str | None):
 def _indexed(item: tuple[int, Task]) -> tuple[int, dict]:
     index, task = item
     return index, run_episode(task)
+
+
+def _indexed_chunk(chunk: list[tuple[int, Task]]) -> list[tuple[int, dict]]:
+    from agents.batched_stress import run_chunk
+
+    return run_chunk(chunk, _worker["overrides"])
 
 
 def _write_outputs(
@@ -696,6 +717,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="grid relative speeds (cutter minus ego), m/s")  # fmt: skip
     parser.add_argument("--labels", nargs="+", default=list(CUT_IN_LABELS), help="grid labels")
     parser.add_argument("--video", action="store_true", help="record one cut-in per aggressiveness level")
+    parser.add_argument("--engine", default="episode",
+                        help=f"cut-in suite's engine: {' | '.join(ENGINES)} (default episode)")  # fmt: skip
     parser.add_argument("--backend", default="local", help=f"{' | '.join(BACKENDS)} (default local)")
     parser.add_argument("--address", default=None, help="with --backend ray: the Ray cluster to join")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
@@ -705,7 +728,7 @@ def main(argv: list[str] | None = None) -> int:
         document = stress_test(
             args.policy, args.suite, args.episodes, args.out, args.seed, args.workers, args.gaps,
             args.relative_speeds, args.labels, args.video, not args.no_progress, backend=args.backend,
-            address=args.address, plain_episodes=args.plain_episodes,
+            address=args.address, plain_episodes=args.plain_episodes, engine=args.engine,
         )  # fmt: skip
     except (ValueError, FileNotFoundError, ImportError) as error:
         print(f"agents.stress_test: error: {error}", file=sys.stderr)

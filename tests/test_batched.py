@@ -140,3 +140,23 @@ def test_sb3_dqn_learns_on_the_batched_vec_env():
     assert model.num_timesteps >= 48
     actions, _ = model.predict(env.reset(), deterministic=True)  # one forward pass for the batch
     assert actions.shape == (4,)
+
+
+def test_stress_test_runs_its_cut_in_suite_on_the_batched_engine():
+    from agents.stress_test import stress_test
+
+    grid = {"labels": ["car-left-over", "highway-env"], "gaps": [5.0], "relative_speeds": [-20.0]}
+    documents = {
+        engine: stress_test(
+            ["constant"], episodes=1, out=None, workers=1, progress=False, engine=engine, **grid
+        )
+        for engine in ("episode", "batched")
+    }
+    cells = {engine: d["policies"]["constant"]["cells"] for engine, d in documents.items()}
+    assert len(cells["batched"]) == len(cells["episode"]) == 2
+    for a, b in zip(cells["episode"], cells["batched"], strict=True):
+        assert a["crashes"] == b["crashes"]
+        for q, ttc in a["min_ttc"].items():  # None: infinite
+            assert (ttc is None) == (b["min_ttc"][q] is None)
+            assert ttc is None or b["min_ttc"][q] == pytest.approx(ttc, rel=0.01)
+    assert documents["batched"]["timing"]["engine"] == "batched"
