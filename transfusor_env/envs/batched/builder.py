@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+import transfusor_env.envs.cut_in as cut_in_module
 from transfusor_env.envs.batched.sampling import LazyRow, LazyTrajectoryBank, generate_rows
 from transfusor_env.envs.cut_in import TransfusorCutInEnv, from_lateral_onset
 from transfusor_env.envs.planner import LaneChangePlanner
@@ -72,7 +73,13 @@ class BuilderEnv(TransfusorCutInEnv):
         return _placeholder(Label.parse(label).direction, speed, width)
 
     def _create_vehicles(self) -> None:
-        super()._create_vehicles()
+        # TransfusorCutInEnv._create_vehicles plans the placeholder's path: a stand-in instead
+        # (resolve_paths plans the real one), 5 % of a start saved.
+        planned, cut_in_module.plan_manoeuvre = cut_in_module.plan_manoeuvre, _unplanned
+        try:
+            super()._create_vehicles()
+        finally:
+            cut_in_module.plan_manoeuvre = planned
         if self.pending is not None:
             self.pending.cutter = self.cutter
 
@@ -81,6 +88,14 @@ def _placeholder(direction: str, speed: float, width: float) -> np.ndarray:
     """The path the cutter holds until its own is planned: one step straight into the next lane's
     centre, the cheapest path plan_manoeuvre fits (it is never driven)."""
     return np.array([[speed * TIME_STEP, width if direction == "left" else -width]])
+
+
+def _unplanned(vehicle: TrafficVehicle, trajectory, target_lane_index, dt: float, label: Label) -> Manoeuvre:
+    """A manoeuvre that holds the vehicle's state (never driven)."""
+    positions = np.array([vehicle.position, vehicle.position], dtype=float)
+    return Manoeuvre(
+        label, target_lane_index, positions, np.full(2, vehicle.heading), np.full(2, vehicle.speed)
+    )
 
 
 def resolve_paths(pending: list[PendingPath]) -> list[Manoeuvre]:

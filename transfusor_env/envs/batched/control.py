@@ -28,18 +28,25 @@ def wrap_to_pi(x: np.ndarray) -> np.ndarray:
     return ((x + np.pi) % (2 * np.pi)) - np.pi
 
 
-def front_vehicles(road: StraightRoad, vehicles: VehicleArrays, lane: np.ndarray) -> np.ndarray:
+def front_vehicles(
+    road: StraightRoad, x: np.ndarray, y: np.ndarray, present: np.ndarray, lane: np.ndarray
+) -> np.ndarray:
     """(N, M) column of each vehicle's front vehicle on ``lane`` (N, M), -1 where none.
 
     highway-env's scan keeps the smallest s_v >= s (``<=`` lets a later vehicle win a tie).
+
+    :param x: (N, M) positions of the vehicles of N episodes
+    :param y: (N, M)
+    :param present: (N, M) which columns are vehicles
+    :param lane: (N, M) the lane each vehicle looks along
     """
-    n, m = vehicles.x.shape
-    s_self, _ = road.local_coordinates(lane, vehicles.x, vehicles.y)
+    n, m = x.shape
+    s_self, _ = road.local_coordinates(lane, x, y)
     # Every other vehicle's coordinates on the queried lane: (N, M query, M other).
     query_lane = np.broadcast_to(lane[:, :, None], (n, m, m))
-    s_other, lat_other = road.local_coordinates(query_lane, vehicles.x[:, None, :], vehicles.y[:, None, :])
+    s_other, lat_other = road.local_coordinates(query_lane, x[:, None, :], y[:, None, :])
     candidate = (
-        vehicles.present[:, None, :]
+        present[:, None, :]
         & ~np.eye(m, dtype=bool)[None]
         & road.on_lane(query_lane, s_other, lat_other, margin=1)
         & (s_self[:, :, None] <= s_other)

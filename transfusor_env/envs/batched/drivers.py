@@ -43,7 +43,7 @@ class BatchedIDMDriver:
         """(N,) IDM's acceleration of the model vehicle at each ego, m/s^2."""
         engine = self.engine
         v, road = engine.vehicles, engine.road
-        front = front_vehicles(road, v, v.lane)[:, 0]
+        front = front_vehicles(road, v.x, v.y, v.present, v.lane)[:, 0]
         found = front >= 0
         leader = tuple(gather(a, front[:, None])[:, 0] for a in (v.x, v.y, v.heading, v.speed, v.length))
         x, y, heading, speed = v.x[:, 0], v.y[:, 0], v.heading[:, 0], v.speed[:, 0]

@@ -208,25 +208,28 @@ class BatchedCutInEngine:
         if not idm.any():
             return
         params = (v.delta, v.comfort_acc_max, v.comfort_acc_min, v.time_wanted, v.distance_wanted)
-        acceleration = self._idm(v.lane, params)
+        acceleration = self._idm(v.lane, params, np.arange(self.n))
         changing = idm & (v.lane != v.target_lane)
-        if changing.any():
-            acceleration = np.where(
-                changing, np.minimum(acceleration, self._idm(v.target_lane, params)), acceleration
+        # Vehicles between lanes also follow the target lane's leader: only their rows are searched.
+        rows = np.flatnonzero(changing.any(axis=1))
+        if len(rows):
+            target = self._idm(v.target_lane[rows], tuple(p[rows] for p in params), rows)
+            acceleration[rows] = np.where(
+                changing[rows], np.minimum(acceleration[rows], target), acceleration[rows]
             )
         v.steering[idm] = np.minimum(np.maximum(steering[idm], -v.max_steering[idm]), v.max_steering[idm])
         acc_max = v.acc_max[idm]
         v.acceleration[idm] = np.minimum(np.maximum(acceleration[idm], -acc_max), acc_max)
 
-    def _idm(self, lane: np.ndarray, params: tuple) -> np.ndarray:
-        """IDM's acceleration of every vehicle behind its front vehicle on ``lane``."""
+    def _idm(self, lane: np.ndarray, params: tuple, rows: np.ndarray) -> np.ndarray:
+        """IDM's acceleration of the vehicles of ``rows`` behind their front vehicles on ``lane``."""
         v = self.vehicles
-        front = front_vehicles(self.road, v, lane)
-        found = front >= 0
-        leader = (found, *(gather(a, front) for a in (v.x, v.y, v.heading, v.speed, v.length)))
+        x, y, heading, speed, length = (a[rows] for a in (v.x, v.y, v.heading, v.speed, v.length))
+        front = front_vehicles(self.road, x, y, v.present[rows], lane)
+        leader = (front >= 0, *(gather(a, front) for a in (x, y, heading, speed, length)))
         with np.errstate(divide="ignore", invalid="ignore"):
             return idm_acceleration(
-                self.road, v.x, v.y, v.heading, v.speed, v.length, v.lane, v.target_speed, params, leader
+                self.road, x, y, heading, speed, length, v.lane[rows], v.target_speed[rows], params, leader
             )
 
     def _move(self) -> None:
