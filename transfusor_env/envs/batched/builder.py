@@ -2,7 +2,7 @@
 
 :class:`BuilderEnv` is TransfusorCutIn-v0 whose bank is a LazyTrajectoryBank: its reset makes every
 draw a per-episode reset makes (traffic, scenario, the bank's fill and pick), but the Transfusor
-cutter gets a placeholder path and a :class:`PendingPath` that says which sampled row it drew.
+cutter gets a stand-in manoeuvre and a :class:`PendingPath` that says which sampled row it drew.
 Nothing after that draw uses the generator, and the cutter's path depends only on its state
 at the start, so :func:`resolve_paths` can sample the rows of many starts in one batch and plan
 each path then (a degenerate row draws the next one from the same bank, as the reset would have).
@@ -19,7 +19,7 @@ from transfusor_env.envs.batched.sampling import LazyRow, LazyTrajectoryBank, ge
 from transfusor_env.envs.cut_in import TransfusorCutInEnv, from_lateral_onset
 from transfusor_env.envs.planner import LaneChangePlanner
 from transfusor_env.envs.vehicles import Manoeuvre, TrafficVehicle, plan_manoeuvre
-from transfusor_env.labels import TIME_STEP, Label
+from transfusor_env.labels import Label
 
 
 @dataclass
@@ -69,8 +69,7 @@ class BuilderEnv(TransfusorCutInEnv):
             None, label, speed, sample_speed, self.planner.bank, row, attempts - 1, self.vehicle.lane_index,
             self.planner.dt,
         )  # fmt: skip
-        width = self.road.network.get_lane(self.vehicle.lane_index).width
-        return _placeholder(Label.parse(label).direction, speed, width)
+        return np.zeros((1, 2))  # never planned: _create_vehicles gives the cutter a stand-in manoeuvre
 
     def _create_vehicles(self) -> None:
         # TransfusorCutInEnv._create_vehicles plans the placeholder's path: a stand-in instead
@@ -82,12 +81,6 @@ class BuilderEnv(TransfusorCutInEnv):
             cut_in_module.plan_manoeuvre = planned
         if self.pending is not None:
             self.pending.cutter = self.cutter
-
-
-def _placeholder(direction: str, speed: float, width: float) -> np.ndarray:
-    """The path the cutter holds until its own is planned: one step straight into the next lane's
-    centre, the cheapest path plan_manoeuvre fits (it is never driven)."""
-    return np.array([[speed * TIME_STEP, width if direction == "left" else -width]])
 
 
 def _unplanned(vehicle: TrafficVehicle, trajectory, target_lane_index, dt: float, label: Label) -> Manoeuvre:
