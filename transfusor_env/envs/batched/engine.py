@@ -143,7 +143,11 @@ class BatchedCutInEngine:
         return self.observe()
 
     def observe(self, rows: np.ndarray | None = None) -> np.ndarray:
-        return self.observation.observe(self.road, self.vehicles, rows)
+        """The observations of ``rows`` (all by default); zeros for idle slots."""
+        rows = np.arange(self.n) if rows is None else rows
+        observations = self.observation.observe(self.road, self.vehicles, rows)
+        observations[~self.active[rows]] = 0.0
+        return observations
 
     def event_dict(self, slot: int) -> dict:
         """info["cut_in"] of a slot's episode: CutInOutcome.to_dict, from the arrays."""
