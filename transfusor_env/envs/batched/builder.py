@@ -18,6 +18,7 @@ import transfusor_env.envs.cut_in as cut_in_module
 from transfusor_env.envs.batched.sampling import LazyRow, LazyTrajectoryBank, generate_rows
 from transfusor_env.envs.cut_in import TransfusorCutInEnv, from_lateral_onset
 from transfusor_env.envs.planner import LaneChangePlanner
+from transfusor_env.envs.road import LaneIndexedRoad
 from transfusor_env.envs.vehicles import Manoeuvre, TrafficVehicle, plan_manoeuvre
 from transfusor_env.labels import Label
 
@@ -42,6 +43,7 @@ class BuilderEnv(TransfusorCutInEnv):
 
     pending: PendingPath | None = None
     _spaces: tuple[str, str] | None = None
+    _network: tuple | None = None
 
     def define_spaces(self) -> None:
         # A reset defines the spaces twice (3 % of it); a start's options change the scenario only,
@@ -50,6 +52,28 @@ class BuilderEnv(TransfusorCutInEnv):
         if key != self._spaces:
             super().define_spaces()
             self._spaces = key
+
+    def _make_observation_type(self):
+        # The engine observes every episode itself: the reset's own observation (10 % of it) is skipped.
+        return _Unobserved(super()._make_observation_type())
+
+    def _info(self, obs, action=None) -> dict:
+        return {}  # nor is the reset's info read
+
+    def _make_road(self):
+        # The lanes are the same every episode (lanes_count and the speed limit): built once, each
+        # episode's road holds them with its own vehicles and generator.
+        key = (self.config["lanes_count"], self.config["show_trajectories"])
+        if self._network is None or self._network[0] != key:
+            road = super()._make_road()
+            self._network = (key, road.network)
+            return road
+        return LaneIndexedRoad(
+            network=self._network[1],
+            np_random=self.np_random,
+            record_history=self.config["show_trajectories"],
+            neighbour_vehicles_connected_lanes=self.config["neighbour_vehicles_connected_lanes"],
+        )
 
     def _trajectory_bank(self):
         bank = super()._trajectory_bank()
@@ -81,6 +105,20 @@ class BuilderEnv(TransfusorCutInEnv):
             cut_in_module.plan_manoeuvre = planned
         if self.pending is not None:
             self.pending.cutter = self.cutter
+
+
+class _Unobserved:
+    """An observation type whose ``observe`` is zeros; ``inner`` is the real one."""
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self._zeros = np.zeros(inner.space().shape, dtype=inner.space().dtype)
+
+    def observe(self) -> np.ndarray:
+        return self._zeros
+
+    def __getattr__(self, name: str):
+        return getattr(self.inner, name)
 
 
 def _unplanned(vehicle: TrafficVehicle, trajectory, target_lane_index, dt: float, label: Label) -> Manoeuvre:

@@ -87,7 +87,11 @@ class BatchedCutInEngine:
         self.actions = dict(action_type.actions)
         self.target_speeds = np.array(action_type.target_speeds, dtype=float)
         self.road = StraightRoad.from_network(self.env.road.network)
-        self.observation = BatchedKinematics(self.env.observation_type, self.env.PERCEPTION_DISTANCE)
+        observation = self.env.observation_type
+        if hasattr(observation, "inner"):  # the builder's reset does not observe: set the ranges here
+            observation = observation.inner
+            observation.observe()
+        self.observation = BatchedKinematics(observation, self.env.PERCEPTION_DISTANCE)
         self.frames = int(cfg["simulation_frequency"] // cfg["policy_frequency"])
         self.dt = 1 / cfg["simulation_frequency"]
         self.decision_time = 1 / cfg["policy_frequency"]
