@@ -12,6 +12,13 @@ Prints one JSON document (and writes it with --out):
   episodes with the ``idm`` driver (target >= 10x), and the share of the engine's time spent in
   the per-episode resets it starts each episode from.
 
+Measured on 16b25b6 (2 cores shared with four other jobs, load ~9; figures per CPU second):
+parity on 1,000 episodes (2ad7ce6) and 300 more (--seed 1, 16b25b6): crash, min TTC and
+observations all within their tolerances in 100 %, no mismatch, largest observation difference
+6e-7 (batch sampling's float32 rows); speed on 500 idm episodes: 3.26 vs 28.9 episodes per
+CPU second, 8.8x, 78 % of the batched engine's time in the episode starts (the Transfusor rows,
+~2/3 of it, then highway-env's reset).
+
 Usage: python benchmarks/bench_batched.py [--episodes 1000] [--speed-episodes 300] [--batch 256]
        [--policy ego_highway] [--seed 0] [--skip parity|speed] [--out FILE]
 """
