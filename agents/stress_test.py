@@ -105,6 +105,10 @@ PLAIN_ENV = "transfusor_env:TransfusorHighwayFast-v0"
 PLAIN_CONFIG: dict = {"transfusor": {"enabled": False}, **BENCHMARK_EGO}
 SUITES = ("cut-in", "plain", "all", "naturalistic")
 BACKENDS = ("local", "ray")
+# What an episode reports of its info["cut_in"], in every engine.
+CUT_IN_FIELDS = ("min_ttc", "min_gap", "peak_deceleration", "time_ttc_below_1_5", "collided_with_cutter",
+                 "collided_with_other")  # fmt: skip
+ENGINES = ("episode", "batched")  # the cut-in suite's: TransfusorCutIn-v0 (the reference), or batched
 GAPS, RELATIVE_SPEEDS = BENCHMARK_GAPS, BENCHMARK_RELATIVE_SPEEDS
 DEFAULT_EPISODES = 2  # per cell (and per plain run: N episodes)
 QUANTILES = ("0.1", "0.5", "0.9")
@@ -197,12 +201,7 @@ def run_episode(task: Task, record_to: Path | None = None) -> dict:
     if key not in _worker["actors"]:
         _worker["actors"][key] = make_actor(task.policy, env)
     actor = _worker["actors"][key]
-    options = None
-    if task.suite == "cut-in":
-        scenario = {"label": task.label, "gap": task.gap, "relative_speed": task.relative_speed}
-        if task.ego_speed is not None:
-            scenario["ego_speed"] = task.ego_speed
-        options = {"config": {"cut_in_scenario": scenario}}
+    options = {"config": {"cut_in_scenario": task_scenario(task)}} if task.suite == "cut-in" else None
     obs, info = env.reset(seed=task.seed, options=options)
     ego = env.unwrapped.vehicle
     start_x, start_speed, speeds, done = float(ego.position[0]), float(ego.speed), [], False
@@ -215,21 +214,47 @@ def run_episode(task: Task, record_to: Path | None = None) -> dict:
             frames.append(env.render())
     if record_to:
         _write_gif(record_to, frames, 1000.0 / env.unwrapped.config["policy_frequency"])
+    return episode_result(
+        task, crashed=bool(ego.crashed), start_x=start_x, end_x=float(ego.position[0]),
+        start_speed=start_speed, speeds=speeds, cpu_s=time.process_time() - started,
+        cut_in=info["cut_in"] if task.suite == "cut-in" else None,
+    )  # fmt: skip
+
+
+def task_scenario(task: Task) -> dict:
+    """The ``config["cut_in_scenario"]`` of a cut-in task."""
+    scenario = {"label": task.label, "gap": task.gap, "relative_speed": task.relative_speed}
+    if task.ego_speed is not None:
+        scenario["ego_speed"] = task.ego_speed
+    return scenario
+
+
+def episode_result(
+    task: Task, *, crashed: bool, start_x: float, end_x: float, start_speed: float, speeds: Sequence[float],
+    cpu_s: float, cut_in: dict | None,
+) -> dict:  # fmt: skip
+    """An episode's outcome as the flat dict every engine reports.
+
+    :param task: what ran
+    :param crashed: whether the ego crashed
+    :param start_x: the ego's longitudinal position at the start, m
+    :param end_x: and at the end, m
+    :param start_speed: the ego's speed at the start, m/s
+    :param speeds: the ego's speed after each decision, m/s
+    :param cpu_s: CPU seconds the episode took
+    :param cut_in: ``info["cut_in"]`` at the end (cut-in suite), else None
+    """
     result = {
         **asdict(task),
-        "crashed": bool(ego.crashed),
-        "distance_km": (float(ego.position[0]) - start_x) / 1000.0,
+        "crashed": bool(crashed),
+        "distance_km": (end_x - start_x) / 1000.0,
         "mean_speed": float(np.mean(speeds)),
         "start_speed": start_speed,
         "share_below_slow_speed": float(np.mean(np.asarray(speeds) < SLOW_SPEED)),
-        "cpu_s": time.process_time() - started,
+        "cpu_s": cpu_s,
     }
-    if task.suite == "cut-in":
-        event = info["cut_in"]
-        result.update(
-            {key: event[key] for key in ("min_ttc", "min_gap", "peak_deceleration", "time_ttc_below_1_5",
-                                         "collided_with_cutter", "collided_with_other")}
-        )  # fmt: skip
+    if cut_in is not None:
+        result.update({key: cut_in[key] for key in CUT_IN_FIELDS})
     return result
 
 
@@ -929,6 +954,7 @@ def stress_test(
     method: str = "adaptive",
     exposure: str | Path | None = None,
     export_failures: int = 0,
+    engine: str = "episode",
 ) -> dict:
     """Run the benchmark for every policy; write the outputs into ``out``; return the JSON document.
 
@@ -964,6 +990,8 @@ def stress_test(
     :param export_failures: the naturalistic suite writes each policy's first this many failures as
         OpenSCENARIO (transfusor_env/export/openscenario.py) into out/<policy>/openscenario, their
         ``openscenario`` the .xosc's path relative to ``out``; 0: none (``openscenario`` null)
+    :param engine: the cut-in suite's engine: 'episode' (TransfusorCutIn-v0, the reference) or
+        'batched' (agents/batched_stress.py: the same episodes, many at once per worker)
     :raises ValueError: for a bad argument or output folder
     :raises FolderBusyError: when another stress test or training writes ``out``
     """
@@ -971,6 +999,8 @@ def stress_test(
 
     if suite not in SUITES:
         raise ValueError(f"unknown suite {suite!r}; valid: {', '.join(SUITES)}")
+    if engine not in ENGINES:
+        raise ValueError(f"unknown engine {engine!r}; valid: {', '.join(ENGINES)}")
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
     if address is not None and backend != "ray":
@@ -1045,8 +1075,8 @@ def stress_test(
         with _pool(backend, workers, env_overrides, address) as pool, tqdm(
             total=total, desc="stress test episodes", file=sys.stderr, disable=not progress, unit="ep"
         ) as bar:  # fmt: skip
-            for chunk in _chunks(tasks, TASKS_PER_WORKER_PER_CHUNK * workers):
-                for index, result in pool.imap(_indexed, chunk):
+            for chunk in _chunks(tasks, _chunk_length(engine) * workers):
+                for index, result in _run_chunk(pool, chunk, engine, workers):
                     results[index] = result
                     bar.update()
         by_policy = {name: [r for r in results if r["policy"] == folder] for name, folder in resolved.items()}
@@ -1065,7 +1095,8 @@ def stress_test(
                 for name, rows in by_policy.items()
             },
             # CPU seconds the episodes took, to size runs on a machine that others share.
-            "timing": {"workers": workers, "wall_s": round(time.perf_counter() - started, 1),
+            "timing": {"workers": workers, "engine": engine,
+                       "wall_s": round(time.perf_counter() - started, 1),
                        "episode_cpu_s": round(sum(r["cpu_s"] for r in results), 1)},
         }  # fmt: skip
         apply_progress_floor(document["policies"])
@@ -1155,6 +1186,33 @@ def _indexed(item: tuple[int, Task]) -> tuple[int, dict]:
     return index, run_episode(task)
 
 
+def _chunk_length(engine: str) -> int:
+    """Tasks read at a time per worker: the batched engine's batch needs at least its own length."""
+    if engine == "batched":
+        from agents.batched_stress import BATCH
+
+        return max(TASKS_PER_WORKER_PER_CHUNK, BATCH)
+    return TASKS_PER_WORKER_PER_CHUNK
+
+
+def _run_chunk(pool, chunk: list[tuple[int, Task]], engine: str, workers: int) -> Iterator[tuple[int, dict]]:
+    """(index, result) of each (index, task) of a chunk; cut-in tasks on the batched engine if asked."""
+    if engine == "batched":
+        from agents.batched_stress import chunks
+
+        batched = [item for item in chunk if item[1].suite == "cut-in"]
+        chunk = [item for item in chunk if item[1].suite != "cut-in"]
+        for results in pool.imap(_indexed_chunk, chunks(batched, workers)):
+            yield from results
+    yield from pool.imap(_indexed, chunk)
+
+
+def _indexed_chunk(chunk: list[tuple[int, Task]]) -> list[tuple[int, dict]]:
+    from agents.batched_stress import run_chunk
+
+    return run_chunk(chunk, _worker["overrides"])
+
+
 def _write_outputs(
     out: Path, document: dict, by_policy: dict, resolved: dict, video: bool, seed: int
 ) -> None:
@@ -1213,6 +1271,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="grid relative speeds (cutter minus ego), m/s")  # fmt: skip
     parser.add_argument("--labels", nargs="+", default=list(CUT_IN_LABELS), help="grid labels")
     parser.add_argument("--video", action="store_true", help="record one cut-in per aggressiveness level")
+    parser.add_argument("--engine", default="episode",
+                        help=f"cut-in suite's engine: {' | '.join(ENGINES)} (default episode)")  # fmt: skip
     parser.add_argument("--backend", default="local", help=f"{' | '.join(BACKENDS)} (default local)")
     parser.add_argument("--address", default=None, help="with --backend ray: the Ray cluster to join")
     parser.add_argument(
@@ -1242,6 +1302,7 @@ def main(argv: list[str] | None = None) -> int:
             args.relative_speeds, args.labels, args.video, not args.no_progress, backend=args.backend,
             address=args.address, plain_episodes=args.plain_episodes, budget=args.budget,
             method=args.method, exposure=args.exposure, export_failures=args.export_failures,
+            engine=args.engine,
         )  # fmt: skip
     except (ValueError, OSError, ImportError, FolderBusyError) as error:
         # OSError: a full disk or a folder that became unwritable while the episodes ran.
