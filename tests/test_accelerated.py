@@ -296,3 +296,21 @@ def test_a_policy_below_the_progress_floor_is_not_comparable():
     apply_progress_floor(alone)
     assert alone["slow"]["progress"]["cut-in"]["floor_speed"] == pytest.approx(12.5)
     assert not alone["slow"]["comparable"]
+
+
+def test_bad_naturalistic_arguments_are_refused_before_any_episode(tmp_path, monkeypatch, capsys):
+    import agents.stress_test as stress_module
+
+    def no_pool(*args):
+        raise AssertionError("an episode pool was started for input that should have been refused first")
+
+    monkeypatch.setattr(stress_module, "_pool", no_pool)
+    base = ["--policy", "constant", "--suite", "naturalistic", "--out", str(tmp_path / "out")]
+    for extra, message in (
+        (["--exposure", str(tmp_path / "missing.json")], "no naturalistic cut-in exposure"),
+        (["--budget", "5"], "budget (--budget) must be an int in 20.."),
+        (["--method", "magic"], "unknown method 'magic'"),
+        (["--export-failures", "-1"], "export_failures (--export-failures) must be an int in 0.."),
+    ):
+        assert stress_module.main([*base, *extra]) == 2
+        assert message in capsys.readouterr().err
