@@ -181,8 +181,17 @@ def check_transfusor_run_readable(out: Path) -> int:
 
     config = json.loads((out / "config.json").read_text())
     state = json.loads((out / "training_state.json").read_text())
-    assert state["epoch"] == config["training"]["epochs"], "the checkpoint and its training state disagree"
-    positions = TrajectorySampler(load_numpy_checkpoint(out)).sample("car-left-normal", n=2, seed=0, steps=2)
+    # config.json and training_state.json (and model.safetensors) are renamed into place one after
+    # the other: a kill between two renames must not leave a group of two epochs.
+    mixed = f"config.json is epoch {config['training']['epochs']}, training_state.json epoch {state['epoch']}"
+    try:
+        checkpoint = load_numpy_checkpoint(out)
+    except ValueError as error:
+        raise AssertionError(f"the checkpoint a kill left does not load ({mixed}): {error}") from None
+    assert state["epoch"] == config["training"]["epochs"], (
+        f"the checkpoint and its training state disagree: {mixed}"
+    )
+    positions = TrajectorySampler(checkpoint).sample("car-left-normal", n=2, seed=0, steps=2)
     assert np.isfinite(positions).all()
     rows = _csv_rows(out / "loss.csv")
     epochs = [int(row[0]) for row in rows[1:]]
