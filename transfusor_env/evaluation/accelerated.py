@@ -34,8 +34,15 @@ event under p, with the earlier stages' samples reused), the covariance widened
 elites. The final estimate uses only the final stage's draws, which are independent of the
 stages that chose q: it is unbiased, its variance the sample variance of the weighted crash
 indicators over n. Its 95 % interval is the normal one; with no crash in the final stage it is
-[0, U] with U = (1/a) times the exact (Clopper-Pearson) one-sided bound on q's crash probability,
-since p = E_q[1{crash} p/q] <= P_q(crash)/a.
+[0, U] with U = (1/a) times the upper end of the exact (Clopper-Pearson) 95 % interval of q's
+crash probability, since p = E_q[1{crash} p/q] <= P_q(crash)/a.
+
+Limits (measured, benchmarks/bench_accelerated.py): one Gaussian per label follows one failure
+mode per label; with a small budget (60 episodes for ``constant``) CE can lock onto a minor mode
+and leave the main one to the defensive draws, whose rare hits make the estimate low with an
+interval that misses (``defensive_share_of_estimate`` near 1 flags it). For a policy that crashes
+in more than a few percent of cut-ins importance sampling gains nothing (acceleration below 1):
+crude Monte Carlo is the better method there.
 
 Per km: the crash probability times the exposure's rate (cut-ins per km of follower travel), with
 the rate's Poisson uncertainty (its count of cut-ins) added by the delta method. The acceleration
