@@ -40,7 +40,8 @@ crash probability, since p = E_q[1{crash} p/q] <= P_q(crash)/a.
 Limits (measured, benchmarks/bench_accelerated.py): one Gaussian per label follows one failure
 mode per label; with a small budget (60 episodes for ``constant``) CE can lock onto a minor mode
 and leave the main one to the defensive draws, whose rare hits make the estimate low with an
-interval that misses (``defensive_share_of_estimate`` near 1 flags it). For a policy that crashes
+interval that misses (where defensive draws hit it, ``defensive_share_of_estimate`` near 1 flags it;
+where none does, nothing in the run can). For a policy that crashes
 in more than a few percent of cut-ins importance sampling gains nothing (acceleration below 1):
 crude Monte Carlo is the better method there.
 
