@@ -20,7 +20,7 @@ from safetensors.torch import load_file, save_file
 from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 
-from transfusor_env.files import replace_together
+from transfusor_env.files import complete_replacements, replace_together
 from transfusor_env.generation.checkpoint import WEIGHTS_ID, non_finite_tensors, resolve_name
 from transfusor_env.limits import MAX_POLICY_LAYERS, MAX_POLICY_UNITS, MAX_POLICY_WEIGHT
 
@@ -199,6 +199,7 @@ def _check_space(description: object, where: str) -> None:
 def read_policy_config(folder: str | Path) -> dict:
     """The validated ``policy.json`` of a policy folder or shipped name."""
     folder = resolve_policy(folder)
+    complete_replacements(folder)  # a save a kill cut short between its renames
     for name in (CONFIG, WEIGHTS):
         if not (folder / name).is_file():
             raise FileNotFoundError(

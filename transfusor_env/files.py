@@ -135,8 +135,13 @@ def replace_together(files: dict[str | os.PathLike, Callable[[Path], object]]) -
     last. A failure while writing leaves every old file as it was; the renames themselves do not
     allocate, so they do not fail for a full disk.
 
-    :param files: destination path -> writer called with a temporary path
+    A kill between two renames leaves a journal beside the last file, with which the next
+    :func:`read_json` of the group's folder (or :func:`complete_replacements`) finishes the renames.
+
+    :param files: destination path -> writer called with a temporary path, all in one folder
     """
+    if len({Path(path).parent for path in files}) > 1:
+        raise ValueError(f"files replaced together must share a folder, got {sorted(map(str, files))}")
     staged_files: list[tuple[Path, Path]] = []
     try:
         for path, write in files.items():
@@ -158,10 +163,57 @@ def replace_together(files: dict[str | os.PathLike, Callable[[Path], object]]) -
         for temporary, _ in staged_files:
             temporary.unlink(missing_ok=True)
         raise
-    for temporary, path in staged_files:
-        os.replace(temporary, path)
-    for folder in {path.parent for _, path in staged_files}:
-        _fsync_folder(folder)
+    # The renames are one after the other: a kill between two would pair new weights with an old
+    # config. The journal, written once every file is complete, lets the next reader finish them.
+    last = staged_files[-1][1]
+    journal = last.with_name(f".{last.name}{JOURNAL_SUFFIX}")
+    pairs = [[t.name, d.name] for t, d in staged_files]
+    atomic_write_text(journal, json.dumps(pairs))
+    _finish(journal, pairs)
+
+
+JOURNAL_SUFFIX = ".replacing.json"
+
+
+def _finish(journal: Path, pairs: list[list[str]]) -> None:
+    folder = journal.parent
+    for temporary, destination in pairs:
+        if (folder / temporary).exists():
+            os.replace(folder / temporary, folder / destination)
+    for parent in {(folder / destination).parent for _, destination in pairs}:
+        _fsync_folder(parent)
+    journal.unlink()
+    _fsync_folder(folder)
+
+
+def complete_replacements(folder: str | os.PathLike) -> None:
+    """Finish the file groups whose renames a kill cut short in ``folder`` (see :func:`replace_together`).
+
+    Every file of such a group was complete before its journal was written, so finishing the
+    renames gives the new group whole; readers of grouped files call this first. Nothing is
+    written when no journal is there.
+
+    :param folder: the folder of a group's last file (a checkpoint's, a policy's, a resume state's)
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return
+    for journal in sorted(folder.glob(f".*{JOURNAL_SUFFIX}")):
+        try:
+            pairs = json.loads(journal.read_text(encoding="utf-8"))
+            # Plain names in this folder, the temporaries named as temporary_path names them: a
+            # tampered journal cannot move files elsewhere.
+            valid = isinstance(pairs, list) and all(
+                isinstance(pair, list) and len(pair) == 2 and all(
+                    isinstance(n, str) and n == Path(n).name and n not in ("", ".", "..") for n in pair
+                ) and pair[0].startswith(".") and ".tmp" in pair[0]
+                for pair in pairs
+            )  # fmt: skip
+        except (OSError, ValueError):
+            valid = False
+        if not valid:
+            raise ValueError(f"{journal} is not a replacement journal: remove it (the files beside it stand)")
+        _finish(journal, pairs)
 
 
 def read_json(path: str | os.PathLike) -> object:
@@ -170,6 +222,7 @@ def read_json(path: str | os.PathLike) -> object:
     :param path: the JSON file; a missing one is FileNotFoundError as usual
     """
     path = Path(path)
+    complete_replacements(path.parent)
     try:
         return json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as error:
