@@ -542,8 +542,9 @@ def _shown(show: Callable[[dict], str], row: dict | None) -> str:
 
 
 def _probability(p: dict) -> str:
-    # Two decimals hide a naturalistic probability of 1e-3: three significant digits below 0.01.
-    return _interval(p) if p["high"] >= 0.01 else f"{p['value']:.2g} [{p['low']:.2g}, {p['high']:.2g}]"
+    # Two decimals hide a naturalistic probability of 1e-3: two significant digits where the
+    # interval lies below 0.1.
+    return _interval(p) if p["high"] >= 0.1 else f"{p['value']:.2g} [{p['low']:.2g}, {p['high']:.2g}]"
 
 
 def _ttc(value: float | None) -> str:
