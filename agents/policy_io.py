@@ -15,7 +15,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-from safetensors import SafetensorError
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
@@ -247,8 +247,16 @@ def load_policy(folder: str | Path, env: gym.Env) -> BaseAlgorithm:
     weights = Path(folder) / WEIGHTS
     try:
         state = load_file(weights)
+        with safe_open(str(weights), "numpy") as handle:
+            metadata = handle.metadata() or {}
     except (SafetensorError, OSError, ValueError) as error:
         raise ValueError(f"{weights} is not a readable safetensors file: {error}") from None
+    # Both carry the id or (a policy saved before ids existed) neither does, as checkpoints.
+    if metadata.get(WEIGHTS_ID) != config.get(WEIGHTS_ID):
+        raise ValueError(
+            f"{weights} and its {CONFIG} were not saved together (weights_id "
+            f"{metadata.get(WEIGHTS_ID)!r} vs {config.get(WEIGHTS_ID)!r}); save the policy again"
+        )
     where = f"{weights} (a {config['algo']} policy {config['policy_kwargs']})"
     check_weights(state, where, model.policy.state_dict())
     model.policy.load_state_dict(state)

@@ -556,11 +556,16 @@ class LearningCurve(BaseCallback):
 
 
 class ResumePoint(BaseCallback):
-    """Writes the resumable training state every ``every`` steps (:func:`save_training_state`)."""
+    """Writes the resumable training state every ``every`` steps (:func:`save_training_state`).
 
-    def __init__(self, out: Path, every: int, record: dict) -> None:
+    Not at the run's last step: the final state is written after the final policy, so that a kill
+    between the two leaves a state short of the target, which ``--resume`` finishes, rather than
+    a finished state beside the previous policy.
+    """
+
+    def __init__(self, out: Path, every: int, record: dict, total: int) -> None:
         super().__init__()
-        self.out, self.every, self.record = out, every, record
+        self.out, self.every, self.record, self.total = out, every, record, total
         self._next = 0
 
     def _init_callback(self) -> None:
@@ -568,7 +573,8 @@ class ResumePoint(BaseCallback):
 
     def _on_step(self) -> bool:
         if self.num_timesteps >= self._next:
-            save_training_state(self.model, self.out / RESUME, self.record)
+            if self.num_timesteps < self.total:
+                save_training_state(self.model, self.out / RESUME, self.record)
             self._next += self.every
         return True
 
@@ -885,7 +891,7 @@ def _train_locked(
             for name in (BEST_JSON, BEST_WEIGHTS):  # JSON first: weights without it are never read
                 (out / name).unlink(missing_ok=True)
         curve = LearningCurve(out, eval_env, eval_freq, eval_episodes, seed + EVAL_SEED_OFFSET, best)
-        callbacks = CallbackList([curve, ResumePoint(out, checkpoint_freq, record)])
+        callbacks = CallbackList([curve, ResumePoint(out, checkpoint_freq, record, timesteps)])
         model.learn(
             total_timesteps=timesteps - done, callback=callbacks, progress_bar=progress_bar,
             reset_num_timesteps=not resume,

@@ -477,3 +477,22 @@ def test_weights_files_keep_the_users_umask(finished_run):
     for path in (finished_run / policy_io.WEIGHTS, finished_run / "best_policy.safetensors",
                  finished_run / RESUME / STATE_WEIGHTS, finished_run / RESUME / REPLAY_BUFFER):  # fmt: skip
         assert path.stat().st_mode & 0o777 == 0o666 & ~umask, path
+
+
+def test_a_kill_before_the_final_policy_leaves_a_run_resume_finishes(run, monkeypatch):
+    """Issue 26 (kill window found by tests/test_kill_resume.py): the periodic resume state is not
+    written at the run's last step, so a kill before the final policy write leaves a state short of
+    the target and the same ``--resume`` finishes the run instead of refusing it."""
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt  # stands for SIGKILL just before the final policy is written
+
+    longer = argv(run, "--resume", timesteps=40)
+    with monkeypatch.context() as patch:
+        patch.setattr(agents_train, "save_policy", killed)
+        with pytest.raises(KeyboardInterrupt):
+            agents_train.main(longer)
+    state = json.loads((run / "resume" / "state.json").read_text())
+    assert state["num_timesteps"] < 40
+    assert agents_train.main(longer) == 0
+    assert json.loads((run / "policy.json").read_text())["training"]["timesteps"] == 40

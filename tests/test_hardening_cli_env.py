@@ -224,3 +224,11 @@ def test_an_in_place_edit_of_a_count_is_checked_at_reset():
     env.unwrapped.config["vehicles_count"] = 10**7
     with pytest.raises(ValueError, match=r"\['vehicles_count'\] must be an int in 0..1000, got 10000000"):
         env.reset(seed=0)
+
+
+def test_in_place_top_level_typo_is_refused_at_reset():
+    """Issue 26 #20: an in-place typo is refused at the next reset, as one given to make."""
+    env = gym.make("TransfusorCutIn-v0")
+    env.unwrapped.config["lane_count"] = 2
+    with pytest.raises(ValueError, match="lane_count"):
+        env.reset(seed=1)

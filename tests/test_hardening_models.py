@@ -321,3 +321,54 @@ def test_a_run_folder_has_one_writer(tmp_path, capsys):
     with run_folder_lock(out), pytest.raises(FolderBusyError, match="another process"):
         fit(increments, labels, out, options, progress=False)
     assert not out.exists()
+
+
+def test_a_policy_json_from_another_save_is_refused(policy, tmp_path):
+    """Issue 26 (probe gen_policy_weights_id_mismatch): policy.json and policy.safetensors pair as a
+    checkpoint's files do, by their weights_id."""
+    folder = copy_policy(policy, tmp_path / "p")
+    document = json.loads((folder / policy_io.CONFIG).read_text())
+    document["weights_id"] = "0" * 32
+    (folder / policy_io.CONFIG).write_text(json.dumps(document))
+    with pytest.raises(ValueError, match="not saved together"):
+        policy_io.load_policy(folder, TinySpaces())
+
+
+def test_a_negative_mean_speed_is_refused(checkpoint, tmp_path):
+    """Issue 26 #8 (probe d08_speed_mean_negative): the initial speed is a magnitude."""
+
+    def negative_speed(document):
+        document["normalisation"]["speed_mean"] = -30.0
+
+    with pytest.raises(ValueError, match="speed_mean must lie in 0"):
+        TrajectorySampler.from_checkpoint(tampered(checkpoint, tmp_path / "c", config=negative_speed))
+
+
+def test_initial_speed_that_is_no_number_is_named(checkpoint):
+    """Issue 26 #24 (probe gen_speed_string)."""
+    with pytest.raises(ValueError, match="initial_speed must be a number"):
+        TrajectorySampler.from_checkpoint(checkpoint).sample("car-left-normal", n=2, initial_speed="fast")
+
+
+@pytest.mark.parametrize("lr", [float("inf"), float("nan"), 10.0, 0.0])
+def test_learning_rate_is_refused_before_training(lr):
+    """Issue 26 (probe gen_train_lr_inf): --lr inf used to train an epoch, then stop diverged."""
+    with pytest.raises(ValueError, match=r"learning_rate \(--lr\) must be in"):
+        TrainOptions(epochs=1, learning_rate=lr)
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["synth", "--out", "R", "--recordings", "1000000000"], "--recordings"),
+        (["synth", "--out", "R", "--recordings", "1", "--seed", "-1"], "--seed"),
+        (["figures", "--out", "F", "--dpi", "100000"], "--dpi must be in 10..1200"),
+    ],
+)
+def test_command_line_counts_are_bounded_and_named(argv, message, tmp_path, monkeypatch, capsys):
+    """Issue 26 (probes gen_synth_recordings_1e9, d24_synth_seed_negative, gen_figures_dpi_1e5):
+    a memory bomb or a message without the option became one named error, before any work."""
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "R").exists() and not (tmp_path / "F").exists()

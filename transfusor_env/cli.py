@@ -11,6 +11,7 @@ from collections.abc import Sequence
 
 from transfusor_env.files import FolderBusyError
 from transfusor_env.generation.schedule import SAMPLERS, SPACINGS, check_spacing
+from transfusor_env.limits import MAX_DPI
 
 
 def _print_json(document: object) -> None:
@@ -451,8 +452,8 @@ def _run_figures(args: argparse.Namespace) -> int:
     from transfusor_env.data.dataset import LaneChangeDataset
     from transfusor_env.evaluation.figures import write_figures
 
-    if args.dpi < 10:
-        raise ValueError(f"--dpi must be >= 10, got {args.dpi}")
+    if not 10 <= args.dpi <= MAX_DPI:
+        raise ValueError(f"--dpi must be in 10..{MAX_DPI}, got {args.dpi}")
     _set_threads(args.threads)
     data = args.data or build_default_corpus()["all"]
     written = write_figures(

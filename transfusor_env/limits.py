@@ -142,3 +142,14 @@ MAX_GENERATED_SPEED = 1000.0
 # components per label: 400,000 lane changes (Zhao et al.'s corpus) need no more than a few dozen.
 MAX_EXPOSURE_SAMPLES = 100_000_000
 MAX_EXPOSURE_COMPONENTS = 32
+
+# `transfusor synth --recordings`: highD has 60 recordings; the default corpus builds in about a minute
+# per 60 on 2 cores, so 600 is hours of work, and the corpus plan is allocated up front.
+MAX_SYNTH_RECORDINGS = 600
+
+# `transfusor figures --dpi`: a 300 dpi figure is print quality; a page of panels at 1200 dpi is
+# already hundreds of megabytes of pixels.
+MAX_DPI = 1200
+
+# `transfusor train --lr`: the shipped models train at 1e-3; Adam at 1 or above diverges at once.
+MAX_LEARNING_RATE = 1.0

@@ -111,7 +111,9 @@ class TransfusorHighwayEnv(HighwayEnv):
         self._reseeded = seed is not None or self._bank is None
         self._episode_speeds = []
         if not (options and "config" in options):  # else configure() checks the new config
-            # highway-env's users edit self.config in place too: 10**7 vehicles would hang the reset.
+            # highway-env's users edit self.config in place too: 10**7 vehicles would hang the reset,
+            # and a typo ("lane_count") would be a setting never read.
+            refuse_unknown_keys(self.config, self.default_config(), "config")
             validate_highway_config(self.config)
         return super().reset(seed=seed, options=options)
 

@@ -302,7 +302,8 @@ def _check_physical(normalisation: Normalisation, where: str) -> None:
     ranges = {
         "increment_mean": (normalisation.increment_mean, -step, step, "m"),
         "increment_std": (normalisation.increment_std, MIN_NORMALISATION_STD, step, "m"),
-        "speed_mean": ([normalisation.speed_mean], -MAX_TRAJECTORY_SPEED, MAX_TRAJECTORY_SPEED, "m/s"),
+        # The initial speed is along the vehicle's own driving direction: never negative.
+        "speed_mean": ([normalisation.speed_mean], 0.0, MAX_TRAJECTORY_SPEED, "m/s"),
         "speed_std": ([normalisation.speed_std], MIN_NORMALISATION_STD, MAX_TRAJECTORY_SPEED, "m/s"),
     }
     for key, (values, low, high, unit) in ranges.items():

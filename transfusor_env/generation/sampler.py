@@ -117,7 +117,12 @@ def _seed(seed: object) -> int:
 def _speeds(initial_speed: float | Sequence[float] | np.ndarray | None, n: int) -> np.ndarray | None:
     if initial_speed is None:
         return None
-    speed = np.asarray(initial_speed, dtype=np.float64).reshape(-1)
+    try:
+        speed = np.asarray(initial_speed, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"initial_speed must be a number or one number per trajectory (m/s), got {initial_speed!r}"
+        ) from None
     if speed.size == 1:
         speed = np.full(n, speed[0])
     if speed.size != n:

@@ -57,6 +57,7 @@ from transfusor_env.generation.checkpoint_files import (
 from transfusor_env.generation.models import MODEL_KINDS
 from transfusor_env.generation.schedule import check_precision
 from transfusor_env.labels import LABELS, TIME_STEP
+from transfusor_env.limits import MAX_LEARNING_RATE
 
 STATE_WEIGHTS = "training_state.safetensors"
 STATE_JSON = "training_state.json"
@@ -136,8 +137,12 @@ class TrainOptions:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.minutes is not None and not self.minutes > 0:
             raise ValueError(f"minutes must be > 0, got {self.minutes}")
-        if not self.learning_rate > 0 or self.warmup_steps < 0 or self.grad_clip <= 0:
-            raise ValueError("learning_rate and grad_clip must be > 0, warmup_steps >= 0")
+        if not 0 < self.learning_rate <= MAX_LEARNING_RATE:
+            raise ValueError(
+                f"learning_rate (--lr) must be in (0, {MAX_LEARNING_RATE:g}], got {self.learning_rate}"
+            )
+        if not math.isfinite(self.grad_clip) or self.grad_clip <= 0 or self.warmup_steps < 0:
+            raise ValueError("grad_clip must be finite and > 0, warmup_steps >= 0")
         if not 0 <= self.ema_decay < 1:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if not 0 <= self.class_balance <= 1:

@@ -14,6 +14,7 @@ from transfusor_env.data.synthetic.road import Road
 from transfusor_env.data.synthetic.scenes import SceneBuilder, SceneMotion, simulate_followers
 from transfusor_env.data.synthetic.settings import DEFAULT_SETTINGS, CorpusSettings
 from transfusor_env.data.synthetic.tracks import recording_tables
+from transfusor_env.limits import MAX_SEED
 
 HIGHD_RECORDINGS = 60  # recordings in highD; the profiles' counts are those of all of them
 
@@ -111,6 +112,8 @@ def write_corpus(
     :param overwrite: replace the highD files ``out`` already holds (else they are an error, since
         old recordings would mix into the new corpus); other files are left alone
     """
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed <= MAX_SEED:
+        raise ValueError(f"seed (--seed) must be an integer in 0..{MAX_SEED}, got {seed!r}")
     out = Path(out)
     _clear_folder(out, overwrite)
     # One stream plans the corpus, one more per recording: a recording does not depend on the others.

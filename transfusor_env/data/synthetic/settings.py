@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 from transfusor_env.data.highd import FRAME_RATE
 from transfusor_env.labels import DIRECTIONS, VEHICLE_TYPES
+from transfusor_env.limits import MAX_SYNTH_RECORDINGS
 from transfusor_env.paper import table1_count
 
 
@@ -158,8 +159,13 @@ class CorpusSettings:
     profiles: dict[tuple[str, str], LaneChangeProfile] = field(default_factory=lambda: dict(PROFILES))
 
     def __post_init__(self) -> None:
-        if self.recordings < 1:
-            raise ValueError(f"recordings must be >= 1, got {self.recordings}")
+        if isinstance(self.recordings, bool) or not isinstance(self.recordings, int) or not (
+            1 <= self.recordings <= MAX_SYNTH_RECORDINGS
+        ):
+            raise ValueError(
+                f"recordings (--recordings) must be an integer in 1..{MAX_SYNTH_RECORDINGS}, "
+                f"got {self.recordings!r}"
+            )
         missing = {(t, d) for t in VEHICLE_TYPES for d in DIRECTIONS} - set(self.profiles)
         if missing:
             raise ValueError(f"profiles lack {sorted(missing)}")
