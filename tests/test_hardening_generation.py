@@ -23,6 +23,7 @@ from safetensors import SafetensorError
 from safetensors.numpy import load_file as load_numpy
 from safetensors.numpy import save_file as save_numpy
 from test_distill import tiny_data
+from test_hardening_models import lane_changes
 from tiny_models import TINY
 
 import transfusor_env
@@ -41,14 +42,7 @@ from transfusor_env.generation.train import (
     fit,
     train,
 )
-from transfusor_env.labels import LABELS
 from transfusor_env.limits import MAX_PER_BIN, MAX_SAMPLES, MAX_THREADS
-
-
-def lane_changes(n: int = 48, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    increments = np.stack([rng.uniform(10, 13, (n, 15)), rng.normal(0, 0.1, (n, 15))], axis=-1)
-    return increments.astype(np.float32), rng.integers(0, len(LABELS), n)
 
 
 @pytest.fixture(scope="module")
@@ -206,7 +200,7 @@ def normalisation(**values):
             r"normalisation.increment_mean must lie in -40..40 m",
         ),
         (normalisation(speed_std=1e30), None, r"normalisation.speed_std must lie in 1e-06..100 m/s"),
-        (normalisation(speed_mean=-1e9), None, r"normalisation.speed_mean must lie in -100..100 m/s"),
+        (normalisation(speed_mean=-1e9), None, r"normalisation.speed_mean must lie in 0..100 m/s"),
         (normalisation(time_step=1e9), None, r"normalisation.time_step must be in \(0, 10\] s"),
         (lambda d: d["diffusion"].update(beta_start=0.5), None, r"config.json: diffusion.beta_start and "),
         (
