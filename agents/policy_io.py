@@ -251,14 +251,14 @@ def load_policy(folder: str | Path, env: gym.Env) -> BaseAlgorithm:
             metadata = handle.metadata() or {}
     except (SafetensorError, OSError, ValueError) as error:
         raise ValueError(f"{weights} is not a readable safetensors file: {error}") from None
+    where = f"{weights} (a {config['algo']} policy {config['policy_kwargs']})"
+    check_weights(state, where, model.policy.state_dict())
     # Both carry the id or (a policy saved before ids existed) neither does, as checkpoints.
     if metadata.get(WEIGHTS_ID) != config.get(WEIGHTS_ID):
         raise ValueError(
             f"{weights} and its {CONFIG} were not saved together (weights_id "
             f"{metadata.get(WEIGHTS_ID)!r} vs {config.get(WEIGHTS_ID)!r}); save the policy again"
         )
-    where = f"{weights} (a {config['algo']} policy {config['policy_kwargs']})"
-    check_weights(state, where, model.policy.state_dict())
     model.policy.load_state_dict(state)
     return model
 
