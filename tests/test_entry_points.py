@@ -169,7 +169,7 @@ def test_transfusor_sample_with_the_shipped_checkpoint(tmp_path):
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["synth", "--out", "rec", "--recordings", "0"], "recordings (--recordings) must be an integer in 1..600"),
+        (["synth", "--out", "rec", "--recordings", "0"], "(--recordings) must be an integer in 1..600"),
         (["extract", "--highd", "missing", "--out", "lc.npz"], "missing is not a highD recording"),
         (["stats", "missing.npz"], "missing.npz does not exist"),
         (["sample", "--label", "car-left-wild", "--n", "2", "--out", "s.npz"], "bad label 'car-left-wild'"),
