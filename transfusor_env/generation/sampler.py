@@ -139,8 +139,8 @@ def _speeds(initial_speed: float | Sequence[float] | np.ndarray | None, n: int) 
 class Generated(NamedTuple):
     """What one generation returns.
 
-    :param positions: (n, 15, 2) absolute positions in metres
-    :param intermediates: {paper step k: (n, 15, 2) positions of x_k} for the recorded steps
+    :ivar positions: (n, 15, 2) absolute positions in metres
+    :ivar intermediates: {paper step k: (n, 15, 2) positions of x_k} for the recorded steps
     """
 
     positions: np.ndarray
