@@ -13,8 +13,8 @@ import time
 
 import numpy as np
 
-from agents.reference_drivers import REFERENCE_DRIVERS
-from agents.stress_test import episode_result, task_scenario
+from transfusor_agents.reference_drivers import REFERENCE_DRIVERS
+from transfusor_agents.stress_test import episode_result, task_scenario
 
 BATCH = 256  # episodes at once: beyond it the batch's arrays outgrow the CPU's caches for little gain
 
@@ -38,7 +38,7 @@ def _actor(policy: str):
         return lambda engine: batched_driver(policy, engine)
 
     def build(engine):
-        from agents.policy_io import load_policy
+        from transfusor_agents.policy_io import load_policy
 
         model = load_policy(policy, engine.env)
 

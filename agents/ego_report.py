@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import importlib
 import json
 import re
 import sys
@@ -346,4 +347,6 @@ def _report(runs: list[Run], policies: dict, targets: list[Target]) -> str:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # From a checkout, ``python -m agents.ego_report`` runs this file as ``__main__``: run the
+    # installed module instead, so that worker processes and pickles name one module.
+    sys.exit(importlib.import_module("transfusor_agents.ego_report").main())

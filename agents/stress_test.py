@@ -55,7 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.reference_drivers import DRIVERS, REFERENCE_DRIVERS, SAFE_DRIVERS
+from transfusor_agents.reference_drivers import DRIVERS, REFERENCE_DRIVERS, SAFE_DRIVERS
 from transfusor_env.envs.cut_in import (
     BENCHMARK_EGO,
     BENCHMARK_GAPS,
@@ -180,8 +180,8 @@ def _env(suite: str, render_mode: str | None = None):
 
 def make_actor(policy: str, env) -> Callable[[np.ndarray], int]:
     """observation -> action for a reference driver name or a policy folder, acting on ``env``."""
-    from agents.policy_io import load_policy, predict
-    from agents.reference_drivers import reference_driver
+    from transfusor_agents.policy_io import load_policy, predict
+    from transfusor_agents.reference_drivers import reference_driver
 
     if policy in DRIVERS:
         return reference_driver(policy, env)
@@ -726,7 +726,7 @@ def plot_min_ttc(documents: dict[str, list[dict]], path: Path) -> None:
 
 def resolve_policy_name(policy: str | Path) -> str:
     """A reference driver name as it is, or a checked policy folder (shipped names resolve)."""
-    from agents.policy_io import read_policy_config, resolve_policy
+    from transfusor_agents.policy_io import read_policy_config, resolve_policy
 
     if str(policy) in DRIVERS:
         return str(policy)
@@ -1175,7 +1175,7 @@ def _naturalistic_suite(
 def _pool(backend: str, workers: int, env_overrides: dict, address: str | None):
     """A pool whose ``imap`` runs episodes: processes on this machine, or Ray actors."""
     if backend == "ray":
-        from agents.ray_pool import RayPool
+        from transfusor_agents.ray_pool import RayPool
 
         return RayPool(workers, _init_worker, (env_overrides,), address=address)
     context = multiprocessing.get_context("forkserver")
@@ -1190,7 +1190,7 @@ def _indexed(item: tuple[int, Task]) -> tuple[int, dict]:
 def _chunk_length(engine: str) -> int:
     """Tasks read at a time per worker: the batched engine's batch needs at least its own length."""
     if engine == "batched":
-        from agents.batched_stress import BATCH
+        from transfusor_agents.batched_stress import BATCH
 
         return max(TASKS_PER_WORKER_PER_CHUNK, BATCH)
     return TASKS_PER_WORKER_PER_CHUNK
@@ -1199,7 +1199,7 @@ def _chunk_length(engine: str) -> int:
 def _run_chunk(pool, chunk: list[tuple[int, Task]], engine: str, workers: int) -> Iterator[tuple[int, dict]]:
     """(index, result) of each (index, task) of a chunk; cut-in tasks on the batched engine if asked."""
     if engine == "batched":
-        from agents.batched_stress import chunks
+        from transfusor_agents.batched_stress import chunks
 
         batched = [item for item in chunk if item[1].suite == "cut-in"]
         chunk = [item for item in chunk if item[1].suite != "cut-in"]
@@ -1209,7 +1209,7 @@ def _run_chunk(pool, chunk: list[tuple[int, Task]], engine: str, workers: int) -
 
 
 def _indexed_chunk(chunk: list[tuple[int, Task]]) -> list[tuple[int, dict]]:
-    from agents.batched_stress import run_chunk
+    from transfusor_agents.batched_stress import run_chunk
 
     return run_chunk(chunk, _worker["overrides"])
 
@@ -1324,4 +1324,4 @@ if __name__ == "__main__":
     # its functions from there: Ray pickles ``__main__``'s by value, each with its own copy of
     # the worker's state, so the initializer's state never reached the episodes (KeyError 'envs').
     # Run the importable module's main instead, whose functions every worker imports by name.
-    sys.exit(importlib.import_module("agents.stress_test").main())
+    sys.exit(importlib.import_module("transfusor_agents.stress_test").main())

@@ -33,6 +33,7 @@ import ast
 import copy
 import csv
 import functools
+import importlib
 import importlib.util
 import json
 import math
@@ -57,7 +58,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-from agents.policy_io import (
+from transfusor_agents.policy_io import (
     ALGORITHMS,
     check_policy_kwargs,
     check_weights,
@@ -1018,4 +1019,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # From a checkout, ``python -m agents.train`` runs this file as ``__main__``: run the
+    # installed module instead, so that worker processes and pickles name one module.
+    sys.exit(importlib.import_module("transfusor_agents.train").main())

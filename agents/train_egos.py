@@ -27,14 +27,15 @@ from __future__ import annotations
 
 import argparse
 import copy
+import importlib
 import shlex
 import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
 
-from agents.policy_io import ALGORITHMS
-from agents.train import (
+from transfusor_agents.policy_io import ALGORITHMS
+from transfusor_agents.train import (
     RESUME,
     STATE_JSON,
     USER_ERRORS,
@@ -139,4 +140,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # From a checkout, ``python -m agents.train_egos`` runs this file as ``__main__``: run the
+    # installed module instead, so that worker processes and pickles name one module.
+    sys.exit(importlib.import_module("transfusor_agents.train_egos").main())

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import importlib
 import shlex
 import sys
 import time
@@ -25,9 +26,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from agents.policy_io import save_policy
-from agents.ray_pool import require_ray
-from agents.train import (
+from transfusor_agents.policy_io import save_policy
+from transfusor_agents.ray_pool import require_ray
+from transfusor_agents.train import (
     load_hyperparams,
     machine_record,
     parse_env_config,
@@ -250,4 +251,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # From a checkout, ``python -m agents.train_rllib`` runs this file as ``__main__``: run the
+    # installed module instead, so that worker processes and pickles name one module.
+    sys.exit(importlib.import_module("transfusor_agents.train_rllib").main())

@@ -36,9 +36,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from agents.policy_io import shipped_policies
-from agents.reference_drivers import DRIVERS
-from agents.stress_test import _pool, policy_names, pool_runner
+from transfusor_agents.policy_io import shipped_policies
+from transfusor_agents.reference_drivers import DRIVERS
+from transfusor_agents.stress_test import _pool, policy_names, pool_runner
 from transfusor_env.evaluation.accelerated import (
     acceleration_factor,
     adaptive_importance_sampling,

@@ -43,7 +43,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import transfusor_env  # noqa: E402, F401  (registers the environments)
-from agents.reference_drivers import REFERENCE_DRIVERS, reference_driver  # noqa: E402
+from transfusor_agents.reference_drivers import REFERENCE_DRIVERS, reference_driver  # noqa: E402
 from transfusor_env.envs.batched.drivers import batched_driver  # noqa: E402
 from transfusor_env.envs.batched.engine import BatchedCutInEngine  # noqa: E402
 from transfusor_env.envs.batched.runner import run_episodes  # noqa: E402
@@ -90,7 +90,7 @@ def grid_episodes(count: int, seed: int = 0) -> list[Episode]:
 
 
 def _policy_actor(policy: str, env):
-    from agents.policy_io import load_policy
+    from transfusor_agents.policy_io import load_policy
 
     model = load_policy(policy, env)
 

@@ -192,7 +192,7 @@ def parity_section(args) -> dict:
 
 def dqn_kwargs() -> dict:
     sys.path.insert(0, str(ROOT))
-    from agents.train import ZOO_KEYS, load_hyperparams, parse_policy_kwargs
+    from transfusor_agents.train import ZOO_KEYS, load_hyperparams, parse_policy_kwargs
 
     hyper = load_hyperparams("dqn", "TransfusorHighwayFast-v0")
     kwargs = {k: v for k, v in hyper.items() if k not in ZOO_KEYS}

@@ -16,8 +16,8 @@ import json
 import tempfile
 import time
 
-from agents.ray_pool import require_ray
-from agents.train_rllib import train_rllib
+from transfusor_agents.ray_pool import require_ray
+from transfusor_agents.train_rllib import train_rllib
 
 ENV_ID = "TransfusorHighwayFast-v0"
 
@@ -33,7 +33,7 @@ def stress_test_episodes_per_second(
     backend: str, workers: int, episodes: int, out: str
 ) -> tuple[float, list[dict]]:
     """Episodes per second of a small cut-in grid, and its per-cell results without timing fields."""
-    from agents.stress_test import stress_test
+    from transfusor_agents.stress_test import stress_test
 
     start = time.perf_counter()
     document = stress_test(

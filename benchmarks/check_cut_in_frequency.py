@@ -16,7 +16,7 @@ import json
 import sys
 import time
 
-from agents.stress_test import DEFAULT_EPISODES, benchmark_action_space, stress_test
+from transfusor_agents.stress_test import DEFAULT_EPISODES, benchmark_action_space, stress_test
 from transfusor_env.envs.cut_in import LEVELS
 
 REFERENCE_FREQUENCY = 15  # Hz, highway-env's default

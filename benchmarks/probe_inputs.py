@@ -406,7 +406,7 @@ class Fixtures:
         --eval-episodes 1 --checkpoint-freq 10`` (in-process)."""
 
         def build(folder: Path) -> None:
-            from agents.train import main
+            from transfusor_agents.train import main
 
             argv = [
                 "--env",
@@ -1033,7 +1033,7 @@ def _policy_env():
 
 
 def _load_and_act(folder: Path) -> int:
-    from agents.policy_io import load_policy, predict
+    from transfusor_agents.policy_io import load_policy, predict
 
     env = _policy_env()
     model = load_policy(folder, env)
@@ -1138,7 +1138,7 @@ AGENTS_RESUME = [
 
 
 def _agents_main(argv: list[str]) -> Ran:
-    from agents.train import main
+    from transfusor_agents.train import main
 
     return call_main(main, argv)
 
@@ -2813,7 +2813,7 @@ def add_cli_probes() -> None:
         memory_gb=4,
     )
     # python -m agents.train
-    a = "agents.train"
+    a = "transfusor_agents.train"
     base = ("--env", "highway-fast-v0", "--out", "{tmp}/P", "--no-progress")
     for tag, args, mention in (
         ("timesteps_zero", ("--timesteps", "0"), "timesteps"),
@@ -2923,7 +2923,7 @@ def add_cli_probes() -> None:
         timeout=90,
     )
     # python -m agents.train_egos, agents.ego_report
-    e = "agents.train_egos"
+    e = "transfusor_agents.train_egos"
     for tag, args, mention in (
         ("jobs_zero", ("--jobs", "0"), "jobs"),
         ("timesteps_zero", ("--timesteps", "0"), "timesteps"),
@@ -2942,7 +2942,7 @@ def add_cli_probes() -> None:
             timeout=60,
             memory_gb=4,
         )
-    r = "agents.ego_report"
+    r = "transfusor_agents.ego_report"
     cmd(r, "--runs", "{tmp}/no_such", name="gen_ego_report_runs_missing", mentions=["no_such"])
     cmd(r, "--bin", "0", "--runs", "{tmp}", name="gen_ego_report_bin_zero", mentions=["bin"])
     cmd(
@@ -2958,7 +2958,7 @@ def add_cli_probes() -> None:
     add_stress_test_cli_probes()
 
 
-ST = "agents.stress_test"
+ST = "transfusor_agents.stress_test"
 ST_CELL = (
     "--labels",
     LABEL,
@@ -3246,7 +3246,7 @@ def add_concurrency_probes() -> None:
     def two_trainings(fx: Fixtures) -> Verdict:
         folder = fx.tmp("d14_two_trainings_one_folder")
         argv = module(
-            "agents.train",
+            "transfusor_agents.train",
             "--env",
             "highway-fast-v0",
             "--timesteps",
@@ -3297,7 +3297,7 @@ def add_concurrency_probes() -> None:
         folder = fx.tmp("d14_train_egos_seed_twice")
         ran = run_command(
             module(
-                "agents.train_egos",
+                "transfusor_agents.train_egos",
                 "--setup",
                 "highway",
                 "--seeds",

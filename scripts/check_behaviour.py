@@ -155,7 +155,7 @@ def record_episodes() -> dict:
 
 
 def record_stress_test() -> dict:
-    from agents.stress_test import stress_test
+    from transfusor_agents.stress_test import stress_test
 
     document = stress_test(
         ["idm", "ego_highway"], "all", 1, None, seed=11, workers=1, gaps=[10.0, 40.0],

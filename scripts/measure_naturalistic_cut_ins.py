@@ -52,7 +52,7 @@ def measure_episode(seed: int) -> dict:
     import torch
 
     import transfusor_env  # noqa: F401
-    from agents.reference_drivers import IDMDriver
+    from transfusor_agents.reference_drivers import IDMDriver
     from transfusor_env.envs.cut_in import LATERAL_ONSET
 
     torch.set_num_threads(1)

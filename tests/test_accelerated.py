@@ -226,7 +226,7 @@ def test_the_naturalistic_suite_reports_the_estimate_and_failures_that_replay(tm
     import gymnasium as gym
 
     import transfusor_env  # noqa: F401  (registers the environments)
-    from agents.stress_test import main, make_actor
+    from transfusor_agents.stress_test import main, make_actor
 
     exposure = _dangerous_exposure(tmp_path / "exposure.json")
     out = tmp_path / "out"
@@ -266,7 +266,7 @@ def test_the_naturalistic_suite_reports_the_estimate_and_failures_that_replay(tm
 
 
 def test_a_policy_below_the_progress_floor_is_not_comparable():
-    from agents.stress_test import apply_progress_floor, comparison_table
+    from transfusor_agents.stress_test import apply_progress_floor, comparison_table
 
     def document(speed: float) -> dict:
         row = {
@@ -299,7 +299,7 @@ def test_a_policy_below_the_progress_floor_is_not_comparable():
 
 
 def test_bad_naturalistic_arguments_are_refused_before_any_episode(tmp_path, monkeypatch, capsys):
-    import agents.stress_test as stress_module
+    import transfusor_agents.stress_test as stress_module
 
     def no_pool(*args):
         raise AssertionError("an episode pool was started for input that should have been refused first")

@@ -3,10 +3,10 @@ import json
 import gymnasium as gym
 import pytest
 
-from agents.policy_io import load_policy
-from agents.stress_test import stress_test
-from agents.train import main as train_main
-from agents.train import train
+from transfusor_agents.policy_io import load_policy
+from transfusor_agents.stress_test import stress_test
+from transfusor_agents.train import main as train_main
+from transfusor_agents.train import train
 
 FAST = "TransfusorHighwayFast-v0"
 
@@ -58,7 +58,7 @@ def test_clear_errors(tiny_policy, tmp_path):
 
 
 def test_resume_continues_the_counters_buffer_and_curves_of_a_run(tmp_path):
-    from agents.train import EVALUATIONS, RESUME, STATE_JSON, TRAINING_EPISODES
+    from transfusor_agents.train import EVALUATIONS, RESUME, STATE_JSON, TRAINING_EPISODES
 
     small = {"learning_starts": 20, "buffer_size": 500}
     kwargs = dict(
@@ -88,7 +88,7 @@ def test_resume_continues_the_counters_buffer_and_curves_of_a_run(tmp_path):
 
 
 def test_every_evaluation_meets_the_same_episodes(tmp_path):
-    from agents.train import EVALUATIONS
+    from transfusor_agents.train import EVALUATIONS
 
     # No learning before 1000 steps: one policy, so the same episodes give the same rows.
     train(FAST, "dqn", 90, 1, 0, tmp_path, env_config={"duration": 4}, eval_freq=30, eval_episodes=2,

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import transfusor_env  # noqa: F401  (registers the environments)
-from agents.reference_drivers import reference_driver
+from transfusor_agents.reference_drivers import reference_driver
 from transfusor_env.envs.batched.drivers import batched_driver
 from transfusor_env.envs.batched.engine import BatchedCutInEngine
 from transfusor_env.envs.batched.runner import run_episodes
@@ -143,7 +143,7 @@ def test_sb3_dqn_learns_on_the_batched_vec_env():
 
 
 def test_stress_test_runs_its_cut_in_suite_on_the_batched_engine():
-    from agents.stress_test import stress_test
+    from transfusor_agents.stress_test import stress_test
 
     grid = {"labels": ["car-left-over", "highway-env"], "gaps": [5.0], "relative_speeds": [-20.0]}
     documents = {

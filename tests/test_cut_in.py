@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 import transfusor_env  # noqa: F401  (registers the environments)
-from agents.reference_drivers import ConstantDriver, IDMDriver
+from transfusor_agents.reference_drivers import ConstantDriver, IDMDriver
 from transfusor_env.envs.cut_in import (
     CUT_IN_LABELS,
     LATERAL_ONSET,

@@ -2,10 +2,10 @@ import json
 
 import pytest
 
-from agents.ego_report import Run, check_targets, find_runs
-from agents.ego_report import main as report_main
-from agents.train_egos import SETUPS
-from agents.train_egos import main as train_egos_main
+from transfusor_agents.ego_report import Run, check_targets, find_runs
+from transfusor_agents.ego_report import main as report_main
+from transfusor_agents.train_egos import SETUPS
+from transfusor_agents.train_egos import main as train_egos_main
 
 
 def interval(value, low, high):
@@ -62,7 +62,7 @@ def test_a_run_trains_resumes_and_is_reported(tmp_path, capsys):
 
 
 def test_documents_of_different_grids_are_not_merged():
-    from agents.ego_report import merge_policies
+    from transfusor_agents.ego_report import merge_policies
 
     grid = {"gaps": [5.0], "seed": 5000}
     first = {"suite": "all", "grid": grid, "policies": {"a": {}}}
@@ -73,7 +73,7 @@ def test_documents_of_different_grids_are_not_merged():
 
 
 def test_the_shipped_seed_is_the_best_at_its_setups_job(tmp_path):
-    from agents.ego_report import best_seeds
+    from transfusor_agents.ego_report import best_seeds
 
     runs = [
         Run(setup, seed, tmp_path / f"{setup}_seed{seed}")

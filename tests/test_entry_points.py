@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.policy_io import resolve_policy
+from transfusor_agents.policy_io import resolve_policy
 
 TIMEOUT = 300  # s; each command takes seconds, but the 2 cores may be shared
 ONE_CELL = ["--episodes", "1", "--labels", "car-left-over", "--gaps", "10", "--relative-speeds", "-5"]
@@ -74,7 +74,7 @@ def work(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def local_stress_test(work) -> dict:
-    result = python_m("agents.stress_test", *STRESS_ARGS, "--out", "stress_local", cwd=work)
+    result = python_m("transfusor_agents.stress_test", *STRESS_ARGS, "--out", "stress_local", cwd=work)
     assert_ok(result)
     return json.loads(result.stdout)
 
@@ -98,7 +98,9 @@ def test_stress_test_with_ray_gives_the_local_backends_document(work, local_stre
     if os.environ.get("TRANSFUSOR_REQUIRE_RAY") != "1":
         pytest.importorskip("ray", reason="the ray extra is not installed")
     # The documented command, on one worker (a local Ray with one CPU).
-    result = python_m("agents.stress_test", *STRESS_ARGS, "--backend", "ray", "--out", "stress_ray", cwd=work)
+    result = python_m(
+        "transfusor_agents.stress_test", *STRESS_ARGS, "--backend", "ray", "--out", "stress_ray", cwd=work
+    )
     assert_ok(result)
     document = json.loads(result.stdout)
     assert without_timing(document) == without_timing(local_stress_test)
@@ -114,7 +116,9 @@ def test_stress_test_with_ray_gives_the_local_backends_document(work, local_stre
     ],
 )
 def test_stress_test_bad_argument_exits_2(work, args, message):
-    result = python_m("agents.stress_test", "--policy", "idm", *ONE_CELL, "--no-progress", *args, cwd=work)
+    result = python_m(
+        "transfusor_agents.stress_test", "--policy", "idm", *ONE_CELL, "--no-progress", *args, cwd=work
+    )
     assert_refused(result, "agents.stress_test", message)
 
 
@@ -123,20 +127,20 @@ def test_stress_test_bad_argument_exits_2(work, args, message):
 
 def test_ego_report_reads_the_runs_and_the_stress_test(work, local_stress_test):
     args = ["--runs", "runs", "--stress-test", "stress_local/stress_test.json", "--out", "report"]
-    result = python_m("agents.ego_report", *args, cwd=work)
+    result = python_m("transfusor_agents.ego_report", *args, cwd=work)
     assert_ok(result)
     assert "## training" in result.stdout and "## targets" in result.stdout
     assert "highway_seed0" in result.stdout and (work / "report" / "ego_learning_curves.png").is_file()
-    result = python_m("agents.ego_report", *args, "--json", cwd=work)
+    result = python_m("transfusor_agents.ego_report", *args, "--json", cwd=work)
     assert_ok(result)
     targets = json.loads(result.stdout)
     assert targets and all(set(target) == {"name", "measured", "met"} for target in targets)
 
 
 def test_ego_report_bad_argument_exits_2(work):
-    result = python_m("agents.ego_report", "--runs", "runs", "--stress-test", "runs", cwd=work)
+    result = python_m("transfusor_agents.ego_report", "--runs", "runs", "--stress-test", "runs", cwd=work)
     assert_refused(result, "agents.ego_report", "--stress-test runs: cannot read it as JSON")
-    result = python_m("agents.ego_report", "--runs", "runs", "--bin", "0", cwd=work)
+    result = python_m("transfusor_agents.ego_report", "--runs", "runs", "--bin", "0", cwd=work)
     assert_refused(result, "agents.ego_report", "argument --bin: must be an int in 1..")
 
 

@@ -371,7 +371,7 @@ class _PoolReached(Exception):
 @pytest.fixture
 def no_pool(monkeypatch):
     """The stress test's pool replaced by a sentinel, so that valid arguments cost no episode."""
-    from agents import stress_test as module
+    from transfusor_agents import stress_test as module
 
     def pool(*args, **kwargs):
         raise _PoolReached
@@ -487,7 +487,7 @@ def _apply(how: str, what, json_path: Path, files: list[Path], seed: int) -> Non
 @pytest.fixture(scope="module")
 def agents_run(tmp_path_factory):
     """RUN: a finished 30-step agents.train run (resume state, CSVs, best policy)."""
-    from agents import train as agents_train
+    from transfusor_agents import train as agents_train
 
     out = tmp_path_factory.mktemp("agents") / "RUN"
     argv = [
@@ -533,7 +533,7 @@ def test_agents_train_resume_states_give_a_named_error_or_resume(
     """``python -m agents.train --resume`` on a tampered state: exit 2 naming the file, or a sane policy."""
     from safetensors.numpy import load_file
 
-    from agents import train as agents_train
+    from transfusor_agents import train as agents_train
 
     run = tmp_path_factory.mktemp("resume") / "RUN"
     shutil.copytree(agents_run, run)

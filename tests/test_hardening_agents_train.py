@@ -22,9 +22,9 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from agents import policy_io
-from agents import train as agents_train
-from agents.train import (
+from transfusor_agents import policy_io
+from transfusor_agents import train as agents_train
+from transfusor_agents.train import (
     BEST_JSON,
     EVALUATIONS,
     REPLAY_BUFFER,
@@ -33,8 +33,8 @@ from agents.train import (
     STATE_WEIGHTS,
     TRAINING_EPISODES,
 )
-from agents.train_egos import SETUPS
-from agents.train_egos import main as train_egos_main
+from transfusor_agents.train_egos import SETUPS
+from transfusor_agents.train_egos import main as train_egos_main
 from transfusor_env.files import run_folder_lock
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -70,7 +70,7 @@ def snapshot(folder: Path) -> dict[str, bytes]:
 def finished_run(tmp_path_factory) -> Path:
     """The issue's RUN, trained by the documented command as a subprocess."""
     scratch = tmp_path_factory.mktemp("scratch")
-    result = run_module("agents.train", *argv(scratch / "RUN"), cwd=scratch)
+    result = run_module("transfusor_agents.train", *argv(scratch / "RUN"), cwd=scratch)
     assert result.returncode == 0, result.stderr
     assert "policy written to" in result.stdout and "Traceback" not in result.stderr
     return scratch / "RUN"
@@ -133,7 +133,7 @@ def episode_rows(folder: Path) -> list[list[str]]:
 def test_a_resumed_run_meets_new_episodes(run):
     first = episode_rows(run)
     # As documented: python -m agents.train ... --resume --timesteps 60 --out RUN
-    result = run_module("agents.train", *argv(run, "--resume", timesteps=60), cwd=run.parent)
+    result = run_module("transfusor_agents.train", *argv(run, "--resume", timesteps=60), cwd=run.parent)
     assert result.returncode == 0, result.stderr
     rows = episode_rows(run)
     assert rows[: len(first)] == first  # the rows up to the resume state are kept
@@ -291,7 +291,7 @@ def test_a_corrupt_resume_file_is_an_error_naming_it(run, capsys, case):
 
 def test_n_envs_2_with_a_bad_env_config_is_one_clear_error(tmp_path):
     result = run_module(
-        "agents.train", "--env", "TransfusorHighwayFast-v0", "--n-envs", "2", "--timesteps", "10",
+        "transfusor_agents.train", "--env", "TransfusorHighwayFast-v0", "--n-envs", "2", "--timesteps", "10",
         "--env-config", '{"transfusor": {"share": 2}}', "--out", "p", cwd=tmp_path,
     )  # fmt: skip
     assert result.returncode == 2
@@ -305,7 +305,8 @@ def test_n_envs_2_with_a_bad_env_config_is_one_clear_error(tmp_path):
 
 def test_train_egos_refuses_a_seed_or_setup_named_twice(tmp_path):
     result = run_module(
-        "agents.train_egos", "--setup", "highway", "--seeds", "0", "0", "--timesteps", "30", "--jobs", "2",
+        "transfusor_agents.train_egos", "--setup", "highway", "--seeds", "0", "0", "--timesteps", "30",
+        "--jobs", "2",
         "--eval-episodes", "1", "--out", "egos", cwd=tmp_path,
     )  # fmt: skip
     assert result.returncode == 2 and "--seeds names 0 more than once" in result.stderr
@@ -424,7 +425,8 @@ def test_a_failed_write_is_reported_and_the_run_resumes(tmp_path, capsys, monkey
 
 def test_train_egos_runs_as_documented(tmp_path):
     result = run_module(
-        "agents.train_egos", "--setup", "highway", "--seeds", "0", "--timesteps", "30", "--jobs", "1",
+        "transfusor_agents.train_egos", "--setup", "highway", "--seeds", "0", "--timesteps", "30",
+        "--jobs", "1",
         "--eval-episodes", "1", "--out", "egos", cwd=tmp_path,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
@@ -444,7 +446,7 @@ def test_a_kill_at_a_random_moment_leaves_a_resumable_run(tmp_path, point):
 
     delay = random.Random(point).uniform(0.0, 2.0)  # after the first resume state: mid-training or saving
     out = tmp_path / "RUN"
-    args = [sys.executable, "-m", "agents.train", *argv(out, "--eval-freq", "20", timesteps=60)]
+    args = [sys.executable, "-m", "transfusor_agents.train", *argv(out, "--eval-freq", "20", timesteps=60)]
     environment = {**os.environ, "PYTHONPATH": str(ROOT)}
     process = subprocess.Popen(args, cwd=tmp_path, env=environment, stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL)  # fmt: skip

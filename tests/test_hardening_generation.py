@@ -519,7 +519,7 @@ def test_weights_files_keep_the_users_umask(checkpoint, tmp_path, umask):
     import gymnasium as gym
     from stable_baselines3 import DQN
 
-    from agents import policy_io
+    from transfusor_agents import policy_io
 
     class Spaces(gym.Env):
         observation_space = gym.spaces.Box(-np.inf, np.inf, (5, 5), np.float32)

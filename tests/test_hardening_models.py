@@ -15,8 +15,8 @@ from stable_baselines3 import DQN
 from tiny_models import TINY
 
 import transfusor_env.generation.checkpoint as checkpoint_module
-from agents import policy_io
-from agents.train import parse_policy_kwargs
+from transfusor_agents import policy_io
+from transfusor_agents.train import parse_policy_kwargs
 from transfusor_env.cli import main
 from transfusor_env.files import FolderBusyError, run_folder_lock
 from transfusor_env.generation.checkpoint import (

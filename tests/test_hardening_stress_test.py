@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
-import agents.stress_test as stress_module
-from agents.policy_io import resolve_policy
-from agents.stress_test import main, policy_names, stress_test
+import transfusor_agents.stress_test as stress_module
+from transfusor_agents.policy_io import resolve_policy
+from transfusor_agents.stress_test import main, policy_names, stress_test
 from transfusor_env.files import run_folder_lock
 from transfusor_env.limits import MAX_STRESS_TEST_EPISODES, MAX_STRESS_TEST_GRID_VALUES
 

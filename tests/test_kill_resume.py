@@ -94,7 +94,7 @@ def _csv_rows(path: Path) -> list[list[str]]:
 AGENTS = [
     sys.executable,
     "-m",
-    "agents.train",
+    "transfusor_agents.train",
     "--env",
     "highway-fast-v0",
     "--eval-freq",
@@ -238,7 +238,7 @@ def test_transfusor_train_killed_anywhere_stays_readable_and_resumes(lane_change
 STRESS = [
     sys.executable,
     "-m",
-    "agents.stress_test",
+    "transfusor_agents.stress_test",
     "--policy",
     "idm",
     "--labels",
@@ -270,7 +270,7 @@ def readable_stress_tests(out: Path) -> list[dict]:
 def _supports_resume() -> bool:
     import inspect
 
-    from agents import stress_test
+    from transfusor_agents import stress_test
 
     return '"--resume"' in inspect.getsource(stress_test.main)
 

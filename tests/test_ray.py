@@ -18,10 +18,10 @@ if os.environ.get("TRANSFUSOR_REQUIRE_RAY") == "1":
 else:
     ray = pytest.importorskip("ray", reason="the ray extra is not installed")
 
-from agents.policy_io import load_policy  # noqa: E402
-from agents.ray_pool import TASKS_AHEAD_PER_ACTOR, RayPool  # noqa: E402
-from agents.stress_test import stress_test  # noqa: E402
-from agents.train_rllib import hidden_layers, main, sb3_state_dict, train_rllib  # noqa: E402
+from transfusor_agents.policy_io import load_policy  # noqa: E402
+from transfusor_agents.ray_pool import TASKS_AHEAD_PER_ACTOR, RayPool  # noqa: E402
+from transfusor_agents.stress_test import stress_test  # noqa: E402
+from transfusor_agents.train_rllib import hidden_layers, main, sb3_state_dict, train_rllib  # noqa: E402
 
 INIT_COUNT = "TRANSFUSOR_TEST_POOL_INITIALISED"
 

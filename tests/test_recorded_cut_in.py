@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import transfusor_env  # noqa: F401  (registers the environments)
-from agents.reference_drivers import IDMDriver
+from transfusor_agents.reference_drivers import IDMDriver
 from transfusor_env.data.dataset import LaneChangeDataset
 from transfusor_env.envs.recorded_trajectories import write_trajectories
 from transfusor_env.export.recording import record_cut_in

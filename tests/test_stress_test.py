@@ -4,8 +4,8 @@ import gymnasium as gym
 import pytest
 
 import transfusor_env  # noqa: F401
-from agents.reference_drivers import ConstantDriver, IDMDriver, reference_driver
-from agents.stress_test import (
+from transfusor_agents.reference_drivers import ConstantDriver, IDMDriver, reference_driver
+from transfusor_agents.stress_test import (
     Task,
     _init_worker,
     main,

@@ -3,7 +3,7 @@ from pathlib import Path
 
 import pytest
 
-from agents import train as agents_train
+from transfusor_agents import train as agents_train
 
 
 def _pretend_tensorboard(monkeypatch, installed: bool) -> None:

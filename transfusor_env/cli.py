@@ -554,7 +554,7 @@ def _run_export_scenario(args: argparse.Namespace) -> int:
     check_count(seed, "--seed", MAX_SEED, low=0)
     make_actor = None
     if args.policy is not None:
-        from agents.stress_test import make_actor as actor_of
+        from transfusor_agents.stress_test import make_actor as actor_of
 
         make_actor = lambda env: actor_of(args.policy, env)  # noqa: E731
     path = export_cut_in(
