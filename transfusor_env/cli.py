@@ -1,9 +1,11 @@
 """The `transfusor` command line: synth | extract | stats | train | sample | evaluate | figures | exposure |
-export-scenario."""
+export-scenario, and the ego agents' jobs: stress-test | ego-report | train-ego | train-egos | train-rllib |
+convert-policy."""
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 import zipfile
@@ -566,6 +568,33 @@ def _run_export_scenario(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- the ego agents' jobs --------------------------------------------------------------------
+
+# Command -> (the transfusor_agents module whose ``main(argv)`` runs it, its one-line help). Each
+# takes the options of ``python -m agents.X`` and prints that command's help; the module is
+# imported only when its command runs (torch, SB3 and Ray stay unloaded for the others).
+AGENT_COMMANDS: dict[str, tuple[str, str]] = {
+    "stress-test": ("transfusor_agents.stress_test", "the cut-in benchmark of ego policies"),
+    "ego-report": ("transfusor_agents.ego_report", "learning curves and targets of agents.train_egos runs"),
+    "train-ego": ("transfusor_agents.train", "train one SB3 ego policy"),
+    "train-egos": ("transfusor_agents.train_egos", "train the ego policies of both setups over seeds"),
+    "train-rllib": ("transfusor_agents.train_rllib", "train an ego policy with RLlib, on Ray"),
+    "convert-policy": ("transfusor_agents.policy_io", "convert an SB3 or rl-zoo3 model into a policy folder"),
+}
+
+
+def run_agent_command(command: str, argv: Sequence[str]) -> int:
+    """Run an agent command's module ``main`` on the arguments after the command's name.
+
+    :param command: a key of AGENT_COMMANDS
+    :param argv: the arguments after it, as ``python -m agents.X`` takes them
+    """
+    if command not in AGENT_COMMANDS:
+        raise ValueError(f"unknown agent command {command!r}; valid: {', '.join(AGENT_COMMANDS)}")
+    module, _ = AGENT_COMMANDS[command]
+    return int(importlib.import_module(module).main(list(argv)) or 0)
+
+
 # --- entry point ---------------------------------------------------------------------------
 
 
@@ -577,6 +606,8 @@ def build_parser() -> argparse.ArgumentParser:
         _add_exposure, _add_export_scenario,
     ):  # fmt: skip
         add(commands)
+    for command, (_, help_line) in AGENT_COMMANDS.items():  # listed here; main hands them their arguments
+        commands.add_parser(command, help=help_line, add_help=False)
     return parser
 
 
@@ -594,7 +625,10 @@ def _one_line(error: BaseException) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     from safetensors import SafetensorError
 
-    args = build_parser().parse_args(argv)
+    arguments = sys.argv[1:] if argv is None else list(argv)
+    if arguments and arguments[0] in AGENT_COMMANDS:  # its module parses and reports its own errors
+        return run_agent_command(arguments[0], arguments[1:])
+    args = build_parser().parse_args(arguments)
     try:
         return int(args.handler(args) or 0)
     except USER_ERRORS as error:
