@@ -147,6 +147,36 @@ class Generated(NamedTuple):
     intermediates: dict[int, np.ndarray]
 
 
+class RowRequest(NamedTuple):
+    """Row ``row`` of the call ``TrajectorySampler.sample(label, n, initial_speed, seed)``
+    (:meth:`TrajectorySampler.sample_rows`).
+
+    :ivar label: the call's class string
+    :ivar n: the call's number of trajectories
+    :ivar seed: the call's seed
+    :ivar row: which of its trajectories, 0..n-1
+    :ivar initial_speed: the call's initial speeds (m/s; one or n values), None to draw them
+    """
+
+    label: str | Label
+    n: int
+    seed: int
+    row: int
+    initial_speed: float | Sequence[float] | np.ndarray | None = None
+
+
+class _RowStreams:
+    """The fresh noise of rows of several sample calls: each call's stream draws its whole batch's
+    noise, as the call itself would, and its row's part is kept (a Generator's standard_normal)."""
+
+    def __init__(self, sources: Sequence[tuple[np.random.Generator, int, int]]) -> None:
+        self.sources = sources
+
+    def standard_normal(self, shape: tuple[int, ...], dtype=np.float32) -> np.ndarray:
+        rows = [stream.standard_normal((size, *shape[1:]), dtype=dtype) for stream, size, _ in self.sources]
+        return np.stack([noise[row] for noise, (_, _, row) in zip(rows, self.sources, strict=True)])
+
+
 class _NumpyRuntime:
     """The numpy backend: the numpy denoiser and its sampling loop; noise from numpy Generators."""
 
@@ -429,18 +459,16 @@ class TrajectorySampler:
         guidance = self.default_guidance if options.guidance is None else check_guidance(options.guidance)
         return replace(options, sampler=sampler, steps=steps, guidance=guidance, spacing=spacing)
 
-    def _generate(
+    def _call_inputs(
         self,
         labels: str | Label | Sequence[str | Label],
         n: int | None,
         initial_speed: float | Sequence[float] | np.ndarray | None,
         seed: int | None,
-        options: SamplingOptions,
-        batch_size: int,
-    ) -> Generated:
+    ) -> tuple[np.ndarray, np.ndarray | None, object, np.ndarray]:
+        """A sample call's classes, normalised speeds, noise stream and initial noise, from its seed."""
         classes = _class_indices(labels, n)
         speed = _speeds(initial_speed, len(classes))
-        batch_size = whole_number(batch_size, "batch_size", 1)
         if speed is not None and not self.speed_conditioned:
             raise ValueError(
                 f"checkpoint {self.checkpoint.path} is not speed-conditioned: it cannot follow "
@@ -450,7 +478,6 @@ class TrajectorySampler:
         if self.speed_conditioned and speed is None:
             speed = self._draw_speeds(classes, rng)
         stream = self._runtime.stream(int(rng.integers(2**62)))
-        options = self._with_defaults(options)
         if speed is not None:
             speed = ((speed - self.normalisation.speed_mean) / self.normalisation.speed_std).astype(
                 np.float32
@@ -459,7 +486,93 @@ class TrajectorySampler:
         # the CVAE) gives the same trajectories whatever the batch size, up to float32 rounding:
         # BLAS picks its kernels (and so its summation order) by the matrix shapes and the thread
         # count, so the batch size and the threads can change the last bits (seen: 3e-5 m at 200 m).
-        noise = self._runtime.noise(stream, len(classes))
+        return classes, speed, stream, self._runtime.noise(stream, len(classes))
+
+    def sample_rows(
+        self,
+        requests: Sequence[RowRequest],
+        steps: int | None = None,
+        guidance: float | None = None,
+        sampler: str | None = None,
+        batch_size: int = 256,
+        spacing: str | None = None,
+    ) -> np.ndarray:
+        """(len(requests), 15, 2) positions in metres: each request's row of its own sample call,
+        the rows of all the calls generated together in model batches of ``batch_size``.
+
+        Row ``r`` of :meth:`sample` ``(label, n, initial_speed, seed)`` starts from that call's
+        initial noise row and, for the stochastic samplers, takes that row of its fresh noise, so
+        it is that call's trajectory up to float32 rounding (BLAS's kernels depend on the batch
+        shape); the other rows of the call are not generated. The numpy backend only.
+
+        :param requests: the rows, each :class:`RowRequest`
+        :param steps: as in :meth:`sample`
+        :param guidance: as in :meth:`sample`
+        :param sampler: as in :meth:`sample`
+        :param batch_size: rows per model batch; a stochastic sampler's call must fit one
+            (``n <= batch_size``), as its fresh noise is drawn per batch
+        :param spacing: as in :meth:`sample`
+        """
+        if self.backend != "numpy":
+            raise ValueError(
+                "sample_rows runs on the numpy backend, whose noise streams it splits by row; "
+                "this sampler runs on the torch backend: call sample() once per request"
+            )
+        batch_size = whole_number(batch_size, "batch_size", 1)
+        options = self._with_defaults(
+            SamplingOptions(sampler=sampler, steps=steps, guidance=guidance, spacing=spacing)
+        )
+        stochastic = options.sampler in ("ddpm", "sde-dpmsolver++")
+        requests = list(requests)
+        if not requests:
+            raise ValueError("requests is empty: give at least one RowRequest")
+        classes, speeds, sources, noise = [], [], [], []
+        for request in requests:
+            call_classes, call_speed, stream, call_noise = self._call_inputs(
+                request.label, request.n, request.initial_speed, request.seed
+            )
+            size = len(call_classes)
+            row = whole_number(request.row, "a RowRequest's row", 0, size - 1)
+            if stochastic and size > batch_size:
+                raise ValueError(
+                    f"sampler {options.sampler!r} draws fresh noise per model batch: a call of n={size} "
+                    f"exceeds batch_size={batch_size}, so its row's noise is not one batch's; "
+                    "raise batch_size or use a deterministic sampler"
+                )
+            classes.append(call_classes[row])
+            speeds.append(None if call_speed is None else call_speed[row])
+            sources.append((stream, size, row))
+            noise.append(call_noise[row])
+        classes_array = np.array(classes, dtype=np.int64)
+        speed_array = None if speeds[0] is None else np.array(speeds, dtype=np.float32)
+        noise_array = np.stack(noise)
+        outputs = []
+        for start in range(0, len(requests), batch_size):
+            part = slice(start, start + batch_size)
+            x, _ = self._runtime.generate(
+                noise_array[part],
+                classes_array[part],
+                None if speed_array is None else speed_array[part],
+                options,
+                _RowStreams(sources[part]),
+            )
+            outputs.append(x)
+        positions = self._to_positions(np.concatenate(outputs))
+        self._check_output(positions, {})
+        return positions
+
+    def _generate(
+        self,
+        labels: str | Label | Sequence[str | Label],
+        n: int | None,
+        initial_speed: float | Sequence[float] | np.ndarray | None,
+        seed: int | None,
+        options: SamplingOptions,
+        batch_size: int,
+    ) -> Generated:
+        classes, speed, stream, noise = self._call_inputs(labels, n, initial_speed, seed)
+        batch_size = whole_number(batch_size, "batch_size", 1)
+        options = self._with_defaults(options)
         outputs, recorded = [], {}
         for start in range(0, len(classes), batch_size):
             part = slice(start, start + batch_size)
