@@ -54,8 +54,14 @@ def _is_colliding(a: _Box, b: _Box, dt: float) -> tuple[bool, bool, np.ndarray |
     return utils.are_polygons_intersecting(a.polygon(), b.polygon(), a.velocity * dt, b.velocity * dt)
 
 
-def candidate_pairs(vehicles: VehicleArrays, dt: float) -> list[tuple[int, int, int]]:
-    """(row, i, j) pairs, j > i, that highway-env's check may find colliding, in its order."""
+def candidate_pairs(
+    vehicles: VehicleArrays, dt: float, checks: np.ndarray | None = None
+) -> list[tuple[int, int, int]]:
+    """(row, i, j) pairs, j > i, that highway-env's check may find colliding, in its order.
+
+    :param checks: (N, M) the vehicles' ``check_collisions`` (a pair is checked where either is
+        set, as in RoadObject.handle_collisions); None: every vehicle checks
+    """
     v = vehicles
     n, m = v.x.shape
     dx = v.x[:, None, :] - v.x[:, :, None]
@@ -69,6 +75,8 @@ def candidate_pairs(vehicles: VehicleArrays, dt: float) -> list[tuple[int, int, 
         & v.present[:, :, None]
         & v.present[:, None, :]
     )
+    if checks is not None:
+        candidate &= checks[:, :, None] | checks[:, None, :]
     rows, first, second = np.nonzero(candidate)
     if not len(rows):
         return []
@@ -77,9 +85,10 @@ def candidate_pairs(vehicles: VehicleArrays, dt: float) -> list[tuple[int, int, 
     return list(zip(rows[keep].tolist(), first[keep].tolist(), second[keep].tolist(), strict=True))
 
 
-def handle_collisions(vehicles: VehicleArrays, dt: float) -> None:
-    """Road.step's collision loop for every episode (after every vehicle has moved)."""
-    for row, i, j in candidate_pairs(vehicles, dt):
+def handle_collisions(vehicles: VehicleArrays, dt: float, checks: np.ndarray | None = None) -> None:
+    """Road.step's collision loop for every episode (after every vehicle has moved); ``checks``: see
+    :func:`candidate_pairs`."""
+    for row, i, j in candidate_pairs(vehicles, dt, checks):
         a, b = _Box(vehicles, row, i), _Box(vehicles, row, j)
         intersecting, will_intersect, transition = _is_colliding(a, b, dt)
         if will_intersect:

@@ -93,7 +93,7 @@ def idm_acceleration(
     :param params: (delta, comfort_acc_max, comfort_acc_min, time_wanted, distance_wanted)
     :param front: the front vehicles' (found, x, y, heading, speed, length) or None for none at all
     """
-    delta, acc_max, acc_min, time_wanted, distance_wanted = params
+    delta, acc_max, acc_min, _, _ = params
     limit = road.speed_limit[lane]
     ego_target_speed = np.minimum(np.maximum(target_speed, 0), limit)
     acceleration = acc_max * (
@@ -105,15 +105,34 @@ def idm_acceleration(
     s_front, _ = road.local_coordinates(lane, fx, fy)
     s_self, _ = road.local_coordinates(lane, x, y)
     d = s_front - s_self
-    # FastIDMVehicle.desired_gap: the ego's direction once, np.dot of 2-vectors as a0 b0 + a1 b1.
-    ab = -acc_max * acc_min
-    cos, sin = np.cos(heading), np.sin(heading)
-    dv = (speed * cos - fspeed * np.cos(fheading)) * cos + (speed * sin - fspeed * np.sin(fheading)) * sin
-    gap = distance_wanted + speed * time_wanted + speed * dv / (2 * np.sqrt(ab))
-    gap = gap - distance_wanted + JAM_GAP + (length + flength) / 2
+    gap = desired_gap(heading, speed, length, fheading, fspeed, flength, params)
     with np.errstate(invalid="ignore", divide="ignore"):
         braking = acc_max * np.power(gap / not_zero_array(d), 2)
     return np.where(found, acceleration - braking, acceleration)
+
+
+def desired_gap(
+    heading: np.ndarray,
+    speed: np.ndarray,
+    length: np.ndarray,
+    front_heading: np.ndarray,
+    front_speed: np.ndarray,
+    front_length: np.ndarray,
+    params: tuple[np.ndarray, ...],
+) -> np.ndarray:
+    """TrafficVehicle.desired_gap(ego, front) with ``params`` of the vehicle that computes it.
+
+    :param params: (delta, comfort_acc_max, comfort_acc_min, time_wanted, distance_wanted)
+    """
+    _, acc_max, acc_min, time_wanted, distance_wanted = params
+    # FastIDMVehicle.desired_gap: the ego's direction once, np.dot of 2-vectors as a0 b0 + a1 b1.
+    ab = -acc_max * acc_min
+    cos, sin = np.cos(heading), np.sin(heading)
+    dv = (speed * cos - front_speed * np.cos(front_heading)) * cos + (
+        speed * sin - front_speed * np.sin(front_heading)
+    ) * sin
+    gap = distance_wanted + speed * time_wanted + speed * dv / (2 * np.sqrt(ab))
+    return gap - distance_wanted + JAM_GAP + (length + front_length) / 2
 
 
 def gather(values: np.ndarray, column: np.ndarray) -> np.ndarray:

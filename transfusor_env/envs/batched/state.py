@@ -155,6 +155,42 @@ def _check_vehicle(vehicle) -> int:
     return kind
 
 
+def load_vehicle(vehicles: VehicleArrays, row: int, column: int, vehicle, kind: int) -> None:
+    """Copy one highway-env vehicle (state, size, lanes, stored action, IDM parameters) into (row, column)."""
+    values = {
+        "present": True,
+        "kind": kind,
+        "x": vehicle.position[0],
+        "y": vehicle.position[1],
+        "heading": vehicle.heading,
+        "speed": vehicle.speed,
+        "length": vehicle.LENGTH,
+        "width": vehicle.WIDTH,
+        "diagonal": vehicle.diagonal,
+        "lane": vehicle.lane_index[2],
+        "target_lane": vehicle.target_lane_index[2],
+        "target_speed": vehicle.target_speed,
+        "max_steering": vehicle.MAX_STEERING_ANGLE,
+        "steering": vehicle.action["steering"],
+        "acceleration": vehicle.action["acceleration"],
+        "crashed": vehicle.crashed,
+        "has_impact": vehicle.impact is not None,
+    }
+    if vehicle.impact is not None:
+        values.update(impact_x=vehicle.impact[0], impact_y=vehicle.impact[1])
+    if kind != EGO:
+        values.update(
+            delta=vehicle.DELTA,
+            comfort_acc_max=vehicle.COMFORT_ACC_MAX,
+            comfort_acc_min=vehicle.COMFORT_ACC_MIN,
+            time_wanted=vehicle.TIME_WANTED,
+            distance_wanted=vehicle.DISTANCE_WANTED,
+            acc_max=vehicle.ACC_MAX,
+        )
+    for name, value in values.items():
+        getattr(vehicles, name)[row, column] = value
+
+
 def load_episode(
     env: TransfusorCutInEnv,
     road: StraightRoad,
@@ -175,38 +211,7 @@ def load_episode(
         kind = _check_vehicle(vehicle)
         if vehicle.lane_index[:2] != road.edge or vehicle.target_lane_index[:2] != road.edge:
             raise ValueError("the batched engine drives on one edge of the road")
-        values = {
-            "present": True,
-            "kind": kind,
-            "x": vehicle.position[0],
-            "y": vehicle.position[1],
-            "heading": vehicle.heading,
-            "speed": vehicle.speed,
-            "length": vehicle.LENGTH,
-            "width": vehicle.WIDTH,
-            "diagonal": vehicle.diagonal,
-            "lane": vehicle.lane_index[2],
-            "target_lane": vehicle.target_lane_index[2],
-            "target_speed": vehicle.target_speed,
-            "max_steering": vehicle.MAX_STEERING_ANGLE,
-            "steering": vehicle.action["steering"],
-            "acceleration": vehicle.action["acceleration"],
-            "crashed": vehicle.crashed,
-            "has_impact": vehicle.impact is not None,
-        }
-        if vehicle.impact is not None:
-            values.update(impact_x=vehicle.impact[0], impact_y=vehicle.impact[1])
-        if kind != EGO:
-            values.update(
-                delta=vehicle.DELTA,
-                comfort_acc_max=vehicle.COMFORT_ACC_MAX,
-                comfort_acc_min=vehicle.COMFORT_ACC_MIN,
-                time_wanted=vehicle.TIME_WANTED,
-                distance_wanted=vehicle.DISTANCE_WANTED,
-                acc_max=vehicle.ACC_MAX,
-            )
-        for name, value in values.items():
-            getattr(vehicles, name)[row, column] = value
+        load_vehicle(vehicles, row, column, vehicle, kind)
     vehicles.present[row, len(on_road) :] = False
     cutter = env.cutter
     manoeuvre = getattr(cutter, "manoeuvre", None)
