@@ -598,6 +598,22 @@ class TrajectorySampler:
         return TrajectoryBank(self, rng, per_bin=per_bin, speed_bin_width=speed_bin_width, **sample_options)
 
 
+class FillCall(NamedTuple):
+    """One bank fill's sample call: ``sampler.sample(label, n, initial_speed=initial_speed, seed=seed)``
+    with the bank's options.
+
+    :ivar label: class string
+    :ivar n: trajectories of the fill
+    :ivar initial_speed: (n,) m/s, None for a labels-only checkpoint
+    :ivar seed: the call's seed
+    """
+
+    label: str
+    n: int
+    initial_speed: np.ndarray | None
+    seed: int
+
+
 class TrajectoryBank:
     """Pre-sampled trajectories per (label, speed bin), drawn one at a time, refilled as used.
 
@@ -659,14 +675,20 @@ class TrajectoryBank:
         if speed_bin >= 0:
             low = speed_bin * self.speed_bin_width
             speeds = np.clip(self.rng.uniform(low, low + self.speed_bin_width, self.per_bin), 0, MAX_SPEED)
-        trajectories = self.sampler.sample(
-            LABELS[index],
-            n=self.per_bin,
-            initial_speed=speeds,
-            seed=int(self.rng.integers(2**62)),
-            **self.sample_options,
+        call = FillCall(LABELS[index], self.per_bin, speeds, int(self.rng.integers(2**62)))
+        self._stock.setdefault((index, speed_bin), []).extend(self.sample_fill(call))
+
+    def sample_fill(self, call: FillCall) -> list:
+        """A fill's trajectories, ``call`` sampled with the bank's options; a subclass may return
+        stand-ins instead (which :meth:`draw` then hands out) to sample the drawn ones later.
+
+        :param call: the fill's label, size, initial speeds and seed, drawn from the bank's generator
+        """
+        return list(
+            self.sampler.sample(
+                call.label, n=call.n, initial_speed=call.initial_speed, seed=call.seed, **self.sample_options
+            )
         )
-        self._stock.setdefault((index, speed_bin), []).extend(trajectories)
 
     def draw(self, label: str | Label, speed: float | None = None) -> np.ndarray:
         """One (15, 2) trajectory in metres for a label (and speed, m/s), removed from the bank.
