@@ -49,10 +49,12 @@ class BatchedCutInVectorEnv(VectorEnv):
     """
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+    # What steps the episodes: (num_envs, source, config, batch_sampling) -> an engine (mixture.py's too).
+    engine_class: type = BatchedCutInEngine
 
     def __init__(self, num_envs: int, config: dict | None = None, batch_sampling: bool = True) -> None:
         self.seeds = _SeedCounter()
-        self.engine = BatchedCutInEngine(num_envs, self.seeds, config, batch_sampling)
+        self.engine = self.engine_class(num_envs, self.seeds, config, batch_sampling)
         self.num_envs = num_envs
         self.single_observation_space = self.engine.env.observation_space
         self.single_action_space = self.engine.env.action_space
@@ -91,8 +93,10 @@ class BatchedCutInVecEnv(VecEnv):
     :param batch_sampling: see :class:`BatchedCutInEngine`
     """
 
+    vector_class: type = BatchedCutInVectorEnv  # the Gymnasium vector env it wraps
+
     def __init__(self, num_envs: int, config: dict | None = None, batch_sampling: bool = True) -> None:
-        self.vector = BatchedCutInVectorEnv(num_envs, config, batch_sampling)
+        self.vector = self.vector_class(num_envs, config, batch_sampling)
         super().__init__(num_envs, self.vector.single_observation_space, self.vector.single_action_space)
         self._actions: np.ndarray | None = None
 
