@@ -181,3 +181,60 @@ def test_transfusor_sample_with_the_shipped_checkpoint(tmp_path):
 )
 def test_transfusor_bad_argument_exits_2(tmp_path, args, message):
     assert_refused(transfusor(*args, cwd=tmp_path), f"transfusor {args[0]}", message)
+
+
+# --- the agents' jobs as transfusor commands ----------------------------------------------------
+
+CHECKOUT = Path(__file__).resolve().parents[1]
+
+
+def _agent_commands() -> list:
+    from transfusor_agents import policy_io
+    from transfusor_env.cli import AGENT_COMMANDS
+
+    # policy_io's converter command lands with issue 23 item 5; its dispatch is here already.
+    pending = pytest.mark.skipif(not hasattr(policy_io, "main"), reason="policy_io has no main(argv) yet")
+    return [
+        pytest.param(command, module, marks=pending if module.endswith("policy_io") else ())
+        for command, (module, _) in AGENT_COMMANDS.items()
+    ]
+
+
+@pytest.mark.parametrize("command, module", _agent_commands())
+def test_transfusor_agent_command_prints_its_modules_help(tmp_path, command, module):
+    console = transfusor(command, "--help", cwd=tmp_path)
+    assert_ok(console)
+    module_help = python_m(module, "--help", cwd=tmp_path)
+    assert_ok(module_help)
+    assert console.stdout == module_help.stdout and "--" in console.stdout
+
+
+def test_transfusor_lists_the_agent_commands(tmp_path):
+    from transfusor_env.cli import AGENT_COMMANDS
+
+    result = transfusor("--help", cwd=tmp_path)
+    assert_ok(result)
+    assert all(command in result.stdout for command in AGENT_COMMANDS)
+
+
+def test_transfusor_stress_test_gives_python_m_agents_stress_tests_document(tmp_path):
+    args = ["--policy", "idm", *ONE_CELL, "--workers", "1", "--no-progress", "--json"]
+    console = transfusor("stress-test", *args, "--out", str(tmp_path / "console"), cwd=tmp_path)
+    assert_ok(console)
+    # From the repository root, as the README runs it: the checkout's agents/ delegates to the package.
+    checkout = python_m("agents.stress_test", *args, "--out", str(tmp_path / "checkout"), cwd=CHECKOUT)
+    assert_ok(checkout)
+    document = json.loads(console.stdout)
+    assert without_timing(document) == without_timing(json.loads(checkout.stdout))
+    assert document["policies"]["idm"]["cells"][0]["episodes"] == 1
+
+
+def test_python_m_agents_stress_test_help_from_the_checkout():
+    result = python_m("agents.stress_test", "--help", cwd=CHECKOUT)
+    assert_ok(result)
+    assert result.stdout.startswith("usage: python -m agents.stress_test")
+
+
+def test_transfusor_stress_test_bad_argument_exits_2(tmp_path):
+    result = transfusor("stress-test", "--policy", "idm", "--workers", "-1", cwd=tmp_path)
+    assert_refused(result, "agents.stress_test", "workers (--workers) must be an int in 1..")
