@@ -46,7 +46,6 @@ from transfusor_env.envs.vehicles import (
     CutInEvent,
     TrafficVehicle,
     TransfusorVehicle,
-    plan_manoeuvre,
 )
 from transfusor_env.labels import AGGRESSIVENESS, LABELS, TIME_STEP, Label
 
@@ -307,8 +306,8 @@ class CutInOutcome(CutInEvent):
 class CutInPlanner(LaneChangePlanner):
     """Measures the episode's one cut-in every simulation step; starts no lane change of its own."""
 
-    def __init__(self, env: TransfusorCutInEnv, bank) -> None:
-        super().__init__(env, bank)
+    def __init__(self, *args, **kwargs) -> None:  # LaneChangePlanner's
+        super().__init__(*args, **kwargs)
         # The event is measured until the episode ends, not for a while after the manoeuvre.
         self.measure_after = float("inf")
         self.elapsed = 0.0
@@ -367,6 +366,9 @@ class ControllerCutInVehicle(TrafficVehicle):
 
 class TransfusorCutInEnv(TransfusorHighwayEnv):
     """One controlled cut-in per episode into the ego's lane; the event in ``info["cut_in"]``."""
+
+    # The episode's planner (a subclass may plan the cutter's path otherwise: envs/batched/builder.py).
+    planner_type: type[CutInPlanner] = CutInPlanner
 
     @classmethod
     def default_config(cls) -> dict:
@@ -465,7 +467,7 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
     def _create_vehicles(self) -> None:
         self._check_cut_in_setup()
         super()._create_vehicles()
-        self.planner = CutInPlanner(self, self.planner.bank)
+        self.planner = self._make_planner(self.planner_type, self.planner.bank)
         for vehicle in self.road.vehicles:
             if vehicle is not self.vehicle:
                 vehicle.enable_lane_change = False  # the episode's cut-in is the only lane change
@@ -518,9 +520,7 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
         else:
             cutter.transfusor_id = event.vehicle_id
             trajectory = self._onset_trajectory(label, speed)
-            manoeuvre = plan_manoeuvre(
-                cutter, trajectory, ego.lane_index, self.planner.dt, Label.parse(label)
-            )
+            manoeuvre = self.planner.plan(cutter, trajectory, ego.lane_index, Label.parse(label))
             manoeuvre.cut_in = event
             cutter.start_manoeuvre(manoeuvre)
         # Last in the list: it measures after every other vehicle has moved in a simulation step.

@@ -3,23 +3,33 @@
 One :class:`LaneChangePlanner` per episode decides, each simulation step, whether a
 Transfusor-driven vehicle starts a cut-in ahead of the ego or a spontaneous lane change, performs
 the lane changes MOBIL asks for, draws each change's label from the label mix and its trajectory
-from the trajectory bank, and measures cut-ins (2D time-to-collision and gap to the ego). All its
-randomness comes from the environment's ``np_random``.
+from the trajectory bank, and measures cut-ins (2D time-to-collision and gap to the ego). It is
+given what it needs, not the environment: the settings, the bank, the random stream (all its
+randomness; the environment's ``np_random``), the simulation step, a clock and the ego.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
 from highway_env.road.road import LaneIndex
+from highway_env.vehicle.kinematics import Vehicle
 
 from transfusor_env.envs.label_mix import aggressiveness_probabilities
-from transfusor_env.envs.vehicles import CutInEvent, TransfusorVehicle, check_trajectory, plan_manoeuvre
+from transfusor_env.envs.vehicles import (
+    CutInEvent,
+    Manoeuvre,
+    TransfusorVehicle,
+    check_trajectory,
+    plan_manoeuvre,
+)
 from transfusor_env.labels import TIME_STEP, Label
 
 if TYPE_CHECKING:
-    from transfusor_env.envs.transfusor_highway import TransfusorHighwayEnv
+    from transfusor_env.envs.settings import TransfusorSettings
+    from transfusor_env.generation.sampler import TrajectoryBank
 
 
 def box_time_to_collision(
@@ -74,15 +84,31 @@ def time_to_collision_and_gap(ego, vehicle) -> tuple[float, float | None]:
 
 class LaneChangePlanner:
     """Decides when Transfusor-driven vehicles change lanes, draws their labels and trajectories,
-    and measures cut-ins. One per episode; all randomness comes from the environment's np_random.
+    and measures cut-ins. One per episode; all randomness comes from ``rng``.
+
+    :param settings: ``config["transfusor"]``, validated
+    :param bank: the trajectory bank the lane changes draw from
+    :param rng: the episode's random stream (the environment's ``np_random``)
+    :param dt: the simulation step, s
+    :param clock: the episode's time now, s (a cut-in's start time)
+    :param ego: the ego vehicle now (None before it exists)
     """
 
-    def __init__(self, env: TransfusorHighwayEnv, bank) -> None:
-        self.env = env
+    def __init__(
+        self,
+        settings: TransfusorSettings,
+        bank: TrajectoryBank,
+        rng: np.random.Generator,
+        dt: float,
+        clock: Callable[[], float],
+        ego: Callable[[], Vehicle | None],
+    ) -> None:
         self.bank = bank
-        self.settings = env.settings
-        self.rng = env.np_random
-        self.dt = 1.0 / env.config["simulation_frequency"]
+        self.settings = settings
+        self.rng = rng
+        self.dt = dt
+        self.clock = clock
+        self._ego = ego
         self.label_probabilities = self.settings.label_probabilities
         # s a cut-in is measured after its manoeuvre ends (its vehicle counts it down).
         self.measure_after = self.settings.cut_in.measure_after
@@ -91,8 +117,8 @@ class LaneChangePlanner:
         self.lane_changes: list[dict] = []
 
     @property
-    def ego(self):
-        return self.env.vehicle
+    def ego(self) -> Vehicle | None:
+        return self._ego()
 
     def consider(self, vehicle: TransfusorVehicle) -> None:
         """Each simulation step: maybe start a cut-in or a spontaneous lane change."""
@@ -155,14 +181,27 @@ class LaneChangePlanner:
         trajectory = self._match_speed(trajectory, vehicle.speed, direction)
         if trajectory is None:
             return False
-        manoeuvre = plan_manoeuvre(vehicle, trajectory, target, self.dt, label)
+        manoeuvre = self.plan(vehicle, trajectory, target, label)
         if reason == "cut_in":
-            event = CutInEvent(vehicle.transfusor_id, str(label), float(self.env.time))
+            event = CutInEvent(vehicle.transfusor_id, str(label), float(self.clock()))
             manoeuvre.cut_in = event
             self.cut_ins.append(event)
         vehicle.start_manoeuvre(manoeuvre)
         self.lane_changes.append({"vehicle_id": vehicle.transfusor_id, "label": str(label), "reason": reason})
         return True
+
+    def plan(
+        self, vehicle: Vehicle, trajectory: np.ndarray, target_lane_index: LaneIndex, label: Label
+    ) -> Manoeuvre:
+        """The manoeuvre that follows a drawn, speed-matched trajectory from the vehicle's pose into
+        the target lane (:func:`~transfusor_env.envs.vehicles.plan_manoeuvre` at the simulation step).
+
+        :param vehicle: the vehicle about to change lanes
+        :param trajectory: (15, 2) positions in metres, +x forward, +y to the driver's left
+        :param target_lane_index: the lane it ends in
+        :param label: the trajectory's class
+        """
+        return plan_manoeuvre(vehicle, trajectory, target_lane_index, self.dt, label)
 
     def draw(self, label: str, speed: float | None) -> np.ndarray:
         """A trajectory of the label from the bank, checked to be one a vehicle can follow

@@ -161,7 +161,7 @@ class TransfusorHighwayEnv(HighwayEnv):
             return
         self._other_vehicles_class()  # checked again: the config may have been edited in place
         super()._create_vehicles()
-        self.planner = LaneChangePlanner(self, self._trajectory_bank())
+        self.planner = self._make_planner(LaneChangePlanner, self._trajectory_bank())
         for index, vehicle in enumerate(self.road.vehicles):
             if vehicle in self.controlled_vehicles:
                 continue
@@ -173,6 +173,17 @@ class TransfusorHighwayEnv(HighwayEnv):
                 driven.transfusor_id = index
                 self.road.vehicles[index] = driven
         self._warn_if_traffic_leaves_the_road()
+
+    def _make_planner(self, planner_type: type[LaneChangePlanner], bank) -> LaneChangePlanner:
+        """The episode's planner: the settings, the bank, the env's random stream, step, clock and ego."""
+        return planner_type(
+            self.settings,
+            bank,
+            self.np_random,
+            1.0 / self.config["simulation_frequency"],
+            clock=lambda: self.time,
+            ego=lambda: self.vehicle,
+        )
 
     def _warn_if_traffic_leaves_the_road(self) -> None:
         """Warn where a vehicle of the new scene would reach the road's end within the episode at the

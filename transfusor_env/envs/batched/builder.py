@@ -2,7 +2,8 @@
 
 :class:`BuilderEnv` is TransfusorCutIn-v0 whose bank is a LazyTrajectoryBank: its reset makes every
 draw a per-episode reset makes (traffic, scenario, the bank's fill and pick), but the Transfusor
-cutter gets a stand-in manoeuvre and a :class:`PendingPath` that says which sampled row it drew.
+cutter gets a stand-in manoeuvre from its planner (:class:`DeferredPathPlanner`) and a
+:class:`PendingPath` that says which sampled row it drew.
 Nothing after that draw uses the generator, and the cutter's path depends only on its state
 at the start, so :func:`resolve_paths` can sample the rows of many starts in one batch and plan
 each path then (a degenerate row draws the next one from the same bank, as the reset would have).
@@ -14,13 +15,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-import transfusor_env.envs.cut_in as cut_in_module
 from transfusor_env.envs.batched.sampling import LazyRow, LazyTrajectoryBank, generate_rows
-from transfusor_env.envs.cut_in import TransfusorCutInEnv, from_lateral_onset
+from transfusor_env.envs.cut_in import CutInPlanner, TransfusorCutInEnv, from_lateral_onset
 from transfusor_env.envs.planner import LaneChangePlanner
 from transfusor_env.envs.road import LaneIndexedRoad
-from transfusor_env.envs.vehicles import Manoeuvre, TrafficVehicle, plan_manoeuvre
+from transfusor_env.envs.vehicles import Manoeuvre, TrafficVehicle
 from transfusor_env.labels import Label
+
+# The trajectory the cutter's placeholder manoeuvre is planned from: its path is planned later.
+_DEFERRED = np.zeros((1, 2))
 
 
 @dataclass
@@ -35,12 +38,26 @@ class PendingPath:
     row: LazyRow
     attempts_left: int
     target_lane_index: tuple
-    dt: float
+    planner: CutInPlanner
+
+
+class DeferredPathPlanner(CutInPlanner):
+    """CutInPlanner whose cutter's placeholder gets a stand-in manoeuvre that holds its state:
+    :func:`resolve_paths` plans the real one once the batch's rows are sampled."""
+
+    def plan(self, vehicle, trajectory, target_lane_index, label: Label) -> Manoeuvre:
+        if trajectory is not _DEFERRED:
+            return super().plan(vehicle, trajectory, target_lane_index, label)
+        positions = np.array([vehicle.position, vehicle.position], dtype=float)
+        return Manoeuvre(
+            label, target_lane_index, positions, np.full(2, vehicle.heading), np.full(2, vehicle.speed)
+        )
 
 
 class BuilderEnv(TransfusorCutInEnv):
     """TransfusorCutIn-v0 whose reset defers the cutter's sampling (``self.pending``)."""
 
+    planner_type = DeferredPathPlanner
     pending: PendingPath | None = None
     _spaces: tuple[str, str] | None = None
     _network: tuple | None = None
@@ -86,23 +103,19 @@ class BuilderEnv(TransfusorCutInEnv):
         return super().reset(seed=seed, options=options)
 
     def _onset_trajectory(self, label: str, speed: float, attempts: int = 20) -> np.ndarray:
+        if self.scenario.trajectories is not None:  # a recorded trajectory: nothing to sample
+            return super()._onset_trajectory(label, speed, attempts)
         # The first of TransfusorCutInEnv._onset_trajectory's draws now; its sampling later.
         sample_speed = float(np.clip(speed, 1.0, 60.0)) if self.planner.speed_conditioned else None
         row = self.planner.bank.draw(label, sample_speed)
         self.pending = PendingPath(
             None, label, speed, sample_speed, self.planner.bank, row, attempts - 1, self.vehicle.lane_index,
-            self.planner.dt,
+            self.planner,
         )  # fmt: skip
-        return np.zeros((1, 2))  # never planned: _create_vehicles gives the cutter a stand-in manoeuvre
+        return _DEFERRED
 
     def _create_vehicles(self) -> None:
-        # TransfusorCutInEnv._create_vehicles plans the placeholder's path: a stand-in instead
-        # (resolve_paths plans the real one), 5 % of a start saved.
-        planned, cut_in_module.plan_manoeuvre = cut_in_module.plan_manoeuvre, _unplanned
-        try:
-            super()._create_vehicles()
-        finally:
-            cut_in_module.plan_manoeuvre = planned
+        super()._create_vehicles()
         if self.pending is not None:
             self.pending.cutter = self.cutter
 
@@ -119,14 +132,6 @@ class _Unobserved:
 
     def __getattr__(self, name: str):
         return getattr(self.inner, name)
-
-
-def _unplanned(vehicle: TrafficVehicle, trajectory, target_lane_index, dt: float, label: Label) -> Manoeuvre:
-    """A manoeuvre that holds the vehicle's state (never driven)."""
-    positions = np.array([vehicle.position, vehicle.position], dtype=float)
-    return Manoeuvre(
-        label, target_lane_index, positions, np.full(2, vehicle.heading), np.full(2, vehicle.speed)
-    )
 
 
 def resolve_paths(pending: list[PendingPath]) -> list[Manoeuvre]:
@@ -146,7 +151,7 @@ def resolve_paths(pending: list[PendingPath]) -> list[Manoeuvre]:
             attempts -= 1
             row = p.bank.draw(p.label, p.sample_speed)
             matched = _onset_match(generate_rows(sampler, [row])[0], p.speed, direction)
-        manoeuvres.append(plan_manoeuvre(p.cutter, matched, p.target_lane_index, p.dt, Label.parse(p.label)))
+        manoeuvres.append(p.planner.plan(p.cutter, matched, p.target_lane_index, Label.parse(p.label)))
     return manoeuvres
 
 
