@@ -62,7 +62,7 @@ def denoised_jerk_by_step(sampler: TrajectorySampler, classes, speeds, steps: in
             noise = diffusion.guided_noise(model, x, step, class_tensor, normalised_speed, guidance)
             denoised = (x - plan.noise[i] * noise) / plan.signal[i]
             x = plan.keep[i] * x + plan.denoised[i] * denoised
-            _, _, jerk = derivatives(sampler._to_positions(denoised))
+            _, _, jerk = derivatives(sampler.to_positions(denoised))
             out.append(
                 {
                     "timestep": t,

@@ -389,7 +389,11 @@ class TrajectorySampler:
         )
         return self._generate(labels, n, initial_speed, seed, options, batch_size=4096).intermediates
 
-    def _to_positions(self, increments: np.ndarray) -> np.ndarray:
+    def to_positions(self, increments: np.ndarray) -> np.ndarray:
+        """Absolute positions in metres, (n, 15, 2) float32, of the model's normalised increments.
+
+        :param increments: (n, 15, 2) normalised increments, as the network generates them
+        """
         metres = np.asarray(increments, dtype=np.float32) * self._std + self._mean
         return np.cumsum(metres, axis=1, dtype=np.float32)
 
@@ -557,7 +561,7 @@ class TrajectorySampler:
                 _RowStreams(sources[part]),
             )
             outputs.append(x)
-        positions = self._to_positions(np.concatenate(outputs))
+        positions = self.to_positions(np.concatenate(outputs))
         self._check_output(positions, {})
         return positions
 
@@ -582,8 +586,8 @@ class TrajectorySampler:
             outputs.append(x)
             for k, value in steps_part.items():
                 recorded.setdefault(k, []).append(value)
-        positions = self._to_positions(np.concatenate(outputs))
-        intermediates = {k: self._to_positions(np.concatenate(v)) for k, v in recorded.items()}
+        positions = self.to_positions(np.concatenate(outputs))
+        intermediates = {k: self.to_positions(np.concatenate(v)) for k, v in recorded.items()}
         self._check_output(positions, intermediates)
         return Generated(positions, intermediates)
 
