@@ -64,7 +64,9 @@ def test_traffic_episodes_match_the_per_episode_env():
         got, got_crashed = results[seed]
         assert got_crashed == crashed, seed
         assert len(got) == len(observations), seed
-        np.testing.assert_allclose(np.array(got), np.array(observations), atol=1e-6, rtol=0, err_msg=seed)
+        np.testing.assert_allclose(
+            np.array(got), np.array(observations), atol=1e-6, rtol=0, err_msg=f"seed {seed}"
+        )
     # The episodes exercise what they test: MOBIL lane changes of IDM vehicles and Transfusor-driven ones.
     kinds = engine.vehicles.kind
     assert (changed & (kinds == IDM)).any()
@@ -81,7 +83,9 @@ def test_mixture_episodes_are_the_mixture_env_episodes_of_their_seeds():
         observations, crashed = per_episode_run(env, seed)
         got, got_crashed = results[seed]
         assert got_crashed == crashed, seed
-        np.testing.assert_allclose(np.array(got), np.array(observations), atol=1e-6, rtol=0, err_msg=seed)
+        np.testing.assert_allclose(
+            np.array(got), np.array(observations), atol=1e-6, rtol=0, err_msg=f"seed {seed}"
+        )
 
 
 def test_mixture_vec_env_resets_in_place_and_names_each_episode_kind():
