@@ -20,6 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from highway_env.road.lane import StraightLane
 from highway_env.road.road import LaneIndex, Road
 from highway_env.vehicle.kinematics import Vehicle
 from scipy.interpolate import BSpline
@@ -295,10 +296,16 @@ def plan_manoeuvre(
     )
     along, leftward = path.T
     along_rate, leftward_rate = rate.T
-    positions = np.array(
-        [lane.position(start_s + s, start_lat - y) for s, y in zip(along, leftward, strict=True)]
-    )
-    heading_of_lane = np.array([lane.heading_at(start_s + s) for s in along])
+    if type(lane) is StraightLane:
+        # StraightLane.position's and heading_at's arithmetic on the whole path at once (the same floats).
+        longitudinal, lateral = (start_s + along)[:, None], (start_lat - leftward)[:, None]
+        positions = lane.start + longitudinal * lane.direction + lateral * lane.direction_lateral
+        heading_of_lane = np.full(len(along), lane.heading)
+    else:
+        positions = np.array(
+            [lane.position(start_s + s, start_lat - y) for s, y in zip(along, leftward, strict=True)]
+        )
+        heading_of_lane = np.array([lane.heading_at(start_s + s) for s in along])
     headings = heading_of_lane + np.arctan2(-leftward_rate, along_rate)
     speeds = np.hypot(along_rate, leftward_rate)
     return Manoeuvre(label, target_lane_index, positions, headings, speeds)
