@@ -52,66 +52,71 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from importlib.resources import files
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from transfusor_agents.command_line import run_command
+from transfusor_agents.cut_in_render import paint_ego, with_legend
 from transfusor_agents.reference_drivers import DRIVERS, REFERENCE_DRIVERS, SAFE_DRIVERS
-from transfusor_env.envs.cut_in import (
-    BENCHMARK_EGO,
-    BENCHMARK_GAPS,
-    BENCHMARK_RELATIVE_SPEEDS,
-    CUT_IN_LABELS,
-    CUT_IN_SCENARIO_DEFAULTS,
-    HIGHWAY_ENV_LABEL,
-    LEVELS,
-    TransfusorCutInEnv,
-    label_level,
-    label_vehicle_type,
-    merge_cut_in_scenario,
+from transfusor_agents.stress_options import (
+    BACKENDS,
+    CUT_IN_ENV,
+    DEFAULT_BUDGET,
+    DEFAULT_EPISODES,
+    ENGINES,
+    GAPS,
+    NATURALISTIC_METHODS,
+    PLAIN_CONFIG,
+    PLAIN_ENV,
+    RELATIVE_SPEEDS,
+    SUITES,
+    StressTestOptions,
+    _option,
 )
+from transfusor_agents.stress_report import comparison_table, markdown_tables, plot_heat_maps, plot_min_ttc
+from transfusor_agents.stress_results import (
+    PROGRESS_FLOOR,
+    QUANTILES,
+    SLOW_SPEED,
+    apply_progress_floor,
+    naturalistic_document,
+    naturalistic_estimate,
+    policy_document,
+    progress,
+    summarise,
+    summarise_plain,
+)
+from transfusor_env.envs.cut_in import BENCHMARK_EGO, CUT_IN_LABELS, LEVELS, label_level
 from transfusor_env.evaluation.accelerated import (
-    Z95,
     EpisodeRunner,
-    Estimate,
     adaptive_importance_sampling,
     crude_monte_carlo,
-    final_stage,
-    wilson,
 )
-from transfusor_env.evaluation.accelerated import summary as accelerated_summary
 from transfusor_env.evaluation.exposure import DEFAULT_PATH as DEFAULT_EXPOSURE
 from transfusor_env.evaluation.exposure import CutInExposure, load_exposure
 from transfusor_env.files import (
     FolderBusyError,
-    atomic_savefig,
     atomic_write_text,
     move_aside,
     run_folder_lock,
     temporary_path,
 )
-from transfusor_env.labels import AGGRESSIVENESS, VEHICLE_TYPES, level_colour
-from transfusor_env.limits import (
-    MAX_LOCAL_WORKERS_PER_CORE,
-    MAX_SEED,
-    MAX_STRESS_TEST_EPISODES,
-    MAX_STRESS_TEST_GRID_VALUES,
-    MAX_STRESS_TEST_POLICIES,
-    MAX_STRESS_TEST_WORKERS,
-)
+from transfusor_env.limits import MAX_STRESS_TEST_EPISODES, MAX_STRESS_TEST_POLICIES
 
-CUT_IN_ENV = "transfusor_env:TransfusorCutIn-v0"
-# highway-fast-v0's scenes, exactly, on the accelerated core (config["transfusor"]["enabled"] False).
-PLAIN_ENV = "transfusor_env:TransfusorHighwayFast-v0"
-PLAIN_CONFIG: dict = {"transfusor": {"enabled": False}, **BENCHMARK_EGO}
-SUITES = ("cut-in", "plain", "all", "naturalistic")
-BACKENDS = ("local", "ray")
+__all__ = [
+    "BACKENDS", "CUT_IN_ENV", "DEFAULT_BUDGET", "DEFAULT_EPISODES", "ENGINES", "GAPS", "NATURALISTIC_METHODS",
+    "PLAIN_CONFIG", "PLAIN_ENV", "PROGRESS_FLOOR", "QUANTILES", "RELATIVE_SPEEDS", "SLOW_SPEED", "SUITES",
+    "StressTestOptions", "Task", "apply_progress_floor", "benchmark_action_space", "comparison_table",
+    "episode_result", "load_naturalistic", "main", "make_actor", "markdown_tables", "naturalistic_document",
+    "naturalistic_estimate", "plot_heat_maps", "plot_min_ttc", "policy_document", "policy_names",
+    "pool_runner", "progress", "resolve_policy_name", "run_episode", "stress_test", "summarise",
+    "summarise_plain", "task_scenario",
+]  # fmt: skip
+
 # What an episode reports of its info["cut_in"], in every engine.
 CUT_IN_FIELDS = ("min_ttc", "min_gap", "peak_deceleration", "time_ttc_below_1_5", "collided_with_cutter",
                  "collided_with_other")  # fmt: skip
-ENGINES = ("episode", "batched")  # the cut-in suite's: TransfusorCutIn-v0 (the reference), or batched
-GAPS, RELATIVE_SPEEDS = BENCHMARK_GAPS, BENCHMARK_RELATIVE_SPEEDS
-DEFAULT_EPISODES = 2  # per cell (and per plain run: N episodes)
-QUANTILES = ("0.1", "0.5", "0.9")
 NATURALISTIC_FILE = (
     "naturalistic_cut_ins.json"  # in transfusor_env/envs, by scripts/measure_naturalistic_cut_ins.py
 )
@@ -122,14 +127,6 @@ TOP_LEVEL_OUTPUTS = ("stress_test.json", "comparison.md", "min_ttc.png")
 # episodes would be gigabytes of tasks), and a chunk this long keeps the workers idle at its end
 # for under 2 % of it.
 TASKS_PER_WORKER_PER_CHUNK = 64
-# Progress (issue 22 item 6): every suite reports each policy's mean speed, share of time below
-# SLOW_SPEED and distance, and a policy whose mean speed is below PROGRESS_FLOOR of the idm
-# driver's in the same suite (of the ego's mean starting speed, idm's desired speed, where idm is
-# not in the run) is flagged "not comparable" rather than ranked: standing still is no safety.
-SLOW_SPEED = 10.0  # m/s (36 km/h)
-PROGRESS_FLOOR = 0.5
-DEFAULT_BUDGET = 600  # episodes of the naturalistic suite per policy: about 10 minutes on 2 cores
-NATURALISTIC_METHODS = ("adaptive", "crude")
 
 
 def benchmark_action_space() -> dict:
@@ -193,7 +190,8 @@ def run_episode(task: Task, record_to: Path | None = None) -> dict:
     """One seeded episode of a task with the worker's policy; its outcome as a flat dict.
 
     :param task: what to run
-    :param record_to: also write the episode as an animated GIF there (a frame per decision)
+    :param record_to: also write the episode as an animated GIF there (a frame per decision, the ego
+        in agents/cut_in_render.py's colour, with its legend)
     """
     started = time.process_time()
     env = _env(task.suite, "rgb_array" if record_to else None)
@@ -205,13 +203,15 @@ def run_episode(task: Task, record_to: Path | None = None) -> dict:
     obs, info = env.reset(seed=task.seed, options=options)
     ego = env.unwrapped.vehicle
     start_x, start_speed, speeds, done = float(ego.position[0]), float(ego.speed), [], False
-    frames = [env.render()] if record_to else []
+    if record_to:
+        paint_ego(env)
+    frames = [with_legend(env.render())] if record_to else []
     while not done:
         obs, _, terminated, truncated, info = env.step(actor(obs))
         speeds.append(float(ego.speed))
         done = terminated or truncated
         if record_to:
-            frames.append(env.render())
+            frames.append(with_legend(env.render()))
     if record_to:
         _write_gif(record_to, frames, 1000.0 / env.unwrapped.config["policy_frequency"])
     return episode_result(
@@ -270,38 +270,6 @@ def _write_gif(path: Path, frames: list[np.ndarray], milliseconds: float) -> Non
     ))  # fmt: skip
 
 
-def _quantiles(values: Sequence[float]) -> dict:
-    # Order statistics (inverted CDF): a quantile that falls on "never on a collision course"
-    # stays infinite (null in JSON) rather than becoming an interpolated nan.
-    values = np.asarray(values, dtype=np.float64)
-    return {q: float(np.quantile(values, float(q), method="inverted_cdf")) for q in QUANTILES}
-
-
-def summarise(episodes: list[dict]) -> dict:
-    """Crash probability, minimum-TTC quantiles and peak deceleration over cut-in episodes."""
-    n, crashes = len(episodes), sum(e["crashed"] for e in episodes)
-    peak = np.array([e["peak_deceleration"] for e in episodes])
-    return {
-        "episodes": n,
-        "crashes": crashes,
-        "crashes_with_cutter": sum(e["collided_with_cutter"] for e in episodes),
-        "crash_probability": wilson(crashes, n),
-        "min_ttc": _quantiles([e["min_ttc"] for e in episodes]),
-        "peak_deceleration": {"mean": float(peak.mean()), "0.9": float(np.quantile(peak, 0.9))},
-        "time_ttc_below_1_5": float(np.mean([e["time_ttc_below_1_5"] for e in episodes])),
-    }
-
-
-def summarise_plain(episodes: list[dict]) -> dict:
-    crashes = sum(e["crashed"] for e in episodes)
-    return {
-        "episodes": len(episodes),
-        "crashes": crashes,
-        "crash_probability": wilson(crashes, len(episodes)),
-        "mean_speed": float(np.mean([e["mean_speed"] for e in episodes])),
-    }
-
-
 def load_naturalistic(path: str | Path | None = None) -> dict:
     """The naturalistic cut-in measurement (scripts/measure_naturalistic_cut_ins.py's output)."""
     path = Path(path) if path is not None else Path(str(files("transfusor_env.envs") / NATURALISTIC_FILE))
@@ -310,182 +278,6 @@ def load_naturalistic(path: str | Path | None = None) -> dict:
             f"no naturalistic cut-in measurement at {path}: run scripts/measure_naturalistic_cut_ins.py"
         )
     return json.loads(path.read_text())
-
-
-def _nearest(values: Sequence[float], grid: Sequence[float]) -> np.ndarray:
-    grid = np.asarray(grid)
-    return grid[np.abs(np.asarray(values, dtype=np.float64)[:, None] - grid[None, :]).argmin(axis=1)]
-
-
-def naturalistic_estimate(
-    cells: list[dict], episodes: list[dict], measurement: dict, gaps: Sequence[float], speeds: Sequence[float]
-) -> dict:
-    """Crash probability per naturalistic cut-in and per km, by importance sampling of the grid.
-
-    Each measured naturalistic cut-in stands for the grid cell of its label and nearest gap and
-    relative speed (those beyond the grid take the edge cell); a cell's weight is its share of
-    them. The estimate sum_c w_c p_c has the variance of the benchmark's per-cell proportions
-    (smoothed, so that cells without a crash still carry uncertainty) plus that of the weights
-    (multinomial over the measured cut-ins). Per km it is multiplied by the measured cut-in rate
-    (Poisson). The acceleration factor is the naturalistic distance a crash count would need for
-    an interval as wide as the benchmark's own sampling error gives (the weights are measured once
-    for every policy), divided by the distance the benchmark drove.
-    """
-    events = measurement["cut_ins"]
-    known = [e for e in events if e["label"] in CUT_IN_LABELS]
-    if not known:
-        raise ValueError("the naturalistic measurement holds no cut-in with a benchmark label")
-    index = {(c["label"], c["gap"], c["relative_speed"]): c for c in cells}
-    labels_run = {c["label"] for c in cells}
-    covered = [e for e in known if e["label"] in labels_run]
-    if len(covered) < len(known):
-        missing = sorted({e["label"] for e in known} - labels_run)
-        raise ValueError(
-            f"the naturalistic estimate needs every label with naturalistic cut-ins; missing {missing}"
-        )
-    near_gap = _nearest([e["gap"] for e in covered], gaps)
-    near_speed = _nearest([e["relative_speed"] for e in covered], speeds)
-    counts: dict[tuple, int] = {}
-    for event, gap, speed in zip(covered, near_gap, near_speed, strict=True):
-        key = (event["label"], float(gap), float(speed))
-        counts[key] = counts.get(key, 0) + 1
-    total = sum(counts.values())
-    w = np.array([counts[k] / total for k in counts])
-    x = np.array([index[k]["crashes"] for k in counts], dtype=np.float64)
-    n = np.array([index[k]["episodes"] for k in counts], dtype=np.float64)
-    p = x / n
-    estimate = float(w @ p)
-    smoothed = (x + 0.5) / (n + 1.0)
-    sampling = float(np.sum(w**2 * smoothed * (1 - smoothed) / n))  # the benchmark's proportions
-    weighting = max(float(w @ p**2 - estimate**2), 0.0) / total  # the measured weights
-    variance = sampling + weighting
-    half = Z95 * math.sqrt(variance)
-    km = float(measurement["distance_km"])
-    rate, rate_var = len(events) / km, len(events) / km**2  # cut-ins per km, Poisson
-    per_km = rate * estimate
-    per_km_half = Z95 * math.sqrt(rate**2 * variance + estimate**2 * rate_var)
-    benchmark_km = float(sum(e["distance_km"] for e in episodes))
-    # A naturalistic crash count over K km gives per_km +- z sqrt(per_km / K): solve for the
-    # benchmark's sampling half-width. With no crash at all, the smoothed rate stands in.
-    sampling_half = Z95 * rate * math.sqrt(sampling)
-    naturalistic_rate = per_km if per_km > 0 else rate * float(w @ smoothed)
-    naturalistic_km = Z95**2 * naturalistic_rate / sampling_half**2
-    beyond = np.mean(
-        [not (min(gaps) <= e["gap"] <= max(gaps) and min(speeds) <= e["relative_speed"] <= max(speeds))
-         for e in covered]
-    )  # fmt: skip
-    return {
-        "crash_probability_per_cut_in": {
-            "value": estimate, "low": max(0.0, estimate - half), "high": min(1.0, estimate + half)
-        },
-        "crashes_per_km": {
-            "value": per_km, "low": max(0.0, per_km - per_km_half), "high": per_km + per_km_half
-        },
-        "acceleration_factor": naturalistic_km / benchmark_km,
-        "naturalistic_km_for_same_interval": naturalistic_km,
-        "benchmark_km": benchmark_km,
-        "share_of_variance_from_weights": weighting / variance,
-        "cut_ins_per_km": rate,
-        "cut_ins_measured": len(events),
-        "share_beyond_grid": float(beyond),
-        "measurement": measurement.get("command", ""),
-    }  # fmt: skip
-
-
-def policy_document(
-    results: list[dict], gaps: Sequence[float], speeds: Sequence[float], labels: Sequence[str],
-    naturalistic: dict | None,
-) -> dict:  # fmt: skip
-    """The JSON document of one policy: cells, pools, naturalistic estimate, plain traffic."""
-    document: dict = {}
-    cut_in = [r for r in results if r["suite"] == "cut-in"]
-    if cut_in:
-        cells = []
-        for label in labels:
-            for gap in gaps:
-                for speed in speeds:
-                    rows = [
-                        r
-                        for r in cut_in
-                        if (r["label"], r["gap"], r["relative_speed"]) == (label, gap, speed)
-                    ]
-                    cells.append({"label": label, "gap": gap, "relative_speed": speed, **summarise(rows)})
-        document["cells"] = cells
-        document["by_aggressiveness"] = {
-            level: summarise(rows)
-            for level in LEVELS
-            if (rows := [r for r in cut_in if label_level(r["label"]) == level])
-        }
-        document["by_vehicle_type"] = {
-            kind: summarise(rows)
-            for kind in VEHICLE_TYPES
-            if (rows := [r for r in cut_in if r["label"] != HIGHWAY_ENV_LABEL
-                         and label_vehicle_type(r["label"]) == kind])
-        }  # fmt: skip
-        if naturalistic is not None:
-            document["naturalistic"] = naturalistic_estimate(cells, cut_in, naturalistic, gaps, speeds)
-    plain = [r for r in results if r["suite"] == "plain"]
-    if plain:
-        document["plain"] = summarise_plain(plain)
-    document["progress"] = {
-        suite: progress(rows)
-        for suite in ("cut-in", "plain")
-        if (rows := [r for r in results if r["suite"] == suite])
-    }
-    return document
-
-
-def progress(episodes: Sequence[dict], weights: Sequence[float] | None = None) -> dict:
-    """Mean speed, share of time below SLOW_SPEED, distance (per episode and in all), start speed.
-
-    :param episodes: run_episode's outcomes
-    :param weights: importance weights p/q (the naturalistic suite's final stage): naturalistic
-        means, self-normalised; None: plain means
-    """
-    weights = None if weights is None else np.asarray(weights, dtype=np.float64)
-
-    def mean(key: str) -> float | None:  # None where an outcome lacks the key (a stand-in runner's)
-        if not episodes or any(key not in e for e in episodes):
-            return None
-        return float(np.average([e[key] for e in episodes], weights=weights))
-
-    return {
-        "episodes": len(episodes),
-        "mean_speed": mean("mean_speed"),
-        "share_below_slow_speed": mean("share_below_slow_speed"),
-        "slow_speed": SLOW_SPEED,
-        "distance_km_per_episode": mean("distance_km"),
-        "distance_km": float(sum(e.get("distance_km", 0.0) for e in episodes)),
-        "start_speed": mean("start_speed"),
-        "weighted": weights is not None,
-    }
-
-
-def apply_progress_floor(documents: dict[str, dict]) -> None:
-    """Mark each policy's progress per suite against the floor; ``comparable`` False below it.
-
-    The floor is PROGRESS_FLOOR times the ``idm`` driver's mean speed in the same suite where idm
-    runs, else times the policy's own mean starting speed (idm's desired speed, which it holds
-    where nothing cuts in). A policy below the floor in any suite is not comparable: its crash
-    rate is reported, not ranked (comparison_table says so).
-    """
-    reference = documents.get("idm", {}).get("progress", {})
-    for document in documents.values():
-        for suite, row in document.get("progress", {}).items():
-            if suite in reference and reference[suite]["mean_speed"] is not None:
-                row["floor_speed"] = PROGRESS_FLOOR * reference[suite]["mean_speed"]
-                row["floor_from"] = f"{PROGRESS_FLOOR:g} x idm's mean speed"
-            elif row["start_speed"] is not None:
-                row["floor_speed"] = PROGRESS_FLOOR * row["start_speed"]
-                row["floor_from"] = f"{PROGRESS_FLOOR:g} x the mean starting speed"
-            else:  # outcomes without speeds: nothing to judge, nothing flagged
-                row["floor_speed"], row["floor_from"] = None, "unknown"
-            row["comparable"] = (
-                row["floor_speed"] is None
-                or row["mean_speed"] is None
-                or row["mean_speed"] >= row["floor_speed"]
-            )
-        document["comparable"] = all(row["comparable"] for row in document.get("progress", {}).values())
 
 
 def pool_runner(pool, policy: str, bar, workers: int) -> EpisodeRunner:
@@ -510,15 +302,6 @@ def pool_runner(pool, policy: str, bar, workers: int) -> EpisodeRunner:
     return run
 
 
-def naturalistic_document(estimate: Estimate, exposure: CutInExposure, exposure_path: str) -> dict:
-    """A policy's naturalistic suite: the estimate, its failures, its naturalistic progress."""
-    outcomes, weights = final_stage(estimate)
-    return {
-        "naturalistic": {**accelerated_summary(estimate, exposure), "exposure": exposure_path},
-        "progress": {"naturalistic": progress(outcomes, weights)} if outcomes else {},
-    }
-
-
 def _finite(value):
     """JSON has no infinity: a TTC that never came is null."""
     if isinstance(value, float) and not math.isfinite(value):
@@ -528,200 +311,6 @@ def _finite(value):
     if isinstance(value, list):
         return [_finite(v) for v in value]
     return value
-
-
-def _interval(p: dict) -> str:
-    return f"{p['value']:.2f} [{p['low']:.2f}, {p['high']:.2f}]"
-
-
-def _shown(show: Callable[[dict], str], row: dict | None) -> str:
-    try:
-        return show(row) if row else "n/a"
-    except (TypeError, KeyError):  # a value that is None or missing (outcomes without it, no floor)
-        return "n/a"
-
-
-def _probability(p: dict) -> str:
-    # Two decimals hide a naturalistic probability of 1e-3: two significant digits where the
-    # interval lies below 0.1.
-    return _interval(p) if p["high"] >= 0.1 else f"{p['value']:.2g} [{p['low']:.2g}, {p['high']:.2g}]"
-
-
-def _ttc(value: float | None) -> str:
-    return "inf" if value is None or not math.isfinite(value) else f"{value:.2f}"
-
-
-def markdown_tables(name: str, document: dict) -> str:
-    """Pooled rows, the naturalistic estimate and plain traffic of one policy as markdown."""
-    lines = [f"## {name}", ""]
-    pools = [(f"aggressiveness: {k}", v) for k, v in document.get("by_aggressiveness", {}).items()]
-    pools += [(f"vehicle type: {k}", v) for k, v in document.get("by_vehicle_type", {}).items()]
-    if pools:
-        lines += [
-            "| cut-ins | episodes | crash probability [95% CI] | of them with the cutter "
-            "| min TTC q10 / q50 / q90 (s) | peak deceleration mean (m/s^2) | time TTC < 1.5 s (s) |",
-            "|---|---|---|---|---|---|---|",
-        ]
-        for title, row in pools:
-            ttc = " / ".join(_ttc(row["min_ttc"][q]) for q in QUANTILES)
-            lines.append(
-                f"| {title} | {row['episodes']} | {_interval(row['crash_probability'])} "
-                f"| {row['crashes_with_cutter']} of {row['crashes']} | {ttc} "
-                f"| {row['peak_deceleration']['mean']:.1f} | {row['time_ttc_below_1_5']:.2f} |"
-            )
-        lines.append("")
-    if "naturalistic" in document:
-        nat = document["naturalistic"]
-        per_km = nat["crashes_per_km"]
-        factor = nat["acceleration_factor"]
-        p = nat["crash_probability_per_cut_in"]
-        lines.append(
-            f"naturalistic{' (' + nat['method'] + ')' if 'method' in nat else ''}: crash probability per "
-            f"cut-in {p['value']:.3g} [{p['low']:.3g}, {p['high']:.3g}]; crashes per km "
-            f"{per_km['value']:.4g} [{per_km['low']:.4g}, {per_km['high']:.4g}]; acceleration factor "
-            + ("n/a (no crash)" if factor is None else f"{factor:.1f}")
-        )
-        if "failures" in nat:
-            lines.append(
-                f"{nat['episodes']} episodes, effective sample size {nat['effective_sample_size']:.1f}, "
-                f"{len(nat['failures'])} distinct failures listed"
-            )
-            if (nat.get("defensive_share_of_estimate") or 0) > 0.5:
-                lines.append(
-                    f"caution: {100 * nat['defensive_share_of_estimate']:.0f} % of the estimate comes from "
-                    "crashes the fitted proposal hardly reaches: it missed a failure region; raise --budget"
-                )
-        lines.append("")
-    for suite, row in document.get("progress", {}).items():
-        if row["mean_speed"] is None or row["share_below_slow_speed"] is None:
-            continue
-        flag = ""
-        if not row.get("comparable", True):
-            flag = f"; NOT COMPARABLE: below the progress floor {row['floor_speed']:.1f} m/s"
-            flag += f" ({row['floor_from']})"
-        lines.append(
-            f"progress ({suite}{', naturalistic weights' if row['weighted'] else ''}): mean speed "
-            f"{row['mean_speed']:.1f} m/s, {100 * row['share_below_slow_speed']:.0f} % of the time below "
-            f"{row['slow_speed']:g} m/s, {row['distance_km_per_episode']:.3f} km per episode{flag}"
-        )  # fmt: skip
-    if document.get("progress"):
-        lines.append("")
-    if "plain" in document:
-        plain = document["plain"]
-        lines.append(
-            f"plain traffic ({PLAIN_ENV}): {plain['episodes']} episodes, crash probability "
-            f"{_interval(plain['crash_probability'])}, mean speed {plain['mean_speed']:.1f} m/s"
-        )
-        lines.append("")
-    return "\n".join(lines)
-
-
-def comparison_table(documents: dict[str, dict]) -> str:
-    """Markdown: each policy's crash probability per aggressiveness level, naturalistic and plain."""
-    names = list(documents)
-    rows = [(f"cut-in: {level}", lambda d, level=level: d.get("by_aggressiveness", {}).get(level, {})
-             .get("crash_probability")) for level in LEVELS]  # fmt: skip
-    rows += [
-        ("naturalistic, per cut-in", lambda d: d.get("naturalistic", {}).get("crash_probability_per_cut_in")),
-        ("plain traffic", lambda d: d.get("plain", {}).get("crash_probability")),
-    ]
-    lines = ["| crash probability [95% CI] | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
-    # A policy below the progress floor is reported, not ranked: its crash rates are marked.
-    marks = ["" if documents[n].get("comparable", True) else " (not comparable)" for n in names]
-    for title, pick in rows:
-        cells = [pick(documents[n]) for n in names]
-        if any(cells):
-            lines.append(
-                f"| {title} | "
-                + " | ".join(
-                    _probability(c) + mark if c else "n/a" for c, mark in zip(cells, marks, strict=True)
-                )
-                + " |"
-            )
-    suites = [suite for suite in ("cut-in", "plain", "naturalistic")
-              if any(suite in documents[n].get("progress", {}) for n in names)]  # fmt: skip
-    for suite in suites:
-        rows_of = [documents[n].get("progress", {}).get(suite) for n in names]
-        for title, show in (
-            (f"mean speed (m/s), {suite}", lambda r: f"{r['mean_speed']:.1f}"),
-            (f"time below {SLOW_SPEED:g} m/s, {suite}",
-             lambda r: f"{100 * r['share_below_slow_speed']:.0f} %"),
-            (f"distance per episode (km), {suite}", lambda r: f"{r['distance_km_per_episode']:.3f}"),
-            (f"progress floor (m/s), {suite}", lambda r: f"{r['floor_speed']:.1f} "
-             + ("ok" if r["comparable"] else "**not comparable**")),
-        ):  # fmt: skip
-            lines.append(f"| {title} | " + " | ".join(_shown(show, r) for r in rows_of) + " |")
-    medians = [documents[n].get("by_aggressiveness") for n in names]
-    if any(medians):
-        for level in LEVELS:
-            values = [_ttc(m[level]["min_ttc"]["0.5"]) if m and level in m else "n/a" for m in medians]
-            lines.append(f"| median min TTC (s), {level} | " + " | ".join(values) + " |")
-    return "\n".join(lines)
-
-
-def plot_heat_maps(name: str, document: dict, gaps, speeds, path: Path) -> None:
-    """Crash probability over gap x relative speed, one panel per aggressiveness level."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    levels = [level for level in LEVELS if level in document["by_aggressiveness"]]
-    figure, axes = plt.subplots(
-        1, len(levels), figsize=(3.2 * len(levels) + 1, 3.6), squeeze=False, layout="constrained"
-    )
-    for axis, level in zip(axes[0], levels, strict=True):
-        grid = np.zeros((len(gaps), len(speeds)))
-        for i, gap in enumerate(gaps):
-            for j, speed in enumerate(speeds):
-                rows = [c for c in document["cells"] if label_level(c["label"]) == level
-                        and c["gap"] == gap and c["relative_speed"] == speed]  # fmt: skip
-                grid[i, j] = sum(c["crashes"] for c in rows) / sum(c["episodes"] for c in rows)
-        image = axis.imshow(grid, origin="lower", cmap="Reds", vmin=0, vmax=1, aspect="auto")
-        for i in range(len(gaps)):
-            for j in range(len(speeds)):
-                axis.text(j, i, f"{grid[i, j]:.2f}", ha="center", va="center", fontsize=8)
-        axis.set_xticks(range(len(speeds)), [f"{s:g}" for s in speeds])
-        axis.set_yticks(range(len(gaps)), [f"{g:g}" for g in gaps])
-        axis.set_xlabel("relative speed (m/s)")
-        axis.set_title(level)
-    axes[0][0].set_ylabel("gap at start (m)")
-    figure.colorbar(image, ax=axes[0].tolist(), label="crash probability")
-    figure.suptitle(f"{name}: crash probability per cut-in")
-    atomic_savefig(figure, path, dpi=100)
-    plt.close(figure)
-
-
-def plot_min_ttc(documents: dict[str, list[dict]], path: Path) -> None:
-    """Empirical CDF of the cut-ins' minimum TTC per aggressiveness level, one panel per policy."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    colours = {**{level: level_colour(level) for level in AGGRESSIVENESS}, HIGHWAY_ENV_LABEL: "tab:gray"}
-    figure, axes = plt.subplots(1, len(documents), figsize=(4 * len(documents), 3.2), squeeze=False)
-    for axis, (name, results) in zip(axes[0], documents.items(), strict=True):
-        for level in LEVELS:
-            ttc = np.sort([min(r["min_ttc"], 1e9) for r in results
-                           if r["suite"] == "cut-in" and label_level(r["label"]) == level])  # fmt: skip
-            if ttc.size:
-                axis.step(
-                    ttc,
-                    np.arange(1, ttc.size + 1) / ttc.size,
-                    where="post",
-                    color=colours[level],
-                    label=level,
-                )
-        axis.set_xlim(0, 8)
-        axis.set_ylim(0, 1)
-        axis.set_xlabel("minimum 2D TTC (s)")
-        axis.set_title(name)
-    axes[0][0].set_ylabel("share of cut-ins")
-    axes[0][0].legend(loc="lower right")
-    figure.tight_layout()
-    atomic_savefig(figure, path, dpi=100)
-    plt.close(figure)
 
 
 def resolve_policy_name(policy: str | Path) -> str:
@@ -738,77 +327,6 @@ def resolve_policy_name(policy: str | Path) -> str:
         ) from None
     read_policy_config(folder)  # a missing or foreign policy fails here, before any worker starts
     return str(folder)
-
-
-def _option(name: str) -> str:
-    """A parameter with its command-line option, for messages that serve both: 'seed (--seed)'."""
-    flag = "policy" if name == "policies" else name.replace("_", "-")
-    return f"{name} (--{flag})"
-
-
-def _check_count(value: object, name: str, high: int, low: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-        raise ValueError(f"{_option(name)} must be an int in {low}..{high}, got {value!r}")
-    return value
-
-
-def _check_workers(workers: int | None, backend: str, address: str | None) -> int:
-    """The pool's size: all cores by default; a pool on this machine at most a few per core."""
-    cores = os.cpu_count() or 1
-    if workers is None:
-        return cores
-    if backend == "local" or address is None:
-        # Each worker holds a policy, an environment and the sampler's bank: hundreds of them on
-        # one machine exhaust its memory and gain nothing on its cores.
-        high = min(MAX_STRESS_TEST_WORKERS, MAX_LOCAL_WORKERS_PER_CORE * cores)
-        if isinstance(workers, int) and not isinstance(workers, bool) and workers > high:
-            raise ValueError(
-                f"{_option('workers')} must be an int in 1..{high} on this machine "
-                f"({MAX_LOCAL_WORKERS_PER_CORE} per core, {cores} cores; a Ray cluster given by --address "
-                f"may have up to {MAX_STRESS_TEST_WORKERS}), got {workers!r}"
-            )
-    return _check_count(workers, "workers", MAX_STRESS_TEST_WORKERS)
-
-
-def _check_grid(values: Sequence[float], what: str) -> tuple[float, ...]:
-    try:
-        values = tuple(float(v) for v in values)
-    except (TypeError, ValueError):
-        raise ValueError(f"{_option(what)} must be a list of numbers, got {values!r}") from None
-    if not values or len(set(values)) != len(values) or not all(math.isfinite(v) for v in values):
-        raise ValueError(f"{_option(what)} must be distinct finite numbers, got {list(values)}")
-    if len(values) > MAX_STRESS_TEST_GRID_VALUES:
-        raise ValueError(
-            f"{_option(what)} takes at most {MAX_STRESS_TEST_GRID_VALUES} values, got {len(values)}"
-        )
-    return values
-
-
-def _check_labels(labels: Sequence[str]) -> tuple[str, ...]:
-    labels = (labels,) if isinstance(labels, str) else tuple(labels)
-    unknown = sorted({str(label) for label in labels} - set(CUT_IN_LABELS))
-    if unknown or not labels:
-        raise ValueError(f"unknown cut-in label(s) {unknown or list(labels)!r} in {_option('labels')}; "
-                         f"valid: {', '.join(CUT_IN_LABELS)}")  # fmt: skip
-    repeated = sorted({label for label in labels if labels.count(label) > 1})
-    if repeated:  # a repeated label would report its cells twice, each with both copies' episodes
-        raise ValueError(f"{_option('labels')} repeats {repeated}; give each label once")
-    return labels
-
-
-def _check_scenario_grid(env_overrides: dict, gaps: Sequence[float], speeds: Sequence[float]) -> None:
-    """Every cell of the grid is a scenario TransfusorCutIn-v0 accepts, before any worker starts."""
-    if env_overrides:  # bad overrides fail here too
-        env = TransfusorCutInEnv(config=env_overrides)
-        scenario = env.config["cut_in_scenario"]
-        env.close()
-    else:
-        scenario = CUT_IN_SCENARIO_DEFAULTS
-    for key, name, values in (("gap", "gaps", gaps), ("relative_speed", "relative_speeds", speeds)):
-        try:  # the environment's own ranges (relative speeds depend on the ego's speed)
-            merge_cut_in_scenario(scenario, {key: [min(values), max(values)]})
-        except ValueError as error:
-            raise ValueError(f"{_option(name)} {list(values)} is out of range: {error}") from None
 
 
 def policy_names(policies: Sequence[str | Path]) -> dict[str, str]:
@@ -865,17 +383,16 @@ def policy_names(policies: Sequence[str | Path]) -> dict[str, str]:
     return names
 
 
-def _tasks(
-    policies: Iterable[str], suite: str, cells: Sequence[tuple], episodes: int, plain_episodes: int, seed: int
-) -> Iterator[Task]:
+def _tasks(policies: Iterable[str], options: StressTestOptions) -> Iterator[Task]:
     """Every policy's episodes, generated as the pool takes them (episode k of cell i: seed + 1000 i + k)."""
+    seed = options.seed
     for policy in policies:
-        if suite in ("cut-in", "all"):
-            for i, (label, gap, speed) in enumerate(cells):
-                for k in range(episodes):
+        if options.runs_grid:
+            for i, (label, gap, speed) in enumerate(options.cells):
+                for k in range(options.episodes):
                     yield Task(policy, "cut-in", label, gap, speed, k, seed + 1000 * i + k)
-        if suite in ("plain", "all"):
-            for k in range(plain_episodes):
+        if options.runs_plain:
+            for k in range(options.plain_episodes):
                 yield Task(policy, "plain", None, None, None, k, seed + PLAIN_SEED_OFFSET + k)
 
 
@@ -935,27 +452,7 @@ def _check_out(out: Path, names: dict[str, str]) -> bool:
 
 
 def stress_test(
-    policies: Sequence[str | Path],
-    suite: str = "cut-in",
-    episodes: int = DEFAULT_EPISODES,
-    out: str | Path | None = "stress_test",
-    seed: int = 0,
-    workers: int | None = None,
-    gaps: Sequence[float] = GAPS,
-    relative_speeds: Sequence[float] = RELATIVE_SPEEDS,
-    labels: Sequence[str] = CUT_IN_LABELS,
-    video: bool = False,
-    progress: bool = True,
-    env_overrides: dict | None = None,
-    naturalistic: str | Path | None = None,
-    backend: str = "local",
-    address: str | None = None,
-    plain_episodes: int | None = None,
-    budget: int = DEFAULT_BUDGET,
-    method: str = "adaptive",
-    exposure: str | Path | None = None,
-    export_failures: int = 0,
-    engine: str = "episode",
+    policies: Sequence[str | Path], *, options: StressTestOptions | None = None, **fields: Any
 ) -> dict:
     """Run the benchmark for every policy; write the outputs into ``out``; return the JSON document.
 
@@ -965,144 +462,119 @@ def stress_test(
 
     :param policies: policy folders, shipped policy names or reference drivers ('idm', 'constant');
         each is named after its folder (see :func:`policy_names`)
-    :param suite: 'cut-in', 'plain', 'all' (both) or 'naturalistic' (cut-ins drawn from the
-        naturalistic exposure, crash probability per cut-in by crude or adaptive Monte Carlo)
-    :param episodes: episodes per cell (cut-in), and of the plain suite unless plain_episodes says
-    :param out: output folder (one sub-folder per policy); None writes nothing
-    :param seed: base seed; episode k of cell i has seed + 1000 i + k, whatever the policy
-    :param workers: parallel processes (default: all cores)
-    :param gaps: bumper gaps of the grid, m
-    :param relative_speeds: cutter-minus-ego speeds of the grid, m/s
-    :param labels: cut-in labels of the grid (class strings and 'highway-env')
-    :param video: record one cut-in per aggressiveness level per policy into out/<policy>/video
-    :param progress: show a progress bar over the episodes on stderr
-    :param env_overrides: config for TransfusorCutIn-v0 on top of its defaults (e.g. the simulation frequency)
-    :param naturalistic: the naturalistic measurement JSON (default: the one shipped in the package);
-        used when the grid holds every label
-    :param backend: 'local' (a process pool) or 'ray' (Ray actors, on a cluster too)
-    :param address: with backend 'ray', the cluster to join ('auto', 'ray://head:10001'); None starts
-        a local Ray with ``workers`` CPUs
-    :param plain_episodes: episodes of the plain suite (default: ``episodes``)
-    :param budget: the naturalistic suite's episodes per policy (adaptive: about, every stage counted)
-    :param method: the naturalistic suite's estimator, 'adaptive' (cross-entropy importance
-        sampling) or 'crude' (crude Monte Carlo); transfusor_env/evaluation/accelerated.py
-    :param exposure: the naturalistic cut-in exposure JSON of the naturalistic suite (default: the
-        shipped one, transfusor_env/envs/cut_in_exposure.json)
-    :param export_failures: the naturalistic suite writes each policy's first this many failures as
-        OpenSCENARIO (transfusor_env/export/openscenario.py) into out/<policy>/openscenario, their
-        ``openscenario`` the .xosc's path relative to ``out``; 0: none (``openscenario`` null)
-    :param engine: the cut-in suite's engine: 'episode' (TransfusorCutIn-v0, the reference) or
-        'batched' (agents/batched_stress.py: the same episodes, many at once per worker)
+    :param options: how it runs (:class:`StressTestOptions`); or give its fields as keywords instead
+    :param fields: :class:`StressTestOptions`' fields (suite, episodes, out, seed, workers, ...)
     :raises ValueError: for a bad argument or output folder
     :raises FolderBusyError: when another stress test or training writes ``out``
     """
-    from tqdm import tqdm
-
-    if suite not in SUITES:
-        raise ValueError(f"unknown suite {suite!r}; valid: {', '.join(SUITES)}")
-    if engine not in ENGINES:
-        raise ValueError(f"unknown engine {engine!r}; valid: {', '.join(ENGINES)}")
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
-    if address is not None and backend != "ray":
-        raise ValueError(f"address {address!r} needs backend 'ray', got backend {backend!r}")
-    plain_episodes = episodes if plain_episodes is None else plain_episodes
-    for name, count in (("episodes", episodes), ("plain_episodes", plain_episodes)):
-        _check_count(count, name, MAX_STRESS_TEST_EPISODES)
-    _check_count(seed, "seed", MAX_SEED, low=0)
-    if method not in NATURALISTIC_METHODS:
-        raise ValueError(f"unknown method {method!r}; valid: {', '.join(NATURALISTIC_METHODS)}")
-    _check_count(budget, "budget", MAX_STRESS_TEST_EPISODES, low=20 if method == "adaptive" else 1)
-    workers = _check_workers(workers, backend, address)
+    if options is not None and fields:
+        raise ValueError(f"give the options either as options= or as keywords, not both ({sorted(fields)})")
+    if options is not None and not isinstance(options, StressTestOptions):
+        raise TypeError(f"options must be a StressTestOptions, got {type(options).__name__}")
+    options = options if options is not None else StressTestOptions(**fields)
     resolved = policy_names(policies)
-    gaps, relative_speeds = _check_grid(gaps, "gaps"), _check_grid(relative_speeds, "relative_speeds")
-    labels = _check_labels(labels)
-    env_overrides = dict(env_overrides or {})
-    _check_scenario_grid(env_overrides, gaps, relative_speeds)
-    cells = [(label, gap, speed) for label in labels for gap in gaps for speed in relative_speeds]
-    grid, plain = suite in ("cut-in", "all"), suite in ("plain", "all")
-    per_policy = len(cells) * episodes * grid + plain_episodes * plain + budget * (suite == "naturalistic")
-    total = len(resolved) * per_policy
-    if total > MAX_STRESS_TEST_EPISODES:
-        raise ValueError(
-            f"the stress test would run {total} episodes ({len(resolved)} policies x {per_policy}); at most "
-            f"{MAX_STRESS_TEST_EPISODES}: lower --episodes, --plain-episodes, the grid or the policies"
-        )
-    # The naturalistic estimate weighs every label: a grid over a subset of labels has none.
-    full_grid = set(labels) == set(CUT_IN_LABELS)
-    measurement = load_naturalistic(naturalistic) if suite in ("cut-in", "all") and full_grid else None
-    natural = None
-    if suite == "naturalistic":
-        exposure_path = str(exposure if exposure is not None else DEFAULT_EXPOSURE)
-        try:
-            natural = load_exposure(exposure_path)
-        except FileNotFoundError:
-            raise ValueError(
-                f"no naturalistic cut-in exposure at {exposure_path}: write one with `transfusor exposure "
-                "--out FILE` and pass it (--exposure FILE)"
-            ) from None
-    _check_count(export_failures, "export_failures", MAX_STRESS_TEST_EPISODES, low=0)
-    if export_failures and out is None:
-        raise ValueError("export_failures (--export-failures) writes into --out: give one")
-    if export_failures:
-        from transfusor_env.export.openscenario import _xosc
-
-        _xosc()  # the optional extra is missing: say so before any episode runs
+    _check_total(options, len(resolved))
+    # The grid's naturalistic estimate weighs every label: a grid over a subset of labels has none.
+    full_grid = set(options.labels) == set(CUT_IN_LABELS)
+    measurement = load_naturalistic(options.naturalistic) if options.runs_grid and full_grid else None
+    exposure = _load_exposure(options) if options.suite == "naturalistic" else None
+    out = options.out
     if out is not None:
-        out = Path(os.path.abspath(out))
-        if not out.name:  # the run folder's lock lies beside it, in its parent
-            raise ValueError(f"--out {out} is the root folder; give a folder inside it")
         _check_out(out, resolved)  # before the lock, which creates out's parent
     with run_folder_lock(out) if out is not None else contextlib.nullcontext():
         previous = out is not None and _check_out(out, resolved)  # again: another run may have written it
-        started = time.perf_counter()
-        if suite == "naturalistic":
-            document = _naturalistic_suite(
-                resolved, natural, exposure_path, budget, method, seed, workers, backend, env_overrides,
-                address, progress,
-            )  # fmt: skip
-            if out is not None and previous:  # the exports go into the new run's folder
-                print(f"agents.stress_test: the previous stress test in {out} is now {move_aside(out)}",
-                      file=sys.stderr)  # fmt: skip
-                previous = False
-            if export_failures:
-                _export_failures(out, document, resolved, export_failures, env_overrides)
-            document["timing"]["wall_s"] = round(time.perf_counter() - started, 1)
-            document = _finite(document)
-            _write_results(out, document, {}, resolved, False, seed, previous)
-            return document
-        results: list[dict] = [{}] * total
-        tasks = enumerate(_tasks(resolved.values(), suite, cells, episodes, plain_episodes, seed))
-        with _pool(backend, workers, env_overrides, address) as pool, tqdm(
-            total=total, desc="stress test episodes", file=sys.stderr, disable=not progress, unit="ep"
-        ) as bar:  # fmt: skip
-            for chunk in _chunks(tasks, _chunk_length(engine) * workers):
-                for index, result in _run_chunk(pool, chunk, engine, workers):
-                    results[index] = result
-                    bar.update()
-        by_policy = {name: [r for r in results if r["policy"] == folder] for name, folder in resolved.items()}
-        document = {
-            "suite": suite,
-            "grid": {
-                "gaps": list(gaps), "relative_speeds": list(relative_speeds), "labels": list(labels),
-                "episodes_per_cell": episodes, "plain_episodes": plain_episodes, "seed": seed,
-                "env_overrides": env_overrides,
-            },
-            "action_space": {"cut-in": {**benchmark_action_space(), **{k: env_overrides[k] for k in (
-                "simulation_frequency", "policy_frequency") if k in env_overrides}},
-                "plain": benchmark_action_space()},
-            "policies": {
-                name: policy_document(rows, gaps, relative_speeds, labels, measurement)
-                for name, rows in by_policy.items()
-            },
-            # CPU seconds the episodes took, to size runs on a machine that others share.
-            "timing": {"workers": workers, "engine": engine,
-                       "wall_s": round(time.perf_counter() - started, 1),
-                       "episode_cpu_s": round(sum(r["cpu_s"] for r in results), 1)},
-        }  # fmt: skip
-        apply_progress_floor(document["policies"])
-        document = _finite(document)
-        _write_results(out, document, by_policy, resolved, video, seed, previous)
+        if exposure is not None:
+            return _naturalistic_stress_test(resolved, options, exposure, previous)
+        document, by_policy = _grid_stress_test(resolved, options, measurement)
+        _write_results(out, document, by_policy, resolved, options.video, options.seed, previous)
+    return document
+
+
+def _check_total(options: StressTestOptions, policies: int) -> None:
+    per_policy = options.episodes_per_policy()
+    total = policies * per_policy
+    if total > MAX_STRESS_TEST_EPISODES:
+        raise ValueError(
+            f"the stress test would run {total} episodes ({policies} policies x {per_policy}); at most "
+            f"{MAX_STRESS_TEST_EPISODES}: lower --episodes, --plain-episodes, the grid or the policies"
+        )
+
+
+def _load_exposure(options: StressTestOptions) -> tuple[CutInExposure, str]:
+    """The naturalistic suite's exposure and the path it was read from."""
+    path = str(options.exposure if options.exposure is not None else DEFAULT_EXPOSURE)
+    try:
+        return load_exposure(path), path
+    except FileNotFoundError:
+        raise ValueError(
+            f"no naturalistic cut-in exposure at {path}: write one with `transfusor exposure "
+            "--out FILE` and pass it (--exposure FILE)"
+        ) from None
+
+
+def _grid_stress_test(
+    resolved: dict[str, str], options: StressTestOptions, measurement: dict | None
+) -> tuple[dict, dict[str, list[dict]]]:
+    """The cut-in and plain suites on the pool: the JSON document and each policy's episodes."""
+    from tqdm import tqdm
+
+    started = time.perf_counter()
+    total = len(resolved) * options.episodes_per_policy()
+    results: list[dict] = [{}] * total
+    tasks = enumerate(_tasks(resolved.values(), options))
+    with _pool(options.backend, options.workers, options.env_overrides, options.address) as pool, tqdm(
+        total=total, desc="stress test episodes", file=sys.stderr, disable=not options.progress, unit="ep"
+    ) as bar:  # fmt: skip
+        for chunk in _chunks(tasks, _chunk_length(options.engine) * options.workers):
+            for index, result in _run_chunk(pool, chunk, options.engine, options.workers):
+                results[index] = result
+                bar.update()
+    by_policy = {name: [r for r in results if r["policy"] == folder] for name, folder in resolved.items()}
+    policies = {
+        name: policy_document(rows, options.gaps, options.relative_speeds, options.labels, measurement)
+        for name, rows in by_policy.items()
+    }
+    apply_progress_floor(policies)
+    timing = {"workers": options.workers, "engine": options.engine,
+              "wall_s": round(time.perf_counter() - started, 1),
+              "episode_cpu_s": round(sum(r["cpu_s"] for r in results), 1)}  # fmt: skip
+    return _finite(_grid_document(options, policies, timing)), by_policy
+
+
+def _grid_document(options: StressTestOptions, policies: dict, timing: dict) -> dict:
+    """The grid suites' JSON document: the grid, the action spaces, the policies, the timing."""
+    overrides = options.env_overrides
+    return {
+        "suite": options.suite,
+        "grid": {
+            "gaps": list(options.gaps), "relative_speeds": list(options.relative_speeds),
+            "labels": list(options.labels), "episodes_per_cell": options.episodes,
+            "plain_episodes": options.plain_episodes, "seed": options.seed, "env_overrides": overrides,
+        },
+        "action_space": {"cut-in": {**benchmark_action_space(), **{k: overrides[k] for k in (
+            "simulation_frequency", "policy_frequency") if k in overrides}},
+            "plain": benchmark_action_space()},
+        "policies": policies,
+        # CPU seconds the episodes took, to size runs on a machine that others share.
+        "timing": timing,
+    }  # fmt: skip
+
+
+def _naturalistic_stress_test(
+    resolved: dict[str, str], options: StressTestOptions, exposure: tuple[CutInExposure, str], previous: bool
+) -> dict:
+    """The naturalistic suite, its failures exported, its results written: the JSON document."""
+    started, out = time.perf_counter(), options.out
+    document = _naturalistic_suite(resolved, options, *exposure)
+    if out is not None and previous:  # the exports go into the new run's folder
+        aside = move_aside(out)
+        print(f"agents.stress_test: the previous stress test in {out} is now {aside}", file=sys.stderr)
+        previous = False
+    if options.export_failures:
+        _export_failures(out, document, resolved, options.export_failures, options.env_overrides)
+    document["timing"]["wall_s"] = round(time.perf_counter() - started, 1)
+    document = _finite(document)
+    _write_results(out, document, {}, resolved, False, options.seed, previous)
     return document
 
 
@@ -1137,9 +609,8 @@ def _export_failures(out: Path, document: dict, resolved: dict, count: int, env_
 
 
 def _naturalistic_suite(
-    resolved: dict[str, str], exposure: CutInExposure, exposure_path: str, budget: int, method: str,
-    seed: int, workers: int, backend: str, env_overrides: dict, address: str | None, show_progress: bool,
-) -> dict:  # fmt: skip
+    resolved: dict[str, str], options: StressTestOptions, exposure: CutInExposure, exposure_path: str
+) -> dict:
     """Each policy's crash probability per naturalistic cut-in (accelerated.py), on the pool.
 
     Policies run one after another (CE's stages are sequential), each stage's episodes in parallel;
@@ -1147,12 +618,13 @@ def _naturalistic_suite(
     """
     from tqdm import tqdm
 
+    method, budget, seed, workers = options.method, options.budget, options.seed, options.workers
     estimator = adaptive_importance_sampling if method == "adaptive" else crude_monte_carlo
     documents = {}
     cpu_s = 0.0
-    with _pool(backend, workers, env_overrides, address) as pool, tqdm(
+    with _pool(options.backend, workers, options.env_overrides, options.address) as pool, tqdm(
         total=len(resolved) * budget, desc=f"naturalistic episodes ({method})", file=sys.stderr,
-        disable=not show_progress, unit="ep",
+        disable=not options.progress, unit="ep",
     ) as bar:  # fmt: skip
         for name, policy in resolved.items():
             estimate = estimator(exposure, pool_runner(pool, policy, bar, workers), budget, seed)
@@ -1164,7 +636,7 @@ def _naturalistic_suite(
         "naturalistic": {
             "method": method, "budget": budget, "seed": seed, "exposure": exposure_path,
             "exposure_source": exposure.source, "cut_ins_per_km": exposure.cut_ins_per_km,
-            "env_overrides": env_overrides,
+            "env_overrides": options.env_overrides,
         },
         "action_space": {"cut-in": benchmark_action_space()},
         "policies": documents,
@@ -1249,7 +721,8 @@ def _record_videos(out: Path, resolved: dict, grid: dict, seed: int) -> None:
                 run_episode(task, record_to=out / name / "video" / f"{label}.gif")
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """``python -m agents.stress_test``'s options (``transfusor stress-test`` takes the same)."""
     parser = argparse.ArgumentParser(prog="python -m agents.stress_test", description=__doc__.splitlines()[0])
     drivers = ", ".join(DRIVERS)
     parser.add_argument(
@@ -1276,6 +749,13 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"cut-in suite's engine: {' | '.join(ENGINES)} (default episode)")  # fmt: skip
     parser.add_argument("--backend", default="local", help=f"{' | '.join(BACKENDS)} (default local)")
     parser.add_argument("--address", default=None, help="with --backend ray: the Ray cluster to join")
+    _add_naturalistic_options(parser)
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    parser.add_argument("--json", action="store_true", help="print the JSON document on stdout")
+    return parser
+
+
+def _add_naturalistic_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--budget",
         type=int,
@@ -1294,21 +774,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--export-failures", type=int, default=0,
                         help="naturalistic suite: write each policy's first N failures as OpenSCENARIO "
                              "into OUT/<policy>/openscenario (the export extra; default 0)")  # fmt: skip
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
-    parser.add_argument("--json", action="store_true", help="print the JSON document on stdout")
-    args = parser.parse_args(argv)
-    try:
-        document = stress_test(
-            args.policy, args.suite, args.episodes, args.out, args.seed, args.workers, args.gaps,
-            args.relative_speeds, args.labels, args.video, not args.no_progress, backend=args.backend,
-            address=args.address, plain_episodes=args.plain_episodes, budget=args.budget,
-            method=args.method, exposure=args.exposure, export_failures=args.export_failures,
-            engine=args.engine,
-        )  # fmt: skip
-    except (ValueError, OSError, ImportError, FolderBusyError) as error:
-        # OSError: a full disk or a folder that became unwritable while the episodes ran.
-        print(f"agents.stress_test: error: {error}", file=sys.stderr)
-        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    options = StressTestOptions(
+        suite=args.suite, episodes=args.episodes, out=args.out, seed=args.seed, workers=args.workers,
+        gaps=args.gaps, relative_speeds=args.relative_speeds, labels=args.labels, video=args.video,
+        progress=not args.no_progress, backend=args.backend, address=args.address,
+        plain_episodes=args.plain_episodes, budget=args.budget, method=args.method, exposure=args.exposure,
+        export_failures=args.export_failures, engine=args.engine,
+    )  # fmt: skip
+    document = stress_test(args.policy, options=options)
     if args.json:
         print(json.dumps(document, indent=2))
         return 0
@@ -1317,6 +793,16 @@ def main(argv: list[str] | None = None) -> int:
     print("## comparison\n")
     print(comparison_table(document["policies"]))
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m agents.stress_test``: exit 0, or 2 with one line on stderr for a user's error.
+
+    :param argv: the arguments (None: ``sys.argv[1:]``)
+    """
+    # OSError: a full disk or a folder that became unwritable while the episodes ran.
+    user_errors = (ValueError, OSError, ImportError, FolderBusyError)
+    return run_command("agents.stress_test", build_parser(), _run, argv, user_errors=user_errors)
 
 
 if __name__ == "__main__":

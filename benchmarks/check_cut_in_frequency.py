@@ -37,7 +37,8 @@ def main(argv: list[str] | None = None) -> int:
     runs, seconds = {}, {}
     for frequency in (chosen, REFERENCE_FREQUENCY):
         started = time.perf_counter()
-        document = stress_test([args.policy], "cut-in", args.episodes, None, workers=args.workers,
+        document = stress_test([args.policy], suite="cut-in", episodes=args.episodes, out=None,
+                               workers=args.workers,
                                env_overrides={"simulation_frequency": frequency})  # fmt: skip
         seconds[frequency] = {"wall": round(time.perf_counter() - started, 1), **document["timing"]}
         runs[frequency] = next(iter(document["policies"].values()))

@@ -158,7 +158,7 @@ def record_stress_test() -> dict:
     from transfusor_agents.stress_test import stress_test
 
     document = stress_test(
-        ["idm", "ego_highway"], "all", 1, None, seed=11, workers=1, gaps=[10.0, 40.0],
+        ["idm", "ego_highway"], suite="all", episodes=1, out=None, seed=11, workers=1, gaps=[10.0, 40.0],
         relative_speeds=[-10.0, 0.0], labels=["car-left-over", "truck-right-less", "highway-env"],
         progress=False, plain_episodes=2,
     )  # fmt: skip

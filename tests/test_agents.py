@@ -42,8 +42,8 @@ def test_ppo_with_two_subprocess_workers(tmp_path):
 
 def test_a_trained_policy_folder_runs_in_the_cut_in_benchmark(tiny_policy):
     # Trained with the default DiscreteMetaAction: still Discrete(5) in the benchmark's action space.
-    document = stress_test([tiny_policy], "cut-in", 1, None, workers=1, gaps=[10.0], relative_speeds=[-5.0],
-                           labels=["highway-env"], progress=False)  # fmt: skip
+    document = stress_test([tiny_policy], suite="cut-in", episodes=1, out=None, workers=1, gaps=[10.0],
+                           relative_speeds=[-5.0], labels=["highway-env"], progress=False)  # fmt: skip
     cell = document["policies"][tiny_policy.name]["cells"][0]
     assert cell["episodes"] == 1 and cell["label"] == "highway-env"
 

@@ -75,7 +75,7 @@ def _policy_copy(folder: Path) -> Path:
 def test_two_policy_folders_with_one_name_are_both_kept(tmp_path, instant):
     a, b = _policy_copy(tmp_path / "a" / "ego"), _policy_copy(tmp_path / "b" / "ego")
     out = tmp_path / "out"
-    document = stress_test([a, b], "plain", 3, out, workers=1, progress=False)
+    document = stress_test([a, b], suite="plain", episodes=3, out=out, workers=1, progress=False)
     assert list(document["policies"]) == ["a/ego", "b/ego"]
     assert all(d["plain"]["episodes"] == 3 for d in document["policies"].values())
     assert (out / "a" / "ego" / "stress_test.json").is_file() and (
@@ -210,7 +210,9 @@ def test_grid_sizes_labels_and_the_total_are_bounded(tmp_path, refused_first):
 
 
 def test_the_task_list_is_handed_to_the_pool_in_chunks(tmp_path, instant):
-    document = stress_test(["idm"], "cut-in", 1000, None, workers=1, progress=False, **ONE_CELL_KW)
+    document = stress_test(
+        ["idm"], suite="cut-in", episodes=1000, out=None, workers=1, progress=False, **ONE_CELL_KW
+    )
     (cell,) = document["policies"]["idm"]["cells"]
     assert cell["episodes"] == 1000 and cell["crashes"] == 500
     assert (

@@ -136,7 +136,7 @@ def test_tiny_rllib_training_exports_a_policy_that_load_policy_runs(local_ray, t
     action, _ = policy.predict(observation, deterministic=True)
     assert env.action_space.contains(int(action))
     cell = {"gaps": [20.0], "relative_speeds": [-5.0], "labels": ["car-left-over"]}
-    document = stress_test([folder], "cut-in", 1, None, workers=1, progress=False, **cell)
+    document = stress_test([folder], suite="cut-in", episodes=1, out=None, workers=1, progress=False, **cell)
     (row,) = document["policies"][folder.name]["cells"]
     assert row["episodes"] == 1 and row["crashes"] in (0, 1)
 
@@ -145,7 +145,7 @@ def test_ray_backend_gives_the_local_backends_document(local_ray):
     grid = {"gaps": [8.0, 30.0], "relative_speeds": [-10.0], "labels": ["highway-env", "car-left-over"]}
     options = {"workers": 2, "progress": False, **grid}
     documents = [
-        stress_test(["idm", "constant"], "cut-in", 2, None, backend=backend, **options)
+        stress_test(["idm", "constant"], suite="cut-in", episodes=2, out=None, backend=backend, **options)
         for backend in ("local", "ray")
     ]
     for document in documents:

@@ -5,6 +5,7 @@ import pytest
 
 import transfusor_env  # noqa: F401
 from transfusor_agents.reference_drivers import ConstantDriver, IDMDriver, reference_driver
+from transfusor_agents.stress_results import Cell, summarise
 from transfusor_agents.stress_test import (
     Task,
     _init_worker,
@@ -24,7 +25,8 @@ CELL_KEYS = {"label", "gap", "relative_speed", "episodes", "crashes", "crash_pro
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("stress")
     document = stress_test(
-        ["idm", "constant"], "all", 2, out, workers=2, progress=False, plain_episodes=3, **TINY
+        ["idm", "constant"], suite="all", episodes=2, out=out, workers=2, progress=False, plain_episodes=3,
+        **TINY,
     )
     return out, document
 
@@ -76,21 +78,26 @@ def test_same_seeds_reproduce_an_episode_whatever_the_process(run):
 
 
 def test_naturalistic_estimate_weights_cells_by_the_measured_cut_ins():
+    def outcome(crashed: bool) -> dict:
+        return {"crashed": crashed, "collided_with_cutter": crashed, "peak_deceleration": 3.0, "min_ttc": 2.0,
+                "time_ttc_below_1_5": 0.0, "distance_km": 0.1}  # fmt: skip
+
     cells = [
-        {"label": "highway-env", "gap": 10.0, "relative_speed": -5.0, "episodes": 10, "crashes": 5},
-        {"label": "highway-env", "gap": 30.0, "relative_speed": -5.0, "episodes": 10, "crashes": 0},
+        Cell("highway-env", 10.0, -5.0, summarise([outcome(k < 5) for k in range(10)])),
+        Cell("highway-env", 30.0, -5.0, summarise([outcome(False)] * 10)),
     ]
-    episodes = [{"distance_km": 0.1}] * 20
+    episodes = [outcome(False)] * 20
     measurement = {
         "distance_km": 100.0,
         "cut_ins": [{"label": "highway-env", "gap": 12.0, "relative_speed": -5.0}]
         + [{"label": "highway-env", "gap": 80.0, "relative_speed": 1.0}] * 3,  # beyond the grid: edge cell
     }
     estimate = naturalistic_estimate(cells, episodes, measurement, [10.0, 30.0], [-5.0])
-    p = estimate["crash_probability_per_cut_in"]
+    p = estimate.crash_probability_per_cut_in
     assert p["value"] == pytest.approx(0.25 * 0.5) and p["low"] < p["value"] < p["high"]
-    assert estimate["crashes_per_km"]["value"] == pytest.approx(0.04 * 0.125)
-    assert estimate["share_beyond_grid"] == pytest.approx(0.75) and estimate["acceleration_factor"] > 1
+    assert estimate.crashes_per_km["value"] == pytest.approx(0.04 * 0.125)
+    assert estimate.share_beyond_grid == pytest.approx(0.75) and estimate.acceleration_factor > 1
+    assert list(estimate.to_json())[:2] == ["crash_probability_per_cut_in", "crashes_per_km"]
 
 
 def test_reference_drivers_and_shipped_policies_resolve_and_act():
@@ -120,3 +127,44 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
     assert main(["--policy", "idm", "--labels", "car-left-wild", "--out", str(tmp_path)]) == 2
     with pytest.raises(ValueError, match=r"episodes \(--episodes\) must be an int in 1\.\."):
         stress_test(["idm"], episodes=0, out=None)
+
+
+def test_a_render_paints_the_ego_unlike_every_label_and_names_each_colour():
+    from transfusor_agents.cut_in_render import (
+        EGO_COLOUR,
+        LEGEND_HEIGHT,
+        legend_entries,
+        paint_ego,
+        with_legend,
+    )
+    from transfusor_env.labels import AGGRESSIVENESS_COLOURS
+
+    entries = dict(legend_entries())
+    assert entries["ego"] == EGO_COLOUR and len(set(entries.values())) == len(entries)
+    assert all(colour in entries.values() for colour in AGGRESSIVENESS_COLOURS.values())
+    env = gym.make("TransfusorCutIn-v0", render_mode="rgb_array")
+    env.reset(seed=0)
+    paint_ego(env)
+    frame = env.render()
+    env.close()
+    assert (frame == EGO_COLOUR).all(axis=-1).any(), "no pixel of the ego's colour in the render"
+    shown = with_legend(frame)
+    assert shown.shape == (frame.shape[0] + LEGEND_HEIGHT, frame.shape[1], 3)
+    strip = shown[frame.shape[0]:]
+    for colour in entries.values():
+        assert (strip == colour).all(axis=-1).any(), f"the legend lacks {colour}"
+
+
+def test_options_are_frozen_and_normalised_once():
+    from dataclasses import FrozenInstanceError
+
+    from transfusor_agents.stress_options import StressTestOptions
+
+    options = StressTestOptions(episodes=3, gaps=[8, 9], out="o", workers=1)
+    assert options.plain_episodes == 3 and options.gaps == (8.0, 9.0) and options.out.is_absolute()
+    with pytest.raises(FrozenInstanceError):
+        options.episodes = 4
+    with pytest.raises(ValueError, match=r"unknown suite 'city'; valid: cut-in, plain, all, naturalistic"):
+        StressTestOptions(suite="city")
+    with pytest.raises(TypeError):
+        stress_test(["idm"], "cut-in")  # the options are keyword-only
