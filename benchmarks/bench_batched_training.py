@@ -1,0 +1,102 @@
+"""Environment steps per second of TransfusorCutInMix-v0 under SB3 DQN training: per-episode vs batched.
+
+Side by side in one run: SB3's DQN with agents/hyperparams/dqn.yml's TransfusorCutInMix-v0
+settings (MLP 256x256, its learning rate, buffer, warm-up, train frequency, target updates) learns
+for the same number of environment steps on (a) the per-episode env in a DummyVecEnv and (b) the
+batched mixture (:class:`~transfusor_env.envs.batched.mixture.BatchedCutInMixVecEnv`) with
+``--n-envs`` episodes in one process. Printed: each run's environment steps per second of process
+time (one thread each) and wall time, their ratio, and with ``--profile`` the batched run's top
+functions by cumulative time.
+
+    python benchmarks/bench_batched_training.py --steps 3000 --n-envs 64
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import cProfile
+import io
+import pstats
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import torch
+import yaml
+from stable_baselines3 import DQN
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+import transfusor_env  # noqa: F401  (registers the environments)
+from transfusor_env.envs.batched.mixture import BatchedCutInMixVecEnv
+
+ENV_ID = "TransfusorCutInMix-v0"
+HYPERPARAMS = Path(__file__).resolve().parents[1] / "agents" / "hyperparams" / "dqn.yml"
+NOT_DQN_ARGUMENTS = ("n_timesteps", "policy", "env_kwargs")
+
+
+def dqn_settings() -> tuple[str, dict]:
+    """(policy, DQN keyword arguments) of dqn.yml's TransfusorCutInMix-v0 entry."""
+    entry = dict(yaml.safe_load(HYPERPARAMS.read_text())[ENV_ID])
+    policy = entry["policy"]
+    kwargs = {k: v for k, v in entry.items() if k not in NOT_DQN_ARGUMENTS}
+    if "policy_kwargs" in kwargs:
+        call = ast.parse(kwargs["policy_kwargs"], mode="eval").body  # "dict(net_arch=[256, 256])"
+        if not (isinstance(call, ast.Call) and getattr(call.func, "id", None) == "dict" and not call.args):
+            raise ValueError(f"policy_kwargs {kwargs['policy_kwargs']!r} is not a dict(...) of literals")
+        kwargs["policy_kwargs"] = {kw.arg: ast.literal_eval(kw.value) for kw in call.keywords}
+    return policy, kwargs
+
+
+def steps_per_second(env, steps: int, seed: int, profile: bool) -> tuple[float, float, str]:
+    """(steps per process-second, steps per wall-second, profile text) of DQN learning ``steps``."""
+    policy, kwargs = dqn_settings()
+    model = DQN(policy, env, seed=seed, verbose=0, device="cpu", **kwargs)
+    profiler = cProfile.Profile() if profile else None
+    cpu, wall = time.process_time(), time.perf_counter()
+    if profiler:
+        profiler.enable()
+    model.learn(total_timesteps=steps)
+    if profiler:
+        profiler.disable()
+    cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
+    text = ""
+    if profiler:
+        out = io.StringIO()
+        pstats.Stats(profiler, stream=out).sort_stats("cumulative").print_stats(25)
+        text = out.getvalue()
+    done = model.num_timesteps
+    return done / cpu, done / wall, text
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--steps", type=int, default=3000, help="environment steps each run learns for")
+    parser.add_argument("--n-envs", type=int, default=64, help="episodes of the batched VecEnv")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--profile", action="store_true", help="print the batched run's profile")
+    args = parser.parse_args(argv)
+    if args.steps < 1 or args.n_envs < 1:
+        parser.error("--steps and --n-envs must be >= 1")
+    torch.set_num_threads(1)  # one core each, as the issue's targets count
+    per_episode = DummyVecEnv([lambda: gym.make(ENV_ID)])
+    per_episode.seed(args.seed)
+    reference_cpu, reference_wall, _ = steps_per_second(per_episode, args.steps, args.seed, False)
+    per_episode.close()
+    batched = BatchedCutInMixVecEnv(args.n_envs)
+    batched.seed(args.seed)
+    batched_cpu, batched_wall, profile = steps_per_second(batched, args.steps, args.seed, args.profile)
+    batched.close()
+    print(f"{ENV_ID}, DQN ({HYPERPARAMS.name}), {args.steps} environment steps each")
+    rows = (("per-episode DummyVecEnv(1)", reference_cpu, reference_wall),
+            (f"batched VecEnv({args.n_envs})", batched_cpu, batched_wall))  # fmt: skip
+    for name, cpu, wall in rows:
+        print(f"{name:28s} {cpu:8.1f} steps/s process time, {wall:8.1f} steps/s wall")
+    cpu_ratio, wall_ratio = batched_cpu / reference_cpu, batched_wall / reference_wall
+    print(f"ratio: {cpu_ratio:.2f}x process time, {wall_ratio:.2f}x wall (target >= 10x)")
+    if profile:
+        print(profile)
+
+
+if __name__ == "__main__":
+    main()
