@@ -65,6 +65,41 @@ def test_batch_sampled_starts_match_to_the_benchmarks_tolerances():
             np.testing.assert_allclose(a, b, atol=1e-6)
 
 
+@pytest.mark.parametrize("sampler", ["dpmsolver++", "sde-dpmsolver++"])
+def test_sample_rows_are_their_calls_rows(sampler):
+    from transfusor_env.generation.sampler import RowRequest, TrajectorySampler
+
+    model = TrajectorySampler.from_checkpoint(None, num_threads=1)
+    requests = [
+        RowRequest("car-left-normal", 4, 11, 2, np.array([20.0, 21.0, 22.0, 23.0])),
+        RowRequest("truck-right-over", 3, 5, 0, 15.0),
+        RowRequest("car-right-less", 4, 7, 3),  # speeds drawn from the seed, as sample() draws them
+    ]
+    rows = model.sample_rows(requests, sampler=sampler)
+    for request, row in zip(requests, rows, strict=True):
+        speed, seed = request.initial_speed, request.seed
+        call = model.sample(request.label, n=request.n, initial_speed=speed, seed=seed, sampler=sampler)
+        # Equal up to float32 rounding (other batch shapes), and unlike the call's other rows.
+        np.testing.assert_allclose(row, call[request.row], atol=1e-4)
+        others = np.delete(call, request.row, axis=0)
+        assert np.abs(others - row).max(axis=(1, 2)).min() > 1e-2
+
+
+def test_a_recorded_trajectory_runs_batched_bit_for_bit():
+    from transfusor_env.generation.sampler import TrajectorySampler
+
+    model = TrajectorySampler.from_checkpoint(None)
+    recorded = model.sample("car-left-normal", n=1, initial_speed=20.0, seed=4)
+    scenario = {"label": "car-left-normal", "relative_speed": -5.0, "trajectory": recorded[0]}
+    outcomes, _ = run_episodes(
+        [(31, options(scenario))], lambda engine: batched_driver("idm", engine), batch=1, record=20
+    )
+    crashed, cut_in, observed = per_episode(31, scenario, "idm")
+    assert (outcomes[0].crashed, outcomes[0].cut_in) == (crashed, cut_in)
+    for a, b in zip(outcomes[0].observations, observed, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_ended_episodes_restart_in_place_from_their_own_seeds():
     seeds = iter([21, 22, 23, 24, 25])
     scenario = {"label": "car-left-over", "gap": 5.0, "relative_speed": -20.0}  # short episodes
