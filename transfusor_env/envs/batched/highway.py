@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import copy
 import time
-from functools import partial
 
 import numpy as np
 from highway_env.envs.common.action import DiscreteMetaAction
@@ -161,8 +160,6 @@ class BatchedHighwayEngine(BatchedCutInEngine):
         self.active[slot] = True
         self.records[slot] = EpisodeRecord(seed)
         self.speeds[slot] = []
-        # The planner's lane changes run on the slot's objects, brought up to date first.
-        env.planner.request_lane_change = partial(self._planner_request, slot)
 
     # --- the planner's code on the slot's objects ----------------------------------------------
     def _sync(self, slot: int, columns, accelerations: dict | None = None) -> None:
@@ -183,11 +180,6 @@ class BatchedHighwayEngine(BatchedCutInEngine):
             acceleration = accelerations.get(column, v.acceleration[slot, column])
             steering = float(v.steering[slot, column])
             vehicle.action = {"steering": steering, "acceleration": float(acceleration)}
-
-    def _planner_request(self, slot: int, vehicle: TransfusorVehicle, target: tuple, reason: str) -> bool:
-        """LaneChangePlanner.request_lane_change as the planner's consider() calls it."""
-        column = self.envs[slot].road.vehicles.index(vehicle)
-        return self._request(slot, column, target[2], reason)
 
     def _request(self, slot: int, column: int, lane: int, reason: str) -> bool:
         """The planner's lane change of (slot, column) to ``lane``; True if a manoeuvre started.
@@ -213,11 +205,34 @@ class BatchedHighwayEngine(BatchedCutInEngine):
             self.measured[(slot, column)] = [manoeuvre.cut_in, float("inf")]
         return True
 
-    def _consider(self, slot: int, column: int) -> None:
-        """LaneChangePlanner.consider on the slot's objects (the ego's and the vehicle's state)."""
-        self._sync(slot, (0, column))
-        env = self.envs[slot]
-        env.planner.consider(env.road.vehicles[column])
+    def _consider(self, rows: np.ndarray, column: int) -> None:
+        """LaneChangePlanner.consider of the column's vehicle in each of ``rows``: its draws in its order.
+
+        The cut-in test runs the planner's own ``_may_cut_in`` on the objects, only where its first
+        tests (the ego not crashed, a lane next to the ego's) pass; the spontaneous change's draws
+        need no objects.
+        """
+        v, lanes = self.vehicles, self.road.lanes
+        near = ~v.crashed[rows, 0] & (np.abs(v.lane[rows, column] - v.lane[rows, 0]) == 1)
+        for row, next_to_ego in zip(rows.tolist(), near.tolist(), strict=True):
+            env = self.envs[row]
+            planner = env.planner
+            settings = planner.settings
+            cut_in = settings.cut_in
+            if cut_in.enabled and next_to_ego:
+                self._sync(row, (0, column))
+                if (
+                    planner._may_cut_in(env.road.vehicles[column])
+                    and planner.rng.random() < cut_in.probability_per_second * planner.dt
+                ):
+                    self._request(row, column, int(v.lane[row, 0]), "cut_in")
+                    continue
+            rate = settings.lane_change_rate
+            if rate > 0 and planner.rng.random() < rate * planner.dt:
+                lane = int(v.lane[row, column])
+                sides = [side for side in (lane - 1, lane + 1) if 0 <= side < lanes]  # side_lanes
+                if sides:
+                    self._request(row, column, sides[int(planner.rng.integers(len(sides)))], "spontaneous")
 
     # --- one simulation step -----------------------------------------------------------------
     def _idm_actions(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -268,8 +283,8 @@ class BatchedHighwayEngine(BatchedCutInEngine):
                 self._request(int(row), int(column), int(wanted[row, column]), "mobil")
             self.action_target[:, column] = v.target_lane[:, column]
             eligible = consider[:, column] & ~self.following[:, column] & (self.cooldown[:, column] <= 0)
-            for row in np.flatnonzero(eligible):
-                self._consider(int(row), int(column))
+            if eligible.any():
+                self._consider(np.flatnonzero(eligible), int(column))
         steering = steering_control(
             road, v, self.action_target, ControlledVehicle.KP_LATERAL, ControlledVehicle.KP_HEADING
         )
