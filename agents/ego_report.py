@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from transfusor_agents.command_line import UsageError, run_command
+from transfusor_agents.stress_report import format_interval
 from transfusor_env.files import atomic_savefig
 from transfusor_env.limits import MAX_REPORT_BIN_STEPS
 
@@ -126,19 +128,17 @@ def plot_learning_curves(runs: list[Run], path: Path, width: int) -> None:
     plt.close(figure)
 
 
-def _interval(p: dict) -> str:
-    return f"{p['value']:.2f} [{p['low']:.2f}, {p['high']:.2f}]"
-
-
 def _policy_row(name: str, document: dict) -> list[str]:
     levels = document.get("by_aggressiveness", {})
-    cells = [
-        _interval(levels[level]["crash_probability"]) if level in levels else "-" for level in LEVELS_SHOWN
-    ]
+    cells = [format_interval(levels[level]["crash_probability"]) if level in levels else "-"
+             for level in LEVELS_SHOWN]  # fmt: skip
     plain = document.get("plain")
-    cells += [_interval(plain["crash_probability"]), f"{plain['mean_speed']:.1f}"] if plain else ["-", "-"]
+    if plain:
+        cells += [format_interval(plain["crash_probability"]), f"{plain['mean_speed']:.1f}"]
+    else:
+        cells += ["-", "-"]
     naturalistic = document.get("naturalistic")
-    cells.append(_interval(naturalistic["crash_probability_per_cut_in"]) if naturalistic else "-")
+    cells.append(format_interval(naturalistic["crash_probability_per_cut_in"]) if naturalistic else "-")
     return [name, *cells]
 
 
@@ -213,7 +213,7 @@ def check_targets(runs: list[Run], policies: dict, reference: str = "idm") -> li
         fast_enough = reference_speed is None or plain["mean_speed"] >= reference_speed
         targets.append(Target(
             f"highway seed {seed}: plain crash p <= {PLAIN_CRASH_TARGET:.2f}, speed >= {reference}'s",
-            f"{_interval(plain['crash_probability'])}, {plain['mean_speed']:.1f} m/s against "
+            f"{format_interval(plain['crash_probability'])}, {plain['mean_speed']:.1f} m/s against "
             f"{reference_speed if reference_speed is None else round(reference_speed, 1)}",
             crash <= PLAIN_CRASH_TARGET and fast_enough,
         ))  # fmt: skip
@@ -224,7 +224,7 @@ def check_targets(runs: list[Run], policies: dict, reference: str = "idm") -> li
             "over"]["crash_probability"]  # fmt: skip
         targets.append(Target(
             f"seed {seed}: over cut-ins, transfusor <= {OVER_RATIO_TARGET:g} x highway, disjoint intervals",
-            f"{_interval(ours)} against {_interval(theirs)}",
+            f"{format_interval(ours)} against {format_interval(theirs)}",
             ours["value"] <= OVER_RATIO_TARGET * theirs["value"] and ours["high"] < theirs["low"],
         ))  # fmt: skip
         ours_plain, theirs_plain = other["plain"], plain
@@ -232,8 +232,8 @@ def check_targets(runs: list[Run], policies: dict, reference: str = "idm") -> li
         speed_ratio = ours_plain["mean_speed"] / theirs_plain["mean_speed"]
         targets.append(Target(
             f"seed {seed}: plain traffic, transfusor no worse, speed within {SPEED_TOLERANCE:.0%}",
-            f"{_interval(ours_plain['crash_probability'])} against "
-            f"{_interval(theirs_plain['crash_probability'])}; speed ratio {speed_ratio:.2f}",
+            f"{format_interval(ours_plain['crash_probability'])} against "
+            f"{format_interval(theirs_plain['crash_probability'])}; speed ratio {speed_ratio:.2f}",
             no_worse and abs(speed_ratio - 1.0) <= SPEED_TOLERANCE,
         ))  # fmt: skip
     return targets
@@ -300,7 +300,8 @@ def merge_policies(documents: list[dict]) -> dict:
     return policies
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """``python -m agents.ego_report``'s options (``transfusor ego-report`` takes the same)."""
     parser = argparse.ArgumentParser(prog="python -m agents.ego_report", description=__doc__.splitlines()[0])
     parser.add_argument(
         "--runs", type=Path, default=Path("runs/egos"), help="folder of agents.train_egos runs"
@@ -312,9 +313,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("docs"), help="folder for ego_learning_curves.png")
     parser.add_argument("--bin", type=int, default=5000, help="steps per bin of the learning curves")
     parser.add_argument("--json", action="store_true", help="print the targets as JSON")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _run(args: argparse.Namespace) -> int:
     if not 1 <= args.bin <= MAX_REPORT_BIN_STEPS:
-        parser.error(f"argument --bin: must be an int in 1..{MAX_REPORT_BIN_STEPS}, got {args.bin}")
+        raise UsageError(f"argument --bin: must be an int in 1..{MAX_REPORT_BIN_STEPS}, got {args.bin}")
     try:
         runs = find_runs(args.runs)
         policies = merge_policies([read_document(path) for path in args.stress_test])
@@ -323,15 +327,19 @@ def main(argv: list[str] | None = None) -> int:
         plot_learning_curves(runs, args.out / "ego_learning_curves.png", args.bin)
         targets = check_targets(runs, policies) if policies else []
         report = _report(runs, policies, targets)
-    except (OSError, ValueError) as error:
-        print(f"agents.ego_report: error: {error}", file=sys.stderr)
-        return 2
     except KeyError as error:  # a document of another suite: the targets need --suite all's results
-        print(f"agents.ego_report: error: a stress-test document lacks {error}: run agents.stress_test "
-              "--suite all over the runs and idm", file=sys.stderr)  # fmt: skip
-        return 2
+        raise ValueError(f"a stress-test document lacks {error}: run agents.stress_test --suite all over the "
+                         "runs and idm") from None  # fmt: skip
     print(json.dumps([asdict(t) for t in targets], indent=2) if args.json else report)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m agents.ego_report``: exit 0, or 2 with one line on stderr for a user's error.
+
+    :param argv: the arguments (None: ``sys.argv[1:]``)
+    """
+    return run_command("agents.ego_report", build_parser(), _run, argv, user_errors=(OSError, ValueError))
 
 
 def _report(runs: list[Run], policies: dict, targets: list[Target]) -> str:

@@ -15,7 +15,11 @@ from transfusor_env.files import atomic_savefig
 from transfusor_env.labels import AGGRESSIVENESS, level_colour
 
 
-def _interval(p: dict) -> str:
+def format_interval(p: dict) -> str:
+    """A proportion and its interval, two decimals: ``0.25 [0.10, 0.47]``.
+
+    :param p: a dict with ``value``, ``low`` and ``high``
+    """
     return f"{p['value']:.2f} [{p['low']:.2f}, {p['high']:.2f}]"
 
 
@@ -29,7 +33,7 @@ def _shown(show: Callable[[dict], str], row: dict | None) -> str:
 def _probability(p: dict) -> str:
     # Two decimals hide a naturalistic probability of 1e-3: two significant digits where the
     # interval lies below 0.1.
-    return _interval(p) if p["high"] >= 0.1 else f"{p['value']:.2g} [{p['low']:.2g}, {p['high']:.2g}]"
+    return format_interval(p) if p["high"] >= 0.1 else f"{p['value']:.2g} [{p['low']:.2g}, {p['high']:.2g}]"
 
 
 def _ttc(value: float | None) -> str:
@@ -50,7 +54,7 @@ def _pool_lines(document: dict) -> list[str]:
     for title, row in pools:
         ttc = " / ".join(_ttc(row["min_ttc"][q]) for q in QUANTILES)
         lines.append(
-            f"| {title} | {row['episodes']} | {_interval(row['crash_probability'])} "
+            f"| {title} | {row['episodes']} | {format_interval(row['crash_probability'])} "
             f"| {row['crashes_with_cutter']} of {row['crashes']} | {ttc} "
             f"| {row['peak_deceleration']['mean']:.1f} | {row['time_ttc_below_1_5']:.2f} |"
         )
@@ -113,7 +117,7 @@ def markdown_tables(name: str, document: dict) -> str:
         plain = document["plain"]
         lines.append(
             f"plain traffic ({PLAIN_ENV}): {plain['episodes']} episodes, crash probability "
-            f"{_interval(plain['crash_probability'])}, mean speed {plain['mean_speed']:.1f} m/s"
+            f"{format_interval(plain['crash_probability'])}, mean speed {plain['mean_speed']:.1f} m/s"
         )
         lines.append("")
     return "\n".join(lines)
