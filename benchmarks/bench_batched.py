@@ -66,7 +66,7 @@ class Episode:
 
     @property
     def options(self) -> dict:
-        scenario = {"label": self.label, "gap": self.gap, "relative_speed": self.relative_speed}
+        scenario = {"label": self.label, "onset_gap": self.gap, "relative_speed": self.relative_speed}
         return {"config": {"cut_in_scenario": scenario}}
 
 

@@ -1880,11 +1880,11 @@ def add_env_probes(quick: bool) -> None:
 def add_cut_in_scenario_probes() -> None:
     cut_in = "TransfusorCutIn-v0"
     bad = {
-        "gap_nan": {"gap": float("nan")},
-        "gap_reversed": {"gap": [40, 5]},
-        "gap_string": {"gap": "20"},
-        "gap_negative": {"gap": -1e9},
-        "gap_three": {"gap": [1, 2, 3]},
+        "gap_nan": {"onset_gap": float("nan")},
+        "gap_reversed": {"onset_gap": [40, 5]},
+        "gap_string": {"onset_gap": "20"},
+        "gap_negative": {"onset_gap": -1e9},
+        "gap_three": {"onset_gap": [1, 2, 3]},
         "label_unknown": {"label": "car-up-normal"},
         "label_empty_list": {"label": []},
         "label_empty_dict": {"label": {}},
@@ -1928,8 +1928,9 @@ def add_cut_in_scenario_probes() -> None:
             def check(event: dict) -> str | None:
                 if event["label"] != scenario["label"]:
                     return f"cut-in label {event['label']}, the config says {scenario['label']}"
-                if abs(event["gap_at_start"] - scenario["gap"][0]) > 1.0:
-                    return f"gap at start {event['gap_at_start']:.1f} m, the config says {scenario['gap']}"
+                if abs(event["gap_at_start"] - scenario["onset_gap"][0]) > 1.0:
+                    said = scenario["onset_gap"]
+                    return f"gap at start {event['gap_at_start']:.1f} m, the config says {said}"
                 return None
 
             return expect_ok(go, check)
@@ -1941,12 +1942,12 @@ def add_cut_in_scenario_probes() -> None:
             run,
         )
 
-    wanted = {"gap": [150.0, 150.0], "label": "truck-right-over"}
+    wanted = {"onset_gap": [150.0, 150.0], "label": "truck-right-over"}
     scenario_used("d06_inplace_edit_used", wanted, "inplace")
     scenario_used("d06_inplace_replace_used", wanted, "inplace_replace")
     scenario_used("gen_scenario_at_make_used", wanted, "make")
     scenario_used(
-        "gen_scenario_reset_options_used", {"gap": [30.0, 30.0], "label": "car-left-less"}, "options"
+        "gen_scenario_reset_options_used", {"onset_gap": [30.0, 30.0], "label": "car-left-less"}, "options"
     )
 
     def inplace_invalid(
@@ -1979,11 +1980,14 @@ def add_cut_in_scenario_probes() -> None:
         )
 
     inplace_invalid(
-        "d06_inplace_gap_negative", lambda c: c["cut_in_scenario"].update(gap=-1e9), "cut_in_scenario", "gap"
+        "d06_inplace_gap_negative",
+        lambda c: c["cut_in_scenario"].update(onset_gap=-1e9),
+        "cut_in_scenario",
+        "onset_gap",
     )
     inplace_invalid(
         "d06_inplace_gap_negative_after_reset",
-        lambda c: c["cut_in_scenario"].update(gap=-1e9),
+        lambda c: c["cut_in_scenario"].update(onset_gap=-1e9),
         "cut_in_scenario",
         "gap",
         after_reset=True,

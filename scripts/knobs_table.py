@@ -11,8 +11,8 @@ its tables follow the code (``tests/test_docs.py`` checks that the pages are up 
   (``config["transfusor"]`` and ``config["cut_in_scenario"]`` have tables of their own);
 - ``transfusor_knobs``: ``config["transfusor"]``, from
   :class:`~transfusor_env.envs.settings.TransfusorSettings`;
-- ``cut_in_scenario_knobs``: ``config["cut_in_scenario"]``, from the typed settings of
-  ``transfusor_env.envs.cut_in`` where it has them, else from its ``CUT_IN_SCENARIO_DEFAULTS``;
+- ``cut_in_scenario_knobs``: ``config["cut_in_scenario"]``, from
+  :class:`~transfusor_env.envs.cut_in.CutInScenario`;
 - ``evaluation_summary``: class-mean coverage, control and targets from ``docs/evaluation.json``
   (the document ``transfusor evaluate --json`` prints).
 """
@@ -29,7 +29,7 @@ from pathlib import Path
 
 from transfusor_env import ENV_IDS
 from transfusor_env.envs import cut_in
-from transfusor_env.envs.settings import Section, TransfusorSettings, knob_rows
+from transfusor_env.envs.settings import TransfusorSettings, knob_rows
 
 REPOSITORY = Path(__file__).resolve().parent.parent
 EVALUATION_JSON = REPOSITORY / "docs" / "evaluation.json"
@@ -74,18 +74,8 @@ def transfusor_table() -> str:
 
 
 def cut_in_scenario_table() -> str:
-    """``config["cut_in_scenario"]``: key, default and, where the settings are typed, meaning."""
-    typed = [
-        kind
-        for kind in vars(cut_in).values()
-        if isinstance(kind, type) and issubclass(kind, Section)
-        and "cut_in_scenario" in getattr(kind, "PATH", "")
-    ]
-    if typed:
-        return knob_table("cut_in_scenario", knob_rows(typed[0]))
-    lines = ['| `config["cut_in_scenario"]` key | default |', "| --- | --- |"]
-    lines += [f"| `{name}` | {_cell(default)} |" for name, default in cut_in.CUT_IN_SCENARIO_DEFAULTS.items()]
-    return "\n".join(lines)
+    """``config["cut_in_scenario"]``: key, default, meaning."""
+    return knob_table("cut_in_scenario", knob_rows(cut_in.CutInScenario))
 
 
 def describe_sampling(sampling: dict | None) -> str:

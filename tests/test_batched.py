@@ -13,10 +13,10 @@ from transfusor_env.envs.batched.runner import run_episodes
 ENV = "TransfusorCutIn-v0"
 # A crash into the cutter, a highway-env cutter, a truck, a clear cut-in (seeds of the stress test's kind).
 TASKS = [
-    (11, {"label": "car-left-over", "gap": 5.0, "relative_speed": -20.0}),
-    (12, {"label": "highway-env", "gap": 10.0, "relative_speed": -10.0}),
-    (13, {"label": "truck-right-normal", "gap": 20.0, "relative_speed": -5.0}),
-    (14, {"label": "car-right-less", "gap": 40.0, "relative_speed": 0.0}),
+    (11, {"label": "car-left-over", "onset_gap": 5.0, "relative_speed": -20.0}),
+    (12, {"label": "highway-env", "onset_gap": 10.0, "relative_speed": -10.0}),
+    (13, {"label": "truck-right-normal", "onset_gap": 20.0, "relative_speed": -5.0}),
+    (14, {"label": "car-right-less", "onset_gap": 40.0, "relative_speed": 0.0}),
 ]
 
 
@@ -102,7 +102,7 @@ def test_a_recorded_trajectory_runs_batched_bit_for_bit():
 
 def test_ended_episodes_restart_in_place_from_their_own_seeds():
     seeds = iter([21, 22, 23, 24, 25])
-    scenario = {"label": "car-left-over", "gap": 5.0, "relative_speed": -20.0}  # short episodes
+    scenario = {"label": "car-left-over", "onset_gap": 5.0, "relative_speed": -20.0}  # short episodes
 
     def source(slot):
         seed = next(seeds, None)
@@ -144,7 +144,7 @@ def test_info_cut_in_has_the_per_episode_keys():
 def test_vector_env_steps_the_batch_and_resets_in_the_same_step():
     from transfusor_env.envs.batched.vector_env import BatchedCutInVectorEnv
 
-    scenario = {"label": "car-left-over", "gap": 5.0, "relative_speed": -20.0}
+    scenario = {"label": "car-left-over", "onset_gap": 5.0, "relative_speed": -20.0}
     envs = BatchedCutInVectorEnv(3, config={"cut_in_scenario": scenario}, batch_sampling=False)
     obs, _ = envs.reset(seed=5)
     assert obs.shape == (3, *envs.single_observation_space.shape)

@@ -46,7 +46,7 @@ def test_registered_with_the_benchmark_action_space_and_frequencies():
 
 @pytest.mark.parametrize("label", ["truck-left-over", "car-right-less", "highway-env"])
 def test_gap_and_relative_speed_hold_at_the_start_of_the_lateral_movement(label):
-    env = make(label=label, gap=12.0, relative_speed=-4.0)
+    env = make(label=label, onset_gap=12.0, relative_speed=-4.0)
     env.reset(seed=1)
     core = env.unwrapped
     ego, cutter = core.vehicle, core.cutter
@@ -76,12 +76,12 @@ def test_from_lateral_onset_drops_the_straight_part():
 
 
 def test_unavoidable_cut_in_crashes_into_the_cutter_and_a_clear_one_settles():
-    env = make(label="highway-env", gap=3.0, relative_speed=-12.0)
+    env = make(label="highway-env", onset_gap=3.0, relative_speed=-12.0)
     info, terminated, _ = run(env, ConstantDriver(env))
     event = info["cut_in"]
     assert terminated and event["collided_with_cutter"] and not event["collided_with_other"]
     assert event["min_ttc"] == 0.0 and event["time_ttc_below_1_5"] > 0
-    env = make(label="highway-env", gap=40.0, relative_speed=0.0)
+    env = make(label="highway-env", onset_gap=40.0, relative_speed=0.0)
     info, terminated, steps = run(env, ConstantDriver(env))
     event = info["cut_in"]
     assert not terminated and not event["collided_with_cutter"] and event["completed_at"] is not None
@@ -91,15 +91,15 @@ def test_unavoidable_cut_in_crashes_into_the_cutter_and_a_clear_one_settles():
 
 
 def test_idm_brakes_for_a_slow_transfusor_cutter():
-    env = make(label="car-left-over", gap=25.0, relative_speed=-8.0)
+    env = make(label="car-left-over", onset_gap=25.0, relative_speed=-8.0)
     info, _, _ = run(env, IDMDriver(env), seed=3)
     event = info["cut_in"]
     assert event["finished"] and event["peak_deceleration"] > 3.0 and np.isfinite(event["min_ttc"])
 
 
 def test_scenario_mix_and_ranges_are_drawn_from_the_environments_generator():
-    scenario = CutInScenario.from_config(
-        {"label": {"car-left-over": 1.0, "highway-env": 3.0}, "gap": [5, 10], "relative_speed": -2.0,
+    scenario = CutInScenario.from_partial(
+        {"label": {"car-left-over": 1.0, "highway-env": 3.0}, "onset_gap": [5, 10], "relative_speed": -2.0,
          "ego_speed": 25.0, "settle_time": 3.0, "truck_length": 14.0}
     )  # fmt: skip
     draws = [scenario.draw(np.random.default_rng(k)) for k in range(200)]
@@ -112,10 +112,10 @@ def test_scenario_mix_and_ranges_are_drawn_from_the_environments_generator():
 @pytest.mark.parametrize(
     "scenario, message",
     [
-        ({"gaps": 10}, r"unknown key\(s\) \['gaps'\].*valid: label, gap"),
+        ({"gaps": 10}, r"unknown key\(s\) \['gaps'\].*valid: label, onset_gap"),
         ({"label": "bus-left-over"}, r"unknown label 'bus-left-over'.*highway-env"),
-        ({"gap": [30, 10]}, r"\['gap'\] must be \[min, max\] with min <= max"),
-        ({"gap": -1}, r"\['gap'\] must be in \[0, 200\], got -1"),
+        ({"onset_gap": [30, 10]}, r'\["onset_gap"\] must be \[min, max\] with min <= max'),
+        ({"onset_gap": -1}, r'\["onset_gap"\] must be in \[0, 200\], got -1'),
         ({"relative_speed": -30}, r"cutter's speed .* must stay in \[1, 45\]"),
         ({"label": {"car-left-over": 0}}, r"every label weight 0"),
     ],
@@ -130,7 +130,7 @@ def test_every_label_cuts_in_from_slow_traffic(ego_speed, relative_speed):
     """The grid's slowest cutter (5 m/s) and a jam's (3 m/s): a gentle lane change there moves a few
     centimetres in its sampled 6 s, and the tail completes it; none is refused as degenerate."""
     for label in CUT_IN_LABELS:
-        env = make(label=label, ego_speed=ego_speed, relative_speed=relative_speed, gap=20.0)
+        env = make(label=label, ego_speed=ego_speed, relative_speed=relative_speed, onset_gap=20.0)
         for seed in range(3):
             env.reset(seed=seed)
             cutter = env.unwrapped.cutter
@@ -142,11 +142,11 @@ def test_every_label_cuts_in_from_slow_traffic(ego_speed, relative_speed):
 def test_an_in_place_edit_of_the_scenario_is_used_at_the_next_reset():
     """As config["transfusor"] is: the edit is validated and drawn from, not the scenario frozen at make."""
     env = gym.make(ENV)
-    env.unwrapped.config["cut_in_scenario"].update(gap=[150, 150], label="truck-right-over")
+    env.unwrapped.config["cut_in_scenario"].update(onset_gap=[150, 150], label="truck-right-over")
     info = env.reset(seed=1)[1]["cut_in"]
     assert info["label"] == "truck-right-over" and info["gap_at_start"] == pytest.approx(150.0)
-    env.unwrapped.config["cut_in_scenario"]["gap"] = -1e9
-    with pytest.raises(ValueError, match=r"\['gap'\] must be in \[0, 200\], got -1000000000.0"):
+    env.unwrapped.config["cut_in_scenario"]["onset_gap"] = -1e9
+    with pytest.raises(ValueError, match=r'\["onset_gap"\] must be in \[0, 200\], got -1000000000.0'):
         env.reset(seed=1)
     env.unwrapped.config["cut_in_scenario"] = {"gaps": 10}
     with pytest.raises(ValueError, match=r"unknown key\(s\) \['gaps'\] in config\[\"cut_in_scenario\"\]"):
@@ -159,7 +159,7 @@ def test_an_in_place_edit_of_the_scenario_is_used_at_the_next_reset():
         # Weights that each are finite but sum to inf: numpy's choice failed at reset.
         (
             {"cut_in_scenario": {"label": {"car-left-over": 1e308, "car-right-over": 1e308}}},
-            r"\['label'\] .*the weights sum to inf \(float overflow\)",
+            r'\["label"\] .*the weights sum to inf \(float overflow\)',
         ),
         ({"cut_in_scenario": {"label": {"car-left-over": -1}}}, r"weight of 'car-left-over' must be .* >= 0"),
         ({"transfusor": {"enabled": False}}, r'\["enabled"\] must be True in TransfusorCutIn'),
@@ -194,9 +194,49 @@ def test_an_in_place_edit_that_disables_transfusor_is_refused_at_reset():
 def test_configure_over_an_edited_scenario_checks_every_key():
     env = gym.make(ENV)
     core = env.unwrapped
-    core.config["cut_in_scenario"]["gap"] = -5.0  # invalid, then replaced: fine
-    core.configure({"cut_in_scenario": {"gap": 20.0}})
+    core.config["cut_in_scenario"]["onset_gap"] = -5.0  # invalid, then replaced: fine
+    core.configure({"cut_in_scenario": {"onset_gap": 20.0}})
     assert core.reset(seed=0)[1]["cut_in"]["gap_at_start"] == pytest.approx(20.0)
     core.config["cut_in_scenario"]["gapp"] = 20.0  # a typo edited in, kept by a later configure
     with pytest.raises(ValueError, match=r"unknown key\(s\) \['gapp'\] in config\[\"cut_in_scenario\"\]"):
         core.configure({"cut_in_scenario": {"label": "car-left-over"}})
+
+
+def test_the_old_gap_name_is_read_as_onset_gap_with_a_warning():
+    with pytest.warns(DeprecationWarning, match=r'config\["cut_in_scenario"\]\["onset_gap"\]'):
+        env = make(label="highway-env", gap=12.0)
+    assert env.reset(seed=0)[1]["cut_in"]["gap_at_start"] == pytest.approx(12.0)
+    replay = env.unwrapped.replay_scenario()
+    assert replay["onset_gap"] == 12.0 and "gap" not in replay  # the new name in what is written
+    with pytest.raises(ValueError, match=r'\["gap"\] and .*\["onset_gap"\] are both given'):
+        make(gap=12.0, onset_gap=12.0)
+    # A replay written before the rename:
+    old_replay = {("gap" if key == "onset_gap" else key): value for key, value in replay.items()}
+    with pytest.warns(DeprecationWarning, match="onset_gap"):
+        again = gym.make(ENV, config={"cut_in_scenario": old_replay})
+    assert again.reset(seed=0)[1]["cut_in"] == env.reset(seed=0)[1]["cut_in"]
+
+
+def test_the_old_gap_name_edited_in_place_is_moved_to_onset_gap():
+    env = gym.make(ENV)
+    env.unwrapped.config["cut_in_scenario"].update(gap=[30.0, 30.0], label="car-left-over")
+    with pytest.warns(DeprecationWarning, match="onset_gap"):
+        assert env.reset(seed=1)[1]["cut_in"]["gap_at_start"] == pytest.approx(30.0)
+    assert env.unwrapped.config["cut_in_scenario"]["onset_gap"] == [30.0, 30.0]
+    env.unwrapped.config["cut_in_scenario"].update(gap=10.0, onset_gap=20.0)
+    with pytest.raises(ValueError, match="are both given"):
+        env.reset(seed=1)
+
+
+def test_the_scenario_is_checked_once_per_configure(monkeypatch):
+    env = gym.make(ENV).unwrapped
+    built = []
+    original = CutInScenario.__post_init__
+    monkeypatch.setattr(CutInScenario, "__post_init__", lambda self: (built.append(1), original(self)))
+    env.configure({"cut_in_scenario": {"onset_gap": 15.0}})
+    env.reset(seed=0)
+    env.reset(seed=1)
+    assert len(built) == 1
+    env.config["cut_in_scenario"]["onset_gap"] = 16.0  # an edit in place: checked again at the reset
+    env.reset(seed=2)
+    assert len(built) == 2

@@ -37,7 +37,7 @@ def test_default_config_states_every_knob_and_partial_overrides_merge():
     section, defaults = env.config["transfusor"], TransfusorSettings.default_config()
     assert set(section) == set(defaults)
     assert section["cut_in"]["probability_per_second"] == 1.0
-    assert section["cut_in"]["gap"] == defaults["cut_in"]["gap"]
+    assert section["cut_in"]["trigger_gap"] == defaults["cut_in"]["trigger_gap"]
     assert section["sampler"]["steps"] == 5 and section["sampler"]["threads"] == 1
     env.reset(options={"config": {"transfusor": {"share": 0.5}}})
     assert env.config["transfusor"]["share"] == 0.5 and env.config["transfusor"]["sampler"]["steps"] == 5
@@ -49,8 +49,8 @@ def test_default_config_states_every_knob_and_partial_overrides_merge():
         ({"shares": 0.3}, r"unknown key.*'shares'.*valid: checkpoint, share"),
         ({"share": 1.5}, r"\[\"share\"\] must be in \[0, 1\]"),
         ({"cut_in": {"probablity": 1}}, r"unknown key\(s\) \['probablity'\].*cut_in"),
-        ({"cut_in": {"gap": [30, 10]}}, r"gap\"\] must be \[min, max\] with min <= max"),
-        ({"cut_in": {"gap": [-60, 10]}}, r"gap\"\]\[0\] must be in \[-50, 500\], got -60"),
+        ({"cut_in": {"trigger_gap": [30, 10]}}, r"trigger_gap\"\] must be \[min, max\] with min <= max"),
+        ({"cut_in": {"trigger_gap": [-60, 10]}}, r"trigger_gap\"\]\[0\] must be in \[-50, 500\], got -60"),
         (
             {"label_mix": {"aggressiveness": {"wild": 1}}},
             r"unknown aggressiveness 'wild'.*less, normal, over",

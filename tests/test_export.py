@@ -20,7 +20,7 @@ from transfusor_env.export.openscenario import (  # noqa: E402
 from transfusor_env.export.recording import record_cut_in  # noqa: E402
 
 # A close right cut-in the constant-speed ego crashes into (seed 0).
-FAILURE = {"label": "car-right-over", "gap": 3.0, "relative_speed": -5.0}
+FAILURE = {"label": "car-right-over", "onset_gap": 3.0, "relative_speed": -5.0}
 SEED = 0
 
 

@@ -285,9 +285,8 @@ def test_the_support_is_what_the_cut_in_environment_accepts():
               (10.0, 0.0, ego_low),
               (10.0, CUTTER_SPEED_RANGE[1] - ego_high, ego_high)]  # fmt: skip
     for gap, relative_speed, ego_speed in accept:
-        merge_cut_in_scenario(
-            CUT_IN_SCENARIO_DEFAULTS, {"gap": gap, "relative_speed": relative_speed, "ego_speed": ego_speed}
-        )
+        scenario = {"onset_gap": gap, "relative_speed": relative_speed, "ego_speed": ego_speed}
+        merge_cut_in_scenario(CUT_IN_SCENARIO_DEFAULTS, scenario)
     refuse = [(gap_low - 0.1, 0.0, 25.0), (gap_high + 0.1, 0.0, 25.0), (10.0, rel_low - 0.1, 25.0),
               (10.0, rel_high + 0.1, 30.0), (10.0, 0.0, ego_low - 0.1), (10.0, 0.0, ego_high + 0.1),
               (10.0, -5.0, 5.9), (10.0, 5.1, 40.0)]  # fmt: skip
@@ -295,7 +294,7 @@ def test_the_support_is_what_the_cut_in_environment_accepts():
         with pytest.raises(ValueError):
             merge_cut_in_scenario(
                 CUT_IN_SCENARIO_DEFAULTS,
-                {"gap": gap, "relative_speed": relative_speed, "ego_speed": ego_speed},
+                {"onset_gap": gap, "relative_speed": relative_speed, "ego_speed": ego_speed},
             )
 
 

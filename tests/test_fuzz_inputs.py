@@ -158,7 +158,7 @@ NESTED_KEYS = {
     "cut_in": {
         "enabled": st.booleans(),
         "probability_per_second": st.floats(0, 2),
-        "gap": st.tuples(st.floats(0, 20), st.floats(20, 60)).map(list),
+        "trigger_gap": st.tuples(st.floats(0, 20), st.floats(20, 60)).map(list),
         "measure_after": st.floats(0, 5),
     },
     "sampler": {
@@ -242,7 +242,7 @@ SMALL = settings(
     database=None,
 )
 CUT_IN = "TransfusorCutIn-v0"
-SCENARIO_KEYS = ("label", "gap", "relative_speed", "ego_speed", "settle_time", "truck_length")
+SCENARIO_KEYS = ("label", "onset_gap", "relative_speed", "ego_speed", "settle_time", "truck_length")
 # Values a scenario key may be given, valid or not ("gaps" is a misspelt key).
 SCENARIO_VALUES = {
     "label": st.one_of(
@@ -255,7 +255,7 @@ SCENARIO_VALUES = {
             max_size=3,
         ),
     ),
-    "gap": st.one_of(
+    "onset_gap": st.one_of(
         st.floats(0, 200),
         st.tuples(st.floats(0, 100), st.floats(100, 200)).map(list),
         st.sampled_from([-1e9, -1.0, 250.0, float("nan"), float("inf"), "20", [40.0, 5.0], [1, 2, 3], None]),
@@ -287,7 +287,7 @@ def _surely_invalid(scenario: dict) -> bool:
     if "gaps" in scenario:
         return True
     checks = {
-        "gap": (0, 200),
+        "onset_gap": (0, 200),
         "relative_speed": (-40, 20),
         "ego_speed": (1, 40),
         "settle_time": (0, 60),
@@ -356,8 +356,8 @@ def test_cut_in_scenarios_give_a_named_error_or_the_scenario_asked_for(scenario,
     assert not _surely_invalid(scenario), f"accepted an invalid scenario {scenario} via {how}"
     cut_in = info["cut_in"]
     assert cut_in["label"] in _allowed_labels(scenario.get("label")), (scenario, cut_in["label"])
-    if _span(scenario.get("gap")) is not None:
-        low, high = _span(scenario["gap"])
+    if _span(scenario.get("onset_gap")) is not None:
+        low, high = _span(scenario["onset_gap"])
         assert low - 1.0 <= cut_in["gap_at_start"] <= high + 1.0, (how, scenario, cut_in["gap_at_start"])
     if _span(scenario.get("relative_speed")) is not None:
         low, high = _span(scenario["relative_speed"])

@@ -13,9 +13,9 @@ from transfusor_env.envs.recorded_trajectories import write_trajectories
 from transfusor_env.export.recording import record_cut_in
 
 ENV = "TransfusorCutIn-v0"
-KEY = """config["cut_in_scenario"]['trajectory']"""
+KEY = 'config["cut_in_scenario"]["trajectory"]'
 # A close, slow cut-in: the IDM ego brakes hard (and may crash), so the replay has something to match.
-SCENARIO = {"label": "car-left-normal", "gap": [5.0, 12.0], "relative_speed": [-8.0, -3.0]}
+SCENARIO = {"label": "car-left-normal", "onset_gap": [5.0, 12.0], "relative_speed": [-8.0, -3.0]}
 
 
 def states(recording):
@@ -44,9 +44,9 @@ def sampled():
 def test_replay_scenario_holds_the_draws_and_the_cutters_trajectory(sampled):
     recording, replay = sampled
     assert replay["label"] == "car-left-normal"
-    assert 5.0 <= replay["gap"] <= 12.0 and -8.0 <= replay["relative_speed"] <= -3.0
+    assert 5.0 <= replay["onset_gap"] <= 12.0 and -8.0 <= replay["relative_speed"] <= -3.0
     assert np.shape(replay["trajectory"]) == (15, 2)
-    assert replay["gap"] == pytest.approx(recording.metadata["cut_in"]["gap_at_start"], abs=1e-6)
+    assert replay["onset_gap"] == pytest.approx(recording.metadata["cut_in"]["gap_at_start"], abs=1e-6)
     json.dumps(replay)  # the stress test's failure list stores it as JSON
 
 

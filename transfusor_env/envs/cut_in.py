@@ -32,6 +32,7 @@ from __future__ import annotations
 import copy
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 from highway_env import utils
@@ -39,7 +40,15 @@ from highway_env import utils
 from transfusor_env.envs.label_mix import check_weight, check_weight_total
 from transfusor_env.envs.planner import LaneChangePlanner, time_to_collision_and_gap
 from transfusor_env.envs.recorded_trajectories import load_trajectories
-from transfusor_env.envs.settings import check_number, number_range, refuse_unknown_keys
+from transfusor_env.envs.settings import (
+    Section,
+    knobs,
+    number_in,
+    range_in,
+    refuse_unknown_keys,
+    setting,
+    with_current_names,
+)
 from transfusor_env.envs.transfusor_highway import TransfusorHighwayEnv
 from transfusor_env.envs.vehicles import (
     TRUCK_LENGTH,
@@ -67,19 +76,6 @@ TTC_THRESHOLD = 1.5  # s; time spent below it is reported
 CENTRED = 0.1  # m from the target lane's centre: highway-env's controller has completed the change
 CLEAR_BEHIND, CLEAR_AHEAD = 30.0, 150.0  # m cleared of background traffic around the scenario
 
-CUT_IN_SCENARIO_DEFAULTS: dict = {
-    "label": None,  # class string, "highway-env", a list (uniform) or a dict label -> weight; None: all 13
-    "gap": [5.0, 40.0],  # m bumper to bumper at the start of the lateral movement; a number or [min, max]
-    "relative_speed": [-10.0, 0.0],  # m/s, cutter minus ego, at that moment; a number or [min, max]
-    "ego_speed": 25.0,  # m/s of the ego at the start
-    "settle_time": 3.0,  # s the episode goes on after the cutter is centred in the ego's lane
-    "truck_length": 14.0,  # m, the length of a truck cutter (one length: exposure stays controlled)
-    # None: sampled. Else recorded lane change(s) the cutter follows (one drawn per episode where
-    # several fit the label's direction): an array (15, 2) / (N, 15, 2) or a .npz/.csv file.
-    "trajectory": None,
-}
-
-
 def label_level(label: str) -> str:
     """The aggressiveness of a cut-in label ('less', 'normal', 'over' or 'highway-env')."""
     return HIGHWAY_ENV_LABEL if label == HIGHWAY_ENV_LABEL else Label.parse(label).aggressiveness
@@ -96,16 +92,7 @@ def label_vehicle_type(label: str) -> str:
 
 
 def _where(name: str) -> str:
-    return f'config["cut_in_scenario"][{name!r}]'
-
-
-def _range(value: object, name: str, low: float, high: float) -> tuple[float, float]:
-    """A number or [min, max] within [low, high] (the settings' one range check)."""
-    return number_range(value, _where(name), low, high, scalar=True)
-
-
-def _number(value: object, name: str, low: float, high: float) -> float:
-    return check_number(value, _where(name), low, high)
+    return f'{CutInScenario.PATH}["{name}"]'
 
 
 def _canonical_label(label) -> str:
@@ -115,88 +102,139 @@ def _canonical_label(label) -> str:
         return str(Label.parse(label))
     except ValueError:
         raise ValueError(
-            f'config["cut_in_scenario"]["label"] has unknown label {label!r}; '
+            f"{_where('label')} has unknown label {label!r}; "
             f"valid: {', '.join(CUT_IN_LABELS)}"
         ) from None
 
 
-@dataclass(frozen=True)
-class CutInScenario:
-    """A validated ``config["cut_in_scenario"]``: what each episode's cut-in draws from.
+def _labels_and_weights(label: object) -> tuple[list[str], list[float]]:
+    """The labels ``config["cut_in_scenario"]["label"]`` may draw (canonical names) and their weights."""
+    if label is None:
+        labels, weights = list(CUT_IN_LABELS), [1.0] * len(CUT_IN_LABELS)
+    elif isinstance(label, str):
+        labels, weights = [label], [1.0]
+    elif isinstance(label, Mapping):
+        labels, weights = list(label), list(label.values())
+    elif isinstance(label, (list, tuple)):
+        labels, weights = list(label), [1.0] * len(label)
+    else:
+        raise ValueError(
+            f"{_where('label')} must be None, a label, a list of labels or a dict label -> weight, "
+            f"got {label!r}"
+        )
+    labels = [_canonical_label(name) for name in labels]
+    if not labels or len(set(labels)) != len(labels):
+        raise ValueError(f"{_where('label')} must name distinct labels, got {label!r}")
+    for name, w in zip(labels, weights, strict=True):
+        check_weight(w, f"{_where('label')} weight of {name!r}")
+    # The same guard as label_mix's: weights near the float maximum sum to inf (numpy's choice
+    # would then fail at reset), and only their ratios matter.
+    check_weight_total(sum(weights), f"{_where('label')} {label!r}", item="label")
+    return labels, weights
 
-    :param labels: the labels a cut-in may have
-    :param weights: their probabilities (sum 1)
-    :param gap: (min, max) bumper gap in m at the start of the lateral movement
-    :param relative_speed: (min, max) cutter speed minus ego speed in m/s at that moment
-    :param ego_speed: the ego's speed at the start, m/s
-    :param settle_time: s the episode lasts after the cut-in is complete
-    :param truck_length: m, length of a truck cutter
-    :param trajectories: (N, 15, 2) recorded lane changes the cutter follows, None: sampled ones
-    :param followable: direction -> indices of the trajectories the cutter can follow that way
+
+@dataclass(frozen=True)
+class CutInScenario(Section):
+    """``config["cut_in_scenario"]`` as typed settings: what each episode's cut-in draws from.
+
+    Checked once where built (:meth:`from_partial`); ``label`` is read as the derived ``labels`` and
+    ``weights``, ``trajectory`` as ``trajectories`` and ``followable``, and ``config`` is the section
+    dict the settings were built from (every key, values as given).
+
+    :ivar labels: the labels a cut-in may have
+    :ivar weights: their probabilities (sum 1)
+    :ivar trajectories: (N, 15, 2) recorded lane changes the cutter follows, None: sampled ones
+    :ivar followable: direction -> indices of the trajectories the cutter can follow that way
+    :ivar config: the complete section dict, as given
     """
 
-    labels: tuple[str, ...]
-    weights: tuple[float, ...]
-    gap: tuple[float, float]
-    relative_speed: tuple[float, float]
-    ego_speed: float
-    settle_time: float
-    truck_length: float
-    trajectories: np.ndarray | None = field(default=None, compare=False, repr=False)
-    followable: Mapping[str, tuple[int, ...]] = field(default_factory=dict, compare=False, repr=False)
-    config: dict = field(compare=False, repr=False, default_factory=dict)
+    PATH: ClassVar[str] = 'config["cut_in_scenario"]'
+    RENAMED: ClassVar[Mapping[str, str]] = {"gap": "onset_gap"}
+
+    label: object = setting(
+        None,
+        'the cutter\'s label: a class string, `"highway-env"` (highway-env\'s lane-change controller), '
+        "a list (drawn uniformly) or a dict label -> weight; `None`: all 13",
+    )
+    onset_gap: tuple[float, float] = setting(
+        (5.0, 40.0),
+        "m, bumper gap between the ego and the cutter at the start of the cutter's lateral movement; "
+        "a number or [min, max] in [0, 200] (was `gap`)",
+        range_in(0.0, 200.0, scalar=True),
+    )
+    relative_speed: tuple[float, float] = setting(
+        (-10.0, 0.0),
+        "m/s, cutter minus ego speed at that moment; a number or [min, max] in [-40, 20]",
+        range_in(-40.0, 20.0, scalar=True),
+    )
+    ego_speed: float = setting(25.0, "m/s, the ego's speed at the start", number_in(1.0, 40.0))
+    settle_time: float = setting(
+        3.0, "s the episode goes on after the cutter is centred in the ego's lane", number_in(0.0, 60.0)
+    )
+    truck_length: float = setting(
+        14.0,
+        "m, the length of a truck cutter (one length: exposure stays controlled)",
+        number_in(*TRUCK_LENGTH),
+    )
+    trajectory: object = setting(
+        None,
+        "`None`: sampled; else recorded lane change(s) the cutter follows (one drawn per episode where "
+        "several fit the label's direction): an array (15, 2) / (N, 15, 2) or a .npz/.csv file",
+        compare=False,
+    )
+    labels: tuple[str, ...] = field(init=False)
+    weights: tuple[float, ...] = field(init=False)
+    trajectories: np.ndarray | None = field(init=False, compare=False, repr=False)
+    followable: Mapping[str, tuple[int, ...]] = field(init=False, compare=False, repr=False)
+    config: dict = field(init=False, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        given = copy.deepcopy({knob.name: getattr(self, knob.name) for knob in knobs(self)})
+        labels, weights = _labels_and_weights(self.label)
+        super().__post_init__()
+        low, high = self.relative_speed
+        if self.ego_speed + low < 1.0 or self.ego_speed + high > 45.0:
+            raise ValueError(
+                f"{self.PATH}: the cutter's speed ego_speed + relative_speed must stay in "
+                f"[1, 45] m/s, got {self.ego_speed:g} + {[low, high]}"
+            )
+        trajectories, followable = _recorded(self.trajectory, labels, weights)
+        derived = {
+            "labels": tuple(labels),
+            "weights": tuple(float(w) / sum(weights) for w in weights),
+            "trajectories": trajectories,
+            "followable": followable,
+            "config": given,
+        }
+        for name, value in derived.items():
+            object.__setattr__(self, name, value)
 
     @classmethod
-    def from_config(cls, section: Mapping) -> CutInScenario:
-        """Validate a complete section (every key of :data:`CUT_IN_SCENARIO_DEFAULTS`)."""
-        label = section["label"]
-        if label is None:
-            labels, weights = list(CUT_IN_LABELS), [1.0] * len(CUT_IN_LABELS)
-        elif isinstance(label, str):
-            labels, weights = [label], [1.0]
-        elif isinstance(label, Mapping):
-            labels, weights = list(label), list(label.values())
-        elif isinstance(label, (list, tuple)):
-            labels, weights = list(label), [1.0] * len(label)
-        else:
-            raise ValueError(
-                'config["cut_in_scenario"]["label"] must be None, a label, a list of labels or a dict '
-                f"label -> weight, got {label!r}"
-            )
-        labels = [_canonical_label(name) for name in labels]
-        if not labels or len(set(labels)) != len(labels):
-            raise ValueError(f'config["cut_in_scenario"]["label"] must name distinct labels, got {label!r}')
-        where = _where("label")
-        for name, w in zip(labels, weights, strict=True):
-            check_weight(w, f"{where} weight of {name!r}")
-        # The same guard as label_mix's: weights near the float maximum sum to inf (numpy's choice
-        # would then fail at reset), and only their ratios matter.
-        check_weight_total(sum(weights), f"{where} {label!r}", item="label")
-        ego_speed = _number(section["ego_speed"], "ego_speed", 1.0, 40.0)
-        relative_speed = _range(section["relative_speed"], "relative_speed", -40.0, 20.0)
-        if ego_speed + relative_speed[0] < 1.0 or ego_speed + relative_speed[1] > 45.0:
-            raise ValueError(
-                f'config["cut_in_scenario"]: the cutter\'s speed ego_speed + relative_speed must stay in '
-                f"[1, 45] m/s, got {ego_speed:g} + {list(relative_speed)}"
-            )
-        trajectories, followable = _recorded(section.get("trajectory"), labels, weights)  # a new key
-        return cls(
-            labels=tuple(labels),
-            weights=tuple(float(w) / sum(weights) for w in weights),
-            gap=_range(section["gap"], "gap", 0.0, 200.0),
-            relative_speed=relative_speed,
-            ego_speed=ego_speed,
-            settle_time=_number(section["settle_time"], "settle_time", 0.0, 60.0),
-            truck_length=_number(section["truck_length"], "truck_length", *TRUCK_LENGTH),
-            trajectories=trajectories,
-            followable=followable,
-            config=copy.deepcopy(dict(section)),
-        )
+    def from_partial(cls, *sections: Mapping) -> CutInScenario:
+        """The defaults with each of ``sections``' keys replaced in turn, checked once.
+
+        A deprecated key is read as its new name (with a warning); an unknown key is refused.
+
+        :param sections: dicts of some of the section's keys, later ones replacing earlier ones
+        """
+        merged = cls.default_config()
+        valid = [knob.name for knob in knobs(cls)]
+        for section in sections:
+            if not isinstance(section, Mapping):
+                raise ValueError(f"{cls.PATH} must be a dict, got {section!r}")
+            section = with_current_names(section, cls)
+            refuse_unknown_keys(section, valid, cls.PATH)
+            merged.update(copy.deepcopy(dict(section)))
+        return cls.from_config(merged)
 
     def draw(self, rng: np.random.Generator) -> tuple[str, float, float]:
-        """(label, gap, relative speed) of one episode."""
+        """(label, onset gap, relative speed) of one episode."""
         label = self.labels[int(rng.choice(len(self.labels), p=self.weights))]
-        return label, float(rng.uniform(*self.gap)), float(rng.uniform(*self.relative_speed))
+        return label, float(rng.uniform(*self.onset_gap)), float(rng.uniform(*self.relative_speed))
+
+
+# The default config["cut_in_scenario"] (every key, as TransfusorCutInEnv.default_config() holds it).
+CUT_IN_SCENARIO_DEFAULTS: dict = CutInScenario.default_config()
 
 
 def _recorded(
@@ -255,13 +293,9 @@ def same_scenario_section(a: object, b: object) -> bool:
 
 
 def merge_cut_in_scenario(base: Mapping, override: Mapping) -> dict:
-    """``base`` with ``override``'s keys replaced, validated (:class:`CutInScenario`)."""
-    if not isinstance(override, Mapping):
-        raise ValueError(f'config["cut_in_scenario"] must be a dict, got {override!r}')
-    refuse_unknown_keys(override, CUT_IN_SCENARIO_DEFAULTS, 'config["cut_in_scenario"]')
-    merged = {**copy.deepcopy(dict(base)), **copy.deepcopy(dict(override))}
-    CutInScenario.from_config(merged)
-    return merged
+    """``base`` with ``override``'s keys replaced, validated (:class:`CutInScenario`); keys neither
+    gives take their defaults, and deprecated keys their new names."""
+    return copy.deepcopy(CutInScenario.from_partial(base, override).config)
 
 
 def from_lateral_onset(trajectory: np.ndarray, direction: str) -> np.ndarray:
@@ -396,7 +430,7 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
         self.cutter: TrafficVehicle | None = None
         self.event: CutInOutcome | None = None
         # The (15, 2) dataset-frame trajectory the episode's cutter follows (None for highway-env's
-        # controller), and the episode's (label, gap, relative speed).
+        # controller), and the episode's (label, onset gap, relative speed).
         self.cutter_trajectory: np.ndarray | None = None
         self._drawn: tuple[str, float, float] | None = None
         super().__init__(config, render_mode)
@@ -406,13 +440,25 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
         """``config["cut_in_scenario"]`` validated, built again only where the dict has changed.
 
         As with ``config["transfusor"]`` (:attr:`settings`), an edit of the dict in place is checked
-        and used at the next reset; keys left out of it keep their defaults.
+        and used at the next reset; keys left out of it keep their defaults, and a deprecated key set
+        in place is moved to its new name.
         """
         section = self.config["cut_in_scenario"]
         if self._scenario is None or not same_scenario_section(section, self._scenario_source):
-            merged = merge_cut_in_scenario(CUT_IN_SCENARIO_DEFAULTS, section)
-            self._use_scenario(section, CutInScenario.from_config(merged))
+            section = self._scenario_section_current()
+            self._use_scenario(section, CutInScenario.from_partial(section))
         return self._scenario
+
+    def _scenario_section_current(self) -> object:
+        """``config["cut_in_scenario"]`` (edited in place or not), deprecated keys under their new names."""
+        section = self.config["cut_in_scenario"]
+        if not isinstance(section, Mapping):  # CutInScenario.from_partial names it
+            return section
+        edited_from = self._scenario_source if isinstance(self._scenario_source, Mapping) else None
+        current = with_current_names(section, CutInScenario, edited_from)
+        if current.keys() != section.keys():
+            self.config["cut_in_scenario"] = current
+        return current
 
     def _use_scenario(self, section: Mapping, scenario: CutInScenario) -> None:
         self._scenario, self._scenario_source = scenario, copy.deepcopy(section)
@@ -422,14 +468,14 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
             config = dict(config)
             # Over the current dict (edited in place or not), every key of the union checked: a value
             # the override replaces need not have been valid.
-            current = self.config["cut_in_scenario"]
+            current = self._scenario_section_current()
             base = current if isinstance(current, Mapping) else {}
             override = config.pop("cut_in_scenario")
             if not isinstance(override, Mapping):
                 raise ValueError(f'config["cut_in_scenario"] must be a dict, got {override!r}')
-            merged = merge_cut_in_scenario(CUT_IN_SCENARIO_DEFAULTS, {**base, **override})
-            self.config["cut_in_scenario"] = merged
-            self._use_scenario(merged, CutInScenario.from_config(merged))
+            scenario = CutInScenario.from_partial(base, override)
+            self.config["cut_in_scenario"] = copy.deepcopy(scenario.config)
+            self._use_scenario(scenario.config, scenario)
         super().configure(config)
         self._check_cut_in_setup()
 
@@ -473,8 +519,8 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
                 vehicle.enable_lane_change = False  # the episode's cut-in is the only lane change
                 if isinstance(vehicle, TransfusorVehicle):
                     vehicle.planner = self.planner
-        label, gap, relative_speed = self.scenario.draw(self.np_random)
-        self._drawn, self.cutter_trajectory = (label, gap, relative_speed), None
+        label, onset_gap, relative_speed = self.scenario.draw(self.np_random)
+        self._drawn, self.cutter_trajectory = (label, onset_gap, relative_speed), None
         ego = self.vehicle
         ego.speed = self.scenario.ego_speed
         if hasattr(ego, "speed_to_index"):  # a DiscreteMetaAction ego tracks the nearest target speed
@@ -496,7 +542,7 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
         length = self.scenario.truck_length if label_vehicle_type(label) == "truck" else ego.LENGTH
         lane = self.road.network.get_lane(origin)
         ego_s = lane.local_coordinates(ego.position)[0]
-        cutter_s = ego_s + gap + (ego.LENGTH + length) / 2
+        cutter_s = ego_s + onset_gap + (ego.LENGTH + length) / 2
         self._clear_traffic(ego.lane_index, ego_s - CLEAR_BEHIND, cutter_s + CLEAR_AHEAD)
         self._clear_traffic(origin, ego_s - CLEAR_BEHIND, cutter_s + length + CLEAR_BEHIND)
         speed = self.scenario.ego_speed + relative_speed
@@ -557,19 +603,19 @@ class TransfusorCutInEnv(TransfusorHighwayEnv):
     def replay_scenario(self) -> dict:
         """The ``config["cut_in_scenario"]`` that replays the last reset's episode bit for bit.
 
-        The scenario as configured with the episode's label, gap and relative speed as drawn, and
+        The scenario as configured with the episode's label, onset gap and relative speed as drawn, and
         the cutter's trajectory as followed (a JSON-ready list): with the same seed, the rest of the
         config and the same ego policy, ``reset(seed=...)`` gives the same states, even with another
         checkpoint. highway-env's controller's cut-in has no trajectory: its replay needs the same seed.
         """
         if self._drawn is None:
             raise RuntimeError("replay_scenario() describes an episode: call reset() first")
-        label, gap, relative_speed = self._drawn
+        label, onset_gap, relative_speed = self._drawn
         trajectory = None if self.cutter_trajectory is None else self.cutter_trajectory.tolist()
         return {
             **copy.deepcopy({k: v for k, v in self.scenario.config.items() if k != "trajectory"}),
             "label": label,
-            "gap": gap,
+            "onset_gap": onset_gap,
             "relative_speed": relative_speed,
             "trajectory": trajectory,
         }

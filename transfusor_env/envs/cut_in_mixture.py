@@ -20,9 +20,10 @@ from transfusor_env.envs.cut_in import (
     BENCHMARK_EGO,
     BENCHMARK_GAPS,
     BENCHMARK_RELATIVE_SPEEDS,
+    CutInScenario,
     TransfusorCutInEnv,
 )
-from transfusor_env.envs.settings import check_number, refuse_unknown_keys
+from transfusor_env.envs.settings import check_number, refuse_unknown_keys, with_current_names
 from transfusor_env.envs.transfusor_highway import TransfusorHighwayFastEnv
 
 EPISODE_KINDS = ("traffic", "cut-in")
@@ -44,7 +45,8 @@ def merge_mixture_config(base: Mapping, override: Mapping) -> dict:
         given = value.get("cut_in_scenario", {})
         if not isinstance(given, Mapping):
             raise ValueError(f'config[{key!r}]["cut_in_scenario"] must be a dict, got {given!r}')
-        scenario = {**merged[key].get("cut_in_scenario", {}), **given}
+        # An old key name given over the mixture's new one is the override, not both at once.
+        scenario = {**merged[key].get("cut_in_scenario", {}), **with_current_names(given, CutInScenario)}
         merged[key] = {**merged[key], **value}
         if scenario:
             merged[key]["cut_in_scenario"] = scenario
@@ -70,7 +72,7 @@ class TransfusorCutInMixEnv(gym.Env):
             "cut_in": {
                 "cut_in_scenario": {
                     "label": None,
-                    "gap": [min(BENCHMARK_GAPS), max(BENCHMARK_GAPS)],
+                    "onset_gap": [min(BENCHMARK_GAPS), max(BENCHMARK_GAPS)],
                     "relative_speed": [min(BENCHMARK_RELATIVE_SPEEDS), max(BENCHMARK_RELATIVE_SPEEDS)],
                 }
             },

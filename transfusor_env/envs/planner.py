@@ -145,7 +145,7 @@ class LaneChangePlanner:
         if abs(vehicle.lane_index[2] - ego.lane_index[2]) != 1:
             return False
         gap = ego.lane_distance_to(vehicle) - (vehicle.LENGTH + ego.LENGTH) / 2
-        low, high = self.settings.cut_in.gap
+        low, high = self.settings.cut_in.trigger_gap
         return low <= gap <= high
 
     def _side_gap_is_free(self, vehicle: TransfusorVehicle, lane_index: LaneIndex, ignore=None) -> bool:

@@ -1,4 +1,5 @@
-"""The environment's own knobs, ``config["transfusor"]``, as typed frozen dataclasses.
+"""The environment family's own knobs, ``config["transfusor"]`` (and TransfusorCutIn-v0's
+``config["cut_in_scenario"]``, envs/cut_in.py), as typed frozen dataclasses.
 
 A knob is one field: :func:`setting` gives its default, its meaning (with its unit) and its check
 in one place, and everything else is derived from the fields: the default config dict
@@ -13,6 +14,10 @@ The checks of highway-env's own settings that an episode cannot run with are her
 (:func:`validate_highway_config`, :func:`vehicle_class`), and the config checks every section
 shares (:func:`check_number`, :func:`check_count`, :func:`number_range`, :func:`refuse_unknown_keys`),
 so that one bad value reads the same wherever it is.
+
+A knob renamed keeps its old name for one release (:attr:`Section.RENAMED`,
+:func:`with_current_names`): the old key is read as the new one with a ``DeprecationWarning``
+naming the new key, and both at once is an error.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from __future__ import annotations
 import copy
 import importlib
 import sys
+import warnings
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import Field, dataclass, field, fields
 from typing import Any, ClassVar, TypeVar
@@ -37,8 +43,9 @@ from transfusor_env.limits import (
     MAX_VEHICLES_DENSITY,
 )
 
-# A field's check: (value, the section's name in messages, the field's name) -> raises ValueError.
-Check = Callable[[Any, str, str], None]
+# A field's check: (value, the section's name in messages, the field's name) -> the value as the
+# settings hold it (a [min, max] pair as a tuple); raises ValueError for a bad value.
+Check = Callable[[Any, str, str], Any]
 SectionType = TypeVar("SectionType", bound="Section")
 
 
@@ -90,8 +97,9 @@ def refuse_unknown_keys(given: Iterable, valid: Iterable[str], where: str) -> No
 def number_in(low: float, high: float) -> Check:
     """A finite number in [low, high] (not a bool)."""
 
-    def check(value: object, section: str, name: str) -> None:
+    def check(value: object, section: str, name: str) -> object:
         check_number(value, f'{section}["{name}"]', low, high)
+        return value
 
     return check
 
@@ -99,49 +107,68 @@ def number_in(low: float, high: float) -> Check:
 def count_in(high: int | None = None, optional: bool = False) -> Check:
     """An int in 1..high (no upper bound for None); None passes too where ``optional``."""
 
-    def check(value: object, section: str, name: str) -> None:
-        if optional and value is None:
-            return
-        check_count(value, f"{section}[{name!r}]", high)
+    def check(value: object, section: str, name: str) -> object:
+        if not (optional and value is None):
+            check_count(value, f"{section}[{name!r}]", high)
+        return value
 
     return check
 
 
-def flag(value: object, section: str, name: str) -> None:
+def flag(value: object, section: str, name: str) -> object:
     """True or False."""
     if not isinstance(value, bool):
         raise ValueError(f'{section}["{name}"] must be True or False, got {value!r}')
+    return value
 
 
-def checkpoint_name(value: object, section: str, name: str) -> None:
+def checkpoint_name(value: object, section: str, name: str) -> object:
     """None or a checkpoint folder / shipped name (whether it exists is checked with the sampler)."""
     if value is not None and not isinstance(value, str):
         raise ValueError(f'{section}["{name}"] must be None or a path/name, got {value!r}')
+    return value
 
 
-def label_mix_spec(value: object, section: str, name: str) -> None:
+def label_mix_spec(value: object, section: str, name: str) -> object:
     """A label mix :func:`~transfusor_env.envs.label_mix.parse_label_mix` accepts."""
     parse_label_mix(value)
+    return value
 
 
-def gap_range(value: object, section: str, name: str) -> None:
-    """[min, max] bumper gap in m, both in [-50, 500], min <= max."""
-    number_range(value, f'{section}["{name}"]', -50, 500)
+def range_in(low: float, high: float, scalar: bool = False) -> Check:
+    """A [min, max] pair of numbers in [low, high] with min <= max, held as a tuple (:func:`number_range`).
+
+    :param low: the lowest value either end may take
+    :param high: the highest value either end may take
+    :param scalar: a single number is accepted too, as [value, value]
+    """
+
+    def check(value: object, section: str, name: str) -> tuple[float, float]:
+        return number_range(value, f'{section}["{name}"]', low, high, scalar=scalar)
+
+    return check
 
 
-def setting(default: object, meaning: str, check: Check | None = None) -> Any:
+def setting(default: object, meaning: str, check: Check | None = None, compare: bool = True) -> Any:
     """A knob: its default, what it means (with its unit) and how a value is checked.
 
     :param default: the default value (an immutable one: a tuple for a [min, max] pair)
-    :param meaning: one line for the README's table of knobs
-    :param check: raises ValueError for a bad value; None: any value
+    :param meaning: one line for the documentation's table of knobs
+    :param check: returns the value as the settings hold it, raises ValueError for a bad value;
+        None: any value, held as given
+    :param compare: whether the settings' equality compares this knob (False for one that may be an array)
     """
-    return field(default=default, metadata={"meaning": meaning, "check": check})
+    return field(default=default, compare=compare, metadata={"meaning": meaning, "check": check})
 
 
 def subsection(kind: type[Section]) -> Any:
     """A nested section of knobs (a dict in the config), with its own defaults and checks."""
     return field(default_factory=kind, metadata={"check": None})
+
+
+def knobs(kind: type[Section] | Section) -> tuple[Field, ...]:
+    """The fields of a section that are knobs (config keys), in order; derived fields are left out."""
+    return tuple(knob for knob in fields(kind) if knob.init)
 
 
 def _subsection_kind(knob: Field) -> type[Section] | None:
@@ -156,21 +183,23 @@ def _config_value(value: object) -> object:
 
 @dataclass(frozen=True)
 class Section:
-    """A section of ``config["transfusor"]``: every field a knob, checked in ``__post_init__``."""
+    """A config section: every init field a knob, checked (once) in ``__post_init__``."""
 
     PATH: ClassVar[str]  # how error messages name the section
+    # Deprecated key -> the knob it was renamed to; the old key is still read for one release.
+    RENAMED: ClassVar[Mapping[str, str]] = {}
 
     def __post_init__(self) -> None:
-        for knob in fields(self):
+        for knob in knobs(self):
             check = knob.metadata["check"]
             if check is not None:
-                check(getattr(self, knob.name), self.PATH, knob.name)
+                object.__setattr__(self, knob.name, check(getattr(self, knob.name), self.PATH, knob.name))
 
     @classmethod
     def from_config(cls: type[SectionType], section: Mapping) -> SectionType:
         """The settings of a complete section dict (every key of :meth:`default_config`), checked."""
         values = {}
-        for knob in fields(cls):
+        for knob in knobs(cls):
             kind = _subsection_kind(knob)
             values[knob.name] = kind.from_config(section[knob.name]) if kind else section[knob.name]
         return cls(**values)
@@ -179,10 +208,50 @@ class Section:
     def default_config(cls) -> dict:
         """The section's default config dict, from the fields' defaults (a new dict each call)."""
         config = {}
-        for knob in fields(cls):
+        for knob in knobs(cls):
             kind = _subsection_kind(knob)
             config[knob.name] = kind.default_config() if kind else _config_value(knob.default)
         return config
+
+
+def with_current_names(section: Mapping, kind: type[Section], edited_from: Mapping | None = None) -> dict:
+    """``section`` (and its subsections) with each deprecated key of ``kind.RENAMED`` under its new name.
+
+    Each old key read warns (``DeprecationWarning``) with the new key's name; a section giving both
+    names is a ValueError. Any other value is kept as it is (a subsection that is not a dict too: its
+    check names it).
+
+    :param section: a config section dict, or some of its keys
+    :param kind: the section's settings class
+    :param edited_from: for a complete section edited in place (which holds the new key already), the
+        section as it was before the edit: an old key added then replaces the new key's value, unless
+        the new key was edited as well
+    """
+    renamed = dict(section)
+    for old, new in kind.RENAMED.items():
+        if old not in renamed:
+            continue
+        where = f'{kind.PATH}["{old}"]'
+        new_edited = edited_from is None or new not in edited_from or renamed.get(new) != edited_from[new]
+        if new in renamed and new_edited:
+            raise ValueError(
+                f'{where} and {kind.PATH}["{new}"] are both given: {old!r} is the deprecated name of '
+                f"{new!r}; give only {new!r}"
+            )
+        warnings.warn(
+            f'{where} is deprecated: it is now {kind.PATH}["{new}"] (the old name is read for one release)',
+            DeprecationWarning,
+            stacklevel=3,
+        )
+        renamed[new] = renamed.pop(old)
+    for knob in knobs(kind):
+        sub = _subsection_kind(knob)
+        if sub is not None and isinstance(renamed.get(knob.name), Mapping):
+            before = edited_from.get(knob.name) if isinstance(edited_from, Mapping) else None
+            renamed[knob.name] = with_current_names(
+                renamed[knob.name], sub, before if isinstance(before, Mapping) else None
+            )
+    return renamed
 
 
 @dataclass(frozen=True)
@@ -191,22 +260,25 @@ class CutInSettings(Section):
 
     PATH: ClassVar[str] = 'config["transfusor"]["cut_in"]'
 
+    PATH: ClassVar[str] = 'config["transfusor"]["cut_in"]'
+    RENAMED: ClassVar[Mapping[str, str]] = {"gap": "trigger_gap"}
+
     enabled: bool = setting(True, "Transfusor-driven vehicles cut in ahead of the ego", flag)
     probability_per_second: float = setting(
         0.3,
-        "cut-ins per second per Transfusor-driven vehicle in a lane next to the ego, in the gap range",
+        "cut-ins per second per Transfusor-driven vehicle in a lane next to the ego, in the trigger gap "
+        "range",
         number_in(0, 100),
     )
-    gap: tuple[float, float] = setting(
-        (10.0, 40.0), "m, [min, max] bumper gap ahead of the ego within which a cut-in may start", gap_range
+    trigger_gap: tuple[float, float] = setting(
+        (10.0, 40.0),
+        "m, [min, max] bumper gap ahead of the ego within which a naturalistic cut-in may be triggered "
+        "(was `gap`)",
+        range_in(-50, 500),
     )
     measure_after: float = setting(
         2.0, "s, TTC and gap are measured during the manoeuvre and this long after", number_in(0, 60)
     )
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        object.__setattr__(self, "gap", tuple(self.gap))  # a list in the config dict
 
 
 @dataclass(frozen=True)
@@ -314,30 +386,32 @@ def merge_transfusor_config(base: Mapping, override: Mapping) -> dict:
 
     The values are checked by :meth:`TransfusorSettings.from_config` of the result.
 
-    :param base: a complete ``config["transfusor"]``
-    :param override: some of its keys (a nested section may be given partially too)
+    :param base: a complete ``config["transfusor"]``, under the current names
+    :param override: some of its keys (a nested section may be given partially too); deprecated
+        names are read as their new ones (:func:`with_current_names`)
     """
     if not isinstance(override, Mapping):
         raise ValueError(f'config["transfusor"] must be a dict, got {override!r}')
-    knobs = {knob.name: knob for knob in fields(TransfusorSettings)}
-    refuse_unknown_keys(override, knobs, 'config["transfusor"]')
+    by_name = {knob.name: knob for knob in knobs(TransfusorSettings)}
+    override = with_current_names(override, TransfusorSettings)
+    refuse_unknown_keys(override, by_name, 'config["transfusor"]')
     merged = copy.deepcopy(dict(base))
     for key, value in override.items():
-        kind = _subsection_kind(knobs[key])
+        kind = _subsection_kind(by_name[key])
         if kind is None:
             merged[key] = copy.deepcopy(value)
             continue
         if not isinstance(value, Mapping):
             raise ValueError(f'config["transfusor"][{key!r}] must be a dict, got {value!r}')
-        refuse_unknown_keys(value, [knob.name for knob in fields(kind)], f'config["transfusor"][{key!r}]')
+        refuse_unknown_keys(value, [knob.name for knob in knobs(kind)], f'config["transfusor"][{key!r}]')
         merged[key] = {**merged[key], **copy.deepcopy(dict(value))}
     return merged
 
 
 def knob_rows(kind: type[Section] = TransfusorSettings, prefix: str = "") -> list[tuple[str, str, str]]:
-    """(key, default, meaning) of every knob of a section, nested ones as ``cut_in.gap``."""
+    """(key, default, meaning) of every knob of a section, nested ones as ``cut_in.trigger_gap``."""
     rows = []
-    for knob in fields(kind):
+    for knob in knobs(kind):
         name = prefix + knob.name
         sub = _subsection_kind(knob)
         if sub is None:

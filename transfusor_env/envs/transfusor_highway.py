@@ -29,6 +29,7 @@ from transfusor_env.envs.settings import (
     refuse_unknown_keys,
     validate_highway_config,
     vehicle_class,
+    with_current_names,
 )
 from transfusor_env.envs.vehicles import TRUCK_LENGTH, TrafficVehicle, TransfusorVehicle, keep_crashed_on_road
 from transfusor_env.limits import HIGHWAY_SPEED_LIMIT
@@ -74,12 +75,24 @@ class TransfusorHighwayEnv(HighwayEnv):
 
         They are built again only where the dict has changed since: ``configure()`` builds them
         from the merged section, and an edit of ``self.config["transfusor"]`` in place (as
-        highway-env's users edit ``self.config``) is checked and used at the next reset.
+        highway-env's users edit ``self.config``) is checked and used at the next reset; a
+        deprecated key set in place is then moved to its new name.
         """
         section = self.config["transfusor"]
         if self._settings is None or section != self._settings_source:
+            section = self._transfusor_section_current()
             self._use_settings(section, TransfusorSettings.from_config(section))
         return self._settings
+
+    def _transfusor_section_current(self) -> dict:
+        """``config["transfusor"]``, edited in place or not, with any deprecated key under its new name."""
+        section = self.config["transfusor"]
+        if not isinstance(section, Mapping):  # from_config names what it lacks
+            return section
+        current = with_current_names(section, TransfusorSettings, self._settings_source)
+        if current != section:
+            self.config["transfusor"] = current
+        return current
 
     def _use_settings(self, section: dict, settings: TransfusorSettings) -> None:
         self._settings, self._settings_source = settings, copy.deepcopy(section)
@@ -91,7 +104,7 @@ class TransfusorHighwayEnv(HighwayEnv):
         refuse_unknown_keys(config or {}, self.default_config(), "config")
         if config and "transfusor" in config:
             config = dict(config)
-            section = merge_transfusor_config(self.config["transfusor"], config.pop("transfusor"))
+            section = merge_transfusor_config(self._transfusor_section_current(), config.pop("transfusor"))
             settings = TransfusorSettings.from_config(section)  # raises before anything changes
             self.config["transfusor"] = section
             self._use_settings(section, settings)
