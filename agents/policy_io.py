@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import uuid
+import zipfile
 from pathlib import Path
 
 import gymnasium as gym
@@ -173,6 +174,8 @@ def resolve_policy(folder_or_name: str | Path) -> Path:
     folder = Path(folder_or_name).absolute()  # resolving it again keeps it a path
     if folder.is_dir():
         return folder
+    if is_sb3_zip(folder):
+        raise ValueError(pickle_refusal(folder_or_name))
     raise FileNotFoundError(
         f"policy {folder_or_name} is neither a folder nor a shipped policy "
         f"({', '.join(shipped) or 'none shipped'})"
@@ -227,12 +230,86 @@ def read_policy_config(folder: str | Path) -> dict:
     return config
 
 
-def load_policy(folder: str | Path, env: gym.Env) -> BaseAlgorithm:
+def is_sb3_zip(path: str | Path) -> bool:
+    """Whether ``path`` names a file saved by SB3's ``model.save`` (a ``.zip``)."""
+    return str(path).lower().endswith(".zip") and Path(path).is_file()
+
+
+def pickle_refusal(path: str | Path) -> str:
+    """Why a ``.zip`` is not read without the opt-in, and the two ways to use it."""
+    return (
+        f"{path} is an SB3 .zip (model.save): it holds pickled objects, and unpickling runs code from the "
+        "file, so it is not read unless you ask. Either convert it once, where you trust the file "
+        f"(transfusor convert-policy {path} --env ENV_ID --out FOLDER, or python -m agents.convert_policy "
+        "...), and give the folder, or opt in to unpickling it (the stress test's --trust-pickle, "
+        "load_policy(..., trust_pickle=True))"
+    )
+
+
+def sb3_zip_algorithm(path: str | Path) -> str:
+    """The algorithm of an SB3 ``.zip`` (from its JSON ``data``, unpickling nothing): a key of ``ALGORITHMS``.
+
+    :param path: the ``.zip`` written by ``model.save``
+    """
+    try:
+        with zipfile.ZipFile(path) as archive:
+            data = json.loads(archive.read("data"))
+        module = data["policy_class"]["__module__"]
+    except (OSError, KeyError, TypeError, ValueError, zipfile.BadZipFile) as error:
+        raise ValueError(
+            f"{path} is not a model saved by SB3's model.save ({type(error).__name__}: {error})"
+        ) from None
+    package, _, rest = str(module).partition(".")
+    algo = rest.split(".")[0]
+    if algo not in ALGORITHMS:
+        raise ValueError(
+            f"{path} holds a {package} {algo or module} model; the benchmark runs "
+            f"{', '.join(ALGORITHMS)} policies"
+        )
+    return algo
+
+
+def check_spaces(model_spaces: tuple[gym.Space, gym.Space], env: gym.Env, what: str) -> None:
+    """ValueError naming both unless the model's (observation, action) spaces are the env's.
+
+    :param model_spaces: the model's observation and action spaces
+    :param env: the environment it will act in
+    :param what: the model, for the message
+    """
+    pairs = zip(model_spaces, (env.observation_space, env.action_space), strict=True)
+    for kind, (space, expected) in zip(("observation_space", "action_space"), pairs, strict=True):
+        if describe_space(space) != describe_space(expected):
+            raise ValueError(
+                f"{what} was trained with {kind} {describe_space(space)}, the environment has "
+                f"{describe_space(expected)}"
+            )
+
+
+def load_sb3_zip(path: str | Path, env: gym.Env) -> BaseAlgorithm:
+    """Unpickle an SB3 ``.zip`` on ``env``, its spaces checked first: only for a file you trust.
+
+    :param path: the ``.zip`` written by ``model.save``
+    :param env: the environment it will act in
+    """
+    algo = sb3_zip_algorithm(path)
+    model = ALGORITHMS[algo].load(path, device="cpu")
+    check_spaces((model.observation_space, model.action_space), env, f"the {algo} model {path}")
+    return model
+
+
+def load_policy(folder: str | Path, env: gym.Env, *, trust_pickle: bool = False) -> BaseAlgorithm:
     """Rebuild a saved policy on ``env`` (a gymnasium env or SB3 VecEnv) and load its weights.
 
-    :param folder: a folder written by :func:`save_policy`
+    :param folder: a folder written by :func:`save_policy`, a shipped policy's name, or (with
+        ``trust_pickle``) an SB3 ``.zip``
     :param env: the environment it will act in; its spaces must match the saved ones
+    :param trust_pickle: read an SB3 ``.zip`` directly, which unpickles it (runs code from the file);
+        without it a ``.zip`` is refused with the ways to use it
     """
+    if is_sb3_zip(folder):
+        if not trust_pickle:
+            raise ValueError(pickle_refusal(folder))
+        return load_sb3_zip(folder, env)
     folder = resolve_policy(folder)
     config = read_policy_config(folder)
     for kind, space in (("observation_space", env.observation_space), ("action_space", env.action_space)):

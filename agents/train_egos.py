@@ -15,7 +15,7 @@ Both use the benchmark's ego (target speeds 0..30 m/s, 2.5 decisions per second,
 simulation), the same algorithm, steps, seeds and hyper-parameters (the TransfusorCutInMix-v0 entry
 of ``agents/hyperparams/{algo}.yml``). A run keeps the policy of its best greedy evaluation
 (highest mean reward, every 5,000 steps, ``--eval-episodes`` episodes of its own traffic on seeds
-it does not train on). Each run is :func:`agents.train.train` in a process of its
+it does not train on). Each run is :func:`transfusor_agents.train.train` in a process of its
 own, ``--jobs`` at a time (one core each); a run whose folder holds a resume state resumes, one
 that is finished is skipped, so the command can be repeated until every run is done. Runs go to
 ``OUT/{setup}_seed{k}/``; each holds its folder's lock while it trains, so a second command on
@@ -28,23 +28,17 @@ from __future__ import annotations
 import argparse
 import copy
 import importlib
-import shlex
 import sys
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
 
+from transfusor_agents.command_line import run_command
 from transfusor_agents.policy_io import ALGORITHMS
-from transfusor_agents.train import (
-    RESUME,
-    STATE_JSON,
-    USER_ERRORS,
-    WRITE_ERRORS,
-    check_count,
-    load_hyperparams,
-    read_training_state,
-    train,
-)
+from transfusor_agents.resume import RESUME, STATE_JSON, read_training_state
+from transfusor_agents.train import USER_ERRORS, WRITE_ERRORS, train
+from transfusor_agents.train_options import TrainOptions, check_count, load_hyperparams
 from transfusor_env.envs.cut_in import BENCHMARK_EGO
 from transfusor_env.limits import (
     MAX_EVAL_EPISODES,
@@ -78,12 +72,13 @@ def _train_one(
     done = read_training_state(folder / RESUME)["num_timesteps"] if state.is_file() else 0
     if done >= timesteps and (folder / "policy.json").is_file():
         return f"{folder}: {done} steps, finished"
-    train(
-        env_id, algo, timesteps, 1, seed, folder, copy.deepcopy(env_config), eval_freq=5000,
-        eval_episodes=eval_episodes,
-        progress_bar=False, command=command, hyperparameters=hyperparameters, tensorboard=False,
-        resume=done > 0, keep="best",
+    options = TrainOptions(
+        env_id=env_id, out=folder, algo=algo, timesteps=timesteps, seed=seed,
+        env_config=copy.deepcopy(env_config), eval_freq=5000, eval_episodes=eval_episodes, keep="best",
+        resume=done > 0, hyperparameters=hyperparameters, tensorboard=False, progress_bar=False,
+        command=command,
     )  # fmt: skip
+    train(options)
     return f"{folder}: trained to {timesteps} steps"
 
 
@@ -105,7 +100,8 @@ def check_arguments(args: argparse.Namespace) -> None:
             )
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``python -m agents.train_egos``."""
     parser = argparse.ArgumentParser(prog="python -m agents.train_egos", description=__doc__.splitlines()[0])
     parser.add_argument("--algo", choices=sorted(ALGORITHMS), default="dqn", help="SB3 algorithm")
     parser.add_argument("--setup", action="append", choices=sorted(SETUPS), help="setups (default: both)")
@@ -114,19 +110,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=2, help="runs at a time, one core each")
     parser.add_argument("--out", default="runs/egos", help="folder of the runs")
     parser.add_argument("--eval-episodes", type=int, default=10, help="greedy episodes per evaluation")
-    args = parser.parse_args(argv)
-    try:
-        check_arguments(args)
-    except ValueError as error:
-        print(f"agents.train_egos: error: {error}", file=sys.stderr)
-        return 2
-    command = shlex.join(["python", "-m", "agents.train_egos", *(sys.argv[1:] if argv is None else argv)])
+    return parser
+
+
+def _run(args: argparse.Namespace) -> int:
+    check_arguments(args)
     runs = [(setup, seed) for seed in args.seeds for setup in (args.setup or list(SETUPS))]
     failed = 0
     with ProcessPoolExecutor(args.jobs, mp_context=get_context("forkserver")) as pool:
         futures = {
             pool.submit(
-                _train_one, *run, args.algo, args.timesteps, Path(args.out), command, args.eval_episodes
+                _train_one, *run, args.algo, args.timesteps, Path(args.out), args.command, args.eval_episodes
             ): run
             for run in runs
         }
@@ -137,6 +131,14 @@ def main(argv: list[str] | None = None) -> int:
                 failed += 1
                 print(f"agents.train_egos: error in {futures[future]}: {error}", file=sys.stderr, flush=True)
     return 1 if failed else 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m agents.train_egos``: train every (setup, seed) run; 1 if any failed, 2 for bad options.
+
+    :param argv: the arguments (None: ``sys.argv[1:]``)
+    """
+    return run_command("agents.train_egos", build_parser(), _run, argv)
 
 
 if __name__ == "__main__":

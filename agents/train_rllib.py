@@ -17,24 +17,28 @@ from __future__ import annotations
 import argparse
 import csv
 import importlib
-import shlex
 import sys
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch
 
+from transfusor_agents.command_line import run_command
 from transfusor_agents.policy_io import save_policy
 from transfusor_agents.ray_pool import require_ray
-from transfusor_agents.train import (
+from transfusor_agents.train import machine_record
+from transfusor_agents.train_options import (
+    check_count,
     load_hyperparams,
-    machine_record,
     parse_env_config,
     parse_policy_kwargs,
     qualified_env_id,
 )
+from transfusor_env.limits import MAX_TRAINING_PROCESSES, MAX_TRAINING_SEED, MAX_TRAINING_TIMESTEPS
 
 RLLIB_ENV_NAME = "transfusor_rllib_env"
 LOG = "progress.csv"
@@ -124,107 +128,164 @@ def export_policy(rllib_state: dict, env_id: str, env_config: dict, hidden: list
     return save_policy(model, out, "ppo", policy_kwargs, training)
 
 
-def train_rllib(
-    env_id: str,
-    timesteps: int,
-    env_runners: int,
-    seed: int,
-    out: str | Path,
-    env_config: dict | None = None,
-    address: str | None = None,
-    hyperparameters: dict | None = None,
-    command: str | None = None,
-) -> Path:
-    """Train PPO with RLlib, log progress to CSV and export the policy folder; returns it.
+@dataclass(frozen=True, kw_only=True)
+class RllibOptions:
+    """One RLlib PPO run, checked when it is made.
 
     :param env_id: registered environment id, e.g. 'TransfusorHighwayFast-v0'
+    :param out: output folder (policy.safetensors, policy.json, progress.csv)
     :param timesteps: environment steps to sample (training stops at the first iteration past it)
     :param env_runners: remote EnvRunner workers (0 samples in the driver process)
     :param seed: seed of RLlib's workers and of the environments
-    :param out: output folder (policy.safetensors, policy.json, progress.csv)
     :param env_config: environment config overrides, merged over the yml's env_kwargs config
     :param address: a Ray cluster address ('auto', 'ray://host:10001'); None starts a local Ray
     :param hyperparameters: overrides of the yml entry (n_steps, batch_size, n_epochs, ...)
     :param command: the command line to record
     """
-    if timesteps < 1:
-        raise ValueError(f"timesteps must be >= 1, got {timesteps}")
-    if env_runners < 0:
-        raise ValueError(f"env_runners must be >= 0, got {env_runners}")
-    ray = require_ray()
+
+    env_id: str
+    out: Path
+    timesteps: int = 20000
+    env_runners: int = 2
+    seed: int = 0
+    env_config: dict | None = None
+    address: str | None = None
+    hyperparameters: dict = field(default_factory=dict)
+    command: str | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "out", Path(self.out))
+        object.__setattr__(self, "hyperparameters", dict(self.hyperparameters or {}))
+        check_count(self.timesteps, "timesteps (--timesteps)", 1, MAX_TRAINING_TIMESTEPS)
+        check_count(self.env_runners, "env_runners (--env-runners)", 0, MAX_TRAINING_PROCESSES)
+        check_count(self.seed, "seed (--seed)", 0, MAX_TRAINING_SEED)
+
+
+@dataclass(frozen=True)
+class _RllibPlan:
+    """An RLlib run's options resolved against ``hyperparams/ppo.yml``."""
+
+    qualified_env_id: str
+    env_config: dict
+    hidden: list[int]
+    settings: dict
+
+
+@dataclass(frozen=True)
+class _Trained:
+    """What an RLlib run leaves: the module's weights, the steps sampled and the time it took."""
+
+    rllib_state: dict
+    sampled: int
+    wall_time_s: float
+
+
+def _plan(options: RllibOptions) -> _RllibPlan:
+    qualified = qualified_env_id(options.env_id)
+    hyper = {**load_hyperparams("ppo", qualified), **options.hyperparameters}
+    config = {**(hyper.get("env_kwargs") or {}).get("config", {}), **(options.env_config or {})}
+    hidden = hidden_layers(parse_policy_kwargs(hyper.get("policy_kwargs")))
+    return _RllibPlan(qualified, config, hidden, rllib_training_settings(hyper))
+
+
+def _build_algorithm(options: RllibOptions, plan: _RllibPlan):
+    """RLlib's PPO on the registered env, with the plan's settings and layers."""
     from ray.rllib.algorithms.ppo import PPOConfig
-    from ray.rllib.core import COMPONENT_LEARNER, COMPONENT_RL_MODULE, DEFAULT_MODULE_ID
     from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
     from ray.tune.registry import register_env
 
-    qualified = qualified_env_id(env_id)
-    hyper = {**load_hyperparams("ppo", qualified), **(hyperparameters or {})}
-    config = {**(hyper.get("env_kwargs") or {}).get("config", {}), **(env_config or {})}
-    hidden = hidden_layers(parse_policy_kwargs(hyper.get("policy_kwargs")))
-    settings = rllib_training_settings(hyper)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    register_env(RLLIB_ENV_NAME, make_flat_env)
+    model_config = DefaultModelConfig(
+        fcnet_hiddens=plan.hidden, fcnet_activation="tanh", vf_share_layers=False
+    )
+    return (
+        PPOConfig()
+        .environment(RLLIB_ENV_NAME, env_config={"env_id": plan.qualified_env_id, "config": plan.env_config})
+        .env_runners(
+            num_env_runners=options.env_runners, num_envs_per_env_runner=1, num_cpus_per_env_runner=1
+        )
+        .learners(num_learners=0)
+        .training(**plan.settings)
+        .rl_module(model_config=model_config)
+        .debugging(seed=options.seed)
+        .build_algo()
+    )
 
+
+def _train_iterations(algo, timesteps: int, log_path: Path) -> _Trained:
+    """Train until ``timesteps`` are sampled, a row of ``log_path`` per iteration; the module's weights."""
+    from ray.rllib.core import COMPONENT_LEARNER, COMPONENT_RL_MODULE, DEFAULT_MODULE_ID
+
+    start = time.perf_counter()
+    sampled = 0
+    with log_path.open("w", newline="") as log_file:
+        log = csv.writer(log_file)
+        log.writerow(["iteration", "env_steps", "wall_time_s", "episode_return_mean", "episode_len_mean"])
+        while sampled < timesteps:
+            result = algo.train()
+            sampled = int(result["num_env_steps_sampled_lifetime"])
+            runners = result.get("env_runners", {})
+            log.writerow([
+                result["training_iteration"], sampled, round(time.perf_counter() - start, 2),
+                runners.get("episode_return_mean", float("nan")),
+                runners.get("episode_len_mean", float("nan")),
+            ])  # fmt: skip
+            log_file.flush()
+    wall_time = time.perf_counter() - start
+    component = f"{COMPONENT_LEARNER}/{COMPONENT_RL_MODULE}"
+    module_state = algo.learner_group.get_state(components=component)
+    weights = module_state[COMPONENT_LEARNER][COMPONENT_RL_MODULE][DEFAULT_MODULE_ID]
+    return _Trained(weights, sampled, wall_time)
+
+
+def _training_record(options: RllibOptions, plan: _RllibPlan, trained: _Trained, ray_version: str) -> dict:
+    """How the policy was trained, as its policy.json records it."""
+    return {
+        "trainer": "rllib",
+        "ray_version": ray_version,
+        "command": options.command,
+        "env_id": options.env_id,
+        "env_config": plan.env_config,
+        "seed": options.seed,
+        "timesteps": trained.sampled,
+        "env_runners": options.env_runners,
+        "address": options.address,
+        "hyperparameters": {**plan.settings, "fcnet_hiddens": plan.hidden},
+        "wall_time_s": round(trained.wall_time_s, 1),
+        "env_steps_per_s": round(trained.sampled / trained.wall_time_s, 1),
+        "machine": machine_record(),
+        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+
+
+def train_rllib(options: RllibOptions) -> Path:
+    """Train PPO with RLlib, log progress to CSV and export the policy folder; returns it.
+
+    :param options: the run (see :class:`RllibOptions`)
+    """
+    ray = require_ray()
+    plan = _plan(options)
+    options.out.mkdir(parents=True, exist_ok=True)
     started_ray = not ray.is_initialized()
     if started_ray:
-        ray.init(address=address, include_dashboard=False, log_to_driver=False,
-                 runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
+        ray.init(address=options.address, include_dashboard=False, log_to_driver=False,
+                 runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})  # fmt: skip
     try:
-        register_env(RLLIB_ENV_NAME, make_flat_env)
-        algo_config = (
-            PPOConfig()
-            .environment(RLLIB_ENV_NAME, env_config={"env_id": qualified, "config": config})
-            .env_runners(num_env_runners=env_runners, num_envs_per_env_runner=1, num_cpus_per_env_runner=1)
-            .learners(num_learners=0)
-            .training(**settings)
-            .rl_module(model_config=DefaultModelConfig(fcnet_hiddens=hidden, fcnet_activation="tanh",
-                                                       vf_share_layers=False))
-            .debugging(seed=seed)
-        )
-        algo = algo_config.build_algo()
-        start = time.perf_counter()
-        sampled = 0
-        with (out / LOG).open("w", newline="") as log_file:
-            log = csv.writer(log_file)
-            log.writerow(["iteration", "env_steps", "wall_time_s", "episode_return_mean", "episode_len_mean"])
-            while sampled < timesteps:
-                result = algo.train()
-                sampled = int(result["num_env_steps_sampled_lifetime"])
-                runners = result.get("env_runners", {})
-                log.writerow([
-                    result["training_iteration"], sampled, round(time.perf_counter() - start, 2),
-                    runners.get("episode_return_mean", float("nan")),
-                    runners.get("episode_len_mean", float("nan")),
-                ])  # fmt: skip
-                log_file.flush()
-        wall_time = time.perf_counter() - start
-        component = f"{COMPONENT_LEARNER}/{COMPONENT_RL_MODULE}"
-        module_state = algo.learner_group.get_state(components=component)
-        rllib_state = module_state[COMPONENT_LEARNER][COMPONENT_RL_MODULE][DEFAULT_MODULE_ID]
+        algo = _build_algorithm(options, plan)
+        trained = _train_iterations(algo, options.timesteps, options.out / LOG)
         algo.stop()
     finally:
         if started_ray:
             ray.shutdown()
-    training = {
-        "trainer": "rllib",
-        "ray_version": ray.__version__,
-        "command": command,
-        "env_id": env_id,
-        "env_config": config,
-        "seed": seed,
-        "timesteps": sampled,
-        "env_runners": env_runners,
-        "address": address,
-        "hyperparameters": {**settings, "fcnet_hiddens": hidden},
-        "wall_time_s": round(wall_time, 1),
-        "env_steps_per_s": round(sampled / wall_time, 1),
-        "machine": machine_record(),
-        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-    }
-    return export_policy(rllib_state, qualified.split(":")[-1], config, hidden, out, training)
+    training = _training_record(options, plan, trained, ray.__version__)
+    bare_env_id = plan.qualified_env_id.split(":")[-1]
+    return export_policy(
+        trained.rllib_state, bare_env_id, plan.env_config, plan.hidden, options.out, training
+    )
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``python -m agents.train_rllib``."""
     parser = argparse.ArgumentParser(prog="python -m agents.train_rllib", description=__doc__.splitlines()[0])
     parser.add_argument("--env", required=True, help="registered env id, e.g. TransfusorHighwayFast-v0")
     parser.add_argument("--algo", choices=["ppo"], default="ppo", help="RLlib algorithm (PPO)")
@@ -234,20 +295,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, help="output folder for the policy and its progress log")
     parser.add_argument("--env-config", default=None, help="JSON of env config overrides")
     parser.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
-    args = parser.parse_args(argv)
-    arguments = argv if argv is not None else sys.argv[1:]
-    command = shlex.join(["python", "-m", "agents.train_rllib", *arguments])
-    try:
-        env_config = parse_env_config(args.env_config)
-        folder = train_rllib(
-            args.env, args.timesteps, args.env_runners, args.seed, args.out, env_config, args.address,
-            command=command,
-        )  # fmt: skip
-    except (ValueError, FileNotFoundError, ImportError) as error:
-        print(f"agents.train_rllib: error: {error}", file=sys.stderr)
-        return 2
-    print(f"policy written to {folder}")
+    return parser
+
+
+def _run(args: argparse.Namespace) -> int:
+    options = RllibOptions(
+        env_id=args.env, out=Path(args.out), timesteps=args.timesteps, env_runners=args.env_runners,
+        seed=args.seed, env_config=parse_env_config(args.env_config), address=args.address,
+        command=args.command,
+    )  # fmt: skip
+    print(f"policy written to {train_rllib(options)}")
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m agents.train_rllib``: train PPO on RLlib; 0, or 2 for a user's error.
+
+    :param argv: the arguments (None: ``sys.argv[1:]``)
+    """
+    user_errors = (ValueError, FileNotFoundError, ImportError)  # ImportError: Ray is not installed
+    return run_command("agents.train_rllib", build_parser(), _run, argv, user_errors=user_errors)
 
 
 if __name__ == "__main__":

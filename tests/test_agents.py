@@ -7,6 +7,7 @@ from transfusor_agents.policy_io import load_policy
 from transfusor_agents.stress_test import stress_test
 from transfusor_agents.train import main as train_main
 from transfusor_agents.train import train
+from transfusor_agents.train_options import TrainOptions
 
 FAST = "TransfusorHighwayFast-v0"
 
@@ -14,7 +15,8 @@ FAST = "TransfusorHighwayFast-v0"
 @pytest.fixture(scope="module")
 def tiny_policy(tmp_path_factory):
     out = tmp_path_factory.mktemp("dqn")
-    train(FAST, "dqn", 200, 2, 0, out, eval_freq=100, eval_episodes=1, progress_bar=False)
+    train(TrainOptions(env_id=FAST, out=out, timesteps=200, n_envs=2, eval_freq=100, eval_episodes=1,
+                       progress_bar=False))  # fmt: skip
     return out
 
 
@@ -33,10 +35,10 @@ def test_dqn_with_two_subprocess_workers_trains_and_saves(tiny_policy):
 
 
 def test_ppo_with_two_subprocess_workers(tmp_path):
-    train(
-        FAST, "ppo", 200, 2, 0, tmp_path, env_config={"duration": 10}, eval_freq=1000, progress_bar=False,
-        hyperparameters={"n_steps": 64, "batch_size": 32, "n_epochs": 2},
-    )  # fmt: skip
+    train(TrainOptions(
+        env_id=FAST, out=tmp_path, algo="ppo", timesteps=200, n_envs=2, env_config={"duration": 10},
+        eval_freq=1000, progress_bar=False, hyperparameters={"n_steps": 64, "batch_size": 32, "n_epochs": 2},
+    ))  # fmt: skip
     assert json.loads((tmp_path / "policy.json").read_text())["algo"] == "ppo"
 
 
@@ -51,7 +53,7 @@ def test_a_trained_policy_folder_runs_in_the_cut_in_benchmark(tiny_policy):
 def test_clear_errors(tiny_policy, tmp_path):
     assert train_main(["--env", "NoSuchHighway-v0", "--out", str(tmp_path)]) == 2
     with pytest.raises(ValueError, match="unknown env id 'NoSuchHighway-v0'"):
-        train("NoSuchHighway-v0", "dqn", 10, 1, 0, tmp_path)
+        train(TrainOptions(env_id="NoSuchHighway-v0", out=tmp_path, timesteps=10))
     other_observation = gym.make(FAST, config={"observation": {"type": "Kinematics", "vehicles_count": 7}})
     with pytest.raises(ValueError, match="observation_space"):
         load_policy(tiny_policy, other_observation)
@@ -62,16 +64,17 @@ def test_resume_continues_the_counters_buffer_and_curves_of_a_run(tmp_path):
 
     small = {"learning_starts": 20, "buffer_size": 500}
     kwargs = dict(
-        eval_freq=60, eval_episodes=1, progress_bar=False, hyperparameters=small, checkpoint_freq=50
+        env_id=FAST, out=tmp_path, env_config={"duration": 5}, eval_freq=60, eval_episodes=1,
+        progress_bar=False, hyperparameters=small, checkpoint_freq=50,
     )
-    train(FAST, "dqn", 120, 1, 0, tmp_path, env_config={"duration": 5}, **kwargs)
+    train(TrainOptions(timesteps=120, **kwargs))
     first = json.loads((tmp_path / RESUME / STATE_JSON).read_text())
     assert first["num_timesteps"] == 120
     with pytest.raises(ValueError, match="already holds a policy or a training state"):
-        train(FAST, "dqn", 240, 1, 0, tmp_path, env_config={"duration": 5}, **kwargs)
+        train(TrainOptions(timesteps=240, **kwargs))
     with pytest.raises(ValueError, match="it was trained with seed 0, this run asks for 1"):
-        train(FAST, "dqn", 240, 1, 1, tmp_path, env_config={"duration": 5}, resume=True, **kwargs)
-    train(FAST, "dqn", 240, 1, 0, tmp_path, env_config={"duration": 5}, resume=True, **kwargs)
+        train(TrainOptions(timesteps=240, seed=1, resume=True, **kwargs))
+    train(TrainOptions(timesteps=240, resume=True, **kwargs))
     state = json.loads((tmp_path / RESUME / STATE_JSON).read_text())
     assert state["num_timesteps"] == 240 and state["n_updates"] > first["n_updates"]
     assert state["wall_time_s"] > first["wall_time_s"]
@@ -84,14 +87,45 @@ def test_resume_continues_the_counters_buffer_and_curves_of_a_run(tmp_path):
     config = json.loads((tmp_path / "policy.json").read_text())["training"]
     assert config["timesteps"] == 240 and config["resumed"]
     with pytest.raises(ValueError, match="has trained 240 steps already"):
-        train(FAST, "dqn", 240, 1, 0, tmp_path, env_config={"duration": 5}, resume=True, **kwargs)
+        train(TrainOptions(timesteps=240, resume=True, **kwargs))
 
 
 def test_every_evaluation_meets_the_same_episodes(tmp_path):
     from transfusor_agents.train import EVALUATIONS
 
     # No learning before 1000 steps: one policy, so the same episodes give the same rows.
-    train(FAST, "dqn", 90, 1, 0, tmp_path, env_config={"duration": 4}, eval_freq=30, eval_episodes=2,
-          progress_bar=False, hyperparameters={"learning_starts": 1000, "buffer_size": 500})  # fmt: skip
+    train(TrainOptions(env_id=FAST, out=tmp_path, timesteps=90, env_config={"duration": 4}, eval_freq=30,
+                       eval_episodes=2, progress_bar=False,
+                       hyperparameters={"learning_starts": 1000, "buffer_size": 500}))  # fmt: skip
     rows = [line.split(",")[1:] for line in (tmp_path / EVALUATIONS).read_text().splitlines()[1:]]
     assert len(rows) == 3 and rows[0] == rows[1] == rows[2]
+
+
+def test_batched_engine_trains_a_loadable_policy(tmp_path, capsys):
+    out = tmp_path / "batched"
+    argv = ["--env", "TransfusorCutIn-v0", "--engine", "batched", "--n-envs", "4", "--timesteps", "200",
+            "--eval-freq", "100", "--eval-episodes", "1", "--checkpoint-freq", "100", "--no-progress",
+            "--no-tensorboard", "--out", str(out)]  # fmt: skip
+    assert train_main(argv) == 0
+    training = json.loads((out / "policy.json").read_text())["training"]
+    assert training["engine"] == "batched" and training["n_envs"] == 4 and training["timesteps"] == 200
+    state = json.loads((out / "resume" / "state.json").read_text())
+    assert state["engine"] == "batched" and state["num_timesteps"] == 200
+    rows = (out / "training_episodes.csv").read_text().splitlines()[1:]
+    assert rows and all(0 < int(row.split(",")[0]) <= 200 for row in rows)
+    model = load_policy(out, gym.make("TransfusorCutIn-v0"))
+    observation, _ = gym.make("TransfusorCutIn-v0").reset(seed=0)
+    assert 0 <= int(model.predict(observation, deterministic=True)[0]) < 5
+    # A resume must keep the engine: the episode engine's run of the same state is refused.
+    resume = [*argv[:2], *argv[4:]]
+    resume[resume.index("200")] = "300"
+    assert train_main([*resume, "--resume"]) == 2
+    assert "it was trained with engine 'batched', this run asks for 'episode'" in capsys.readouterr().err
+
+
+def test_batched_engine_names_the_envs_it_simulates(tmp_path, capsys):
+    argv = ["--env", FAST, "--engine", "batched", "--timesteps", "10", "--out", str(tmp_path / "p")]
+    assert train_main(argv) == 2
+    err = capsys.readouterr().err
+    assert "--engine batched simulates TransfusorCutIn-v0, TransfusorCutInMix-v0 only" in err
+    assert not (tmp_path / "p").exists()

@@ -23,6 +23,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from transfusor_agents import policy_io
+from transfusor_agents import resume as resume_module
 from transfusor_agents import train as agents_train
 from transfusor_agents.train import (
     BEST_JSON,
@@ -35,6 +36,7 @@ from transfusor_agents.train import (
 )
 from transfusor_agents.train_egos import SETUPS
 from transfusor_agents.train_egos import main as train_egos_main
+from transfusor_agents.train_options import TrainOptions
 from transfusor_env.files import run_folder_lock
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -108,9 +110,11 @@ def test_overwrite_with_a_bad_argument_keeps_the_old_run(run, capsys, extra, mes
 def test_overwrite_with_bad_hyperparameters_keeps_the_old_run(run):
     before = snapshot(run)
     with pytest.raises(ValueError, match=r"dqn.yml with the hyper-parameters given: dqn buffer_size must be"):
-        agents_train.train(ENV, "dqn", 40, 1, 0, run, overwrite=True, hyperparameters={"buffer_size": 10**12})
+        agents_train.train(TrainOptions(env_id=ENV, out=run, timesteps=40, overwrite=True,
+                                        hyperparameters={"buffer_size": 10**12}))  # fmt: skip
     with pytest.raises(ValueError, match=r"dqn does not accept these hyper-parameters \(TypeError"):
-        agents_train.train(ENV, "dqn", 40, 1, 0, run, overwrite=True, hyperparameters={"no_such_option": 1})
+        agents_train.train(TrainOptions(env_id=ENV, out=run, timesteps=40, overwrite=True,
+                                        hyperparameters={"no_such_option": 1}))  # fmt: skip
     assert snapshot(run) == before
 
 
@@ -153,8 +157,9 @@ def test_a_resumed_model_is_reseeded_past_the_steps_taken(run, monkeypatch):
         real(self, seed)
 
     monkeypatch.setattr(agents_train.BaseAlgorithm, "set_random_seed", record)
-    agents_train.train(ENV, "dqn", 40, 1, 0, run, eval_freq=30, eval_episodes=1, progress_bar=False,
-                       tensorboard=False, resume=True, checkpoint_freq=10)  # fmt: skip
+    agents_train.train(TrainOptions(env_id=ENV, out=run, timesteps=40, eval_freq=30, eval_episodes=1,
+                                    progress_bar=False, tensorboard=False, resume=True,
+                                    checkpoint_freq=10))  # fmt: skip
     assert seeds[-1] == 30  # seed 0 + the 30 steps the resume state had taken
 
 
@@ -336,9 +341,9 @@ def test_train_egos_reports_a_busy_run_and_trains_the_others(tmp_path, capsys):
 
 
 def test_a_resume_keeps_its_hyperparameters_and_says_which(run, capsys):
-    agents_train.train(ENV, "dqn", 40, 1, 0, run, eval_freq=30, eval_episodes=1, progress_bar=False,
-                       tensorboard=False, resume=True, checkpoint_freq=10,
-                       hyperparameters={"learning_rate": 1e-3})  # fmt: skip
+    agents_train.train(TrainOptions(env_id=ENV, out=run, timesteps=40, eval_freq=30, eval_episodes=1,
+                                    progress_bar=False, tensorboard=False, resume=True, checkpoint_freq=10,
+                                    hyperparameters={"learning_rate": 1e-3}))  # fmt: skip
     err = capsys.readouterr().err
     assert (
         "note: resuming with the hyper-parameters of" in err and "learning_rate 0.0005 (asked 0.001)" in err
@@ -402,7 +407,7 @@ def test_a_failed_write_is_reported_and_the_run_resumes(tmp_path, capsys, monkey
         return real(tensors, path, metadata=metadata)
 
     out = tmp_path / "RUN"
-    monkeypatch.setattr(agents_train, "save_file", failing)
+    monkeypatch.setattr(resume_module, "save_file", failing)
     code = agents_train.main(argv(out, "--eval-freq", "10"))
     err = capsys.readouterr().err
     assert code == 1 and "could not write the run in" in err and "resume state at step 10" in err
@@ -411,7 +416,7 @@ def test_a_failed_write_is_reported_and_the_run_resumes(tmp_path, capsys, monkey
     # An interrupted append leaves a row without its newline: the resumed run drops it.
     with (out / TRAINING_EPISODES).open("a") as handle:
         handle.write("4")
-    monkeypatch.setattr(agents_train, "save_file", real)
+    monkeypatch.setattr(resume_module, "save_file", real)
     assert agents_train.main(argv(out, "--resume", "--eval-freq", "10")) == 0
     steps = [int(row[0]) for row in episode_rows(out)]
     assert steps == sorted(steps) and 4 not in steps

@@ -21,7 +21,13 @@ else:
 from transfusor_agents.policy_io import load_policy  # noqa: E402
 from transfusor_agents.ray_pool import TASKS_AHEAD_PER_ACTOR, RayPool  # noqa: E402
 from transfusor_agents.stress_test import stress_test  # noqa: E402
-from transfusor_agents.train_rllib import hidden_layers, main, sb3_state_dict, train_rllib  # noqa: E402
+from transfusor_agents.train_rllib import (  # noqa: E402
+    RllibOptions,
+    hidden_layers,
+    main,
+    sb3_state_dict,
+    train_rllib,
+)
 
 INIT_COUNT = "TRANSFUSOR_TEST_POOL_INITIALISED"
 
@@ -123,9 +129,10 @@ def test_hidden_layers_need_one_mlp_shape():
 def test_tiny_rllib_training_exports_a_policy_that_load_policy_runs(local_ray, tmp_path):
     tiny = {"n_steps": 32, "n_envs": 1, "batch_size": 32, "n_epochs": 1}
     tiny["policy_kwargs"] = "dict(net_arch=[16])"
-    folder = train_rllib(
-        "TransfusorHighwayFast-v0", 32, 2, 0, tmp_path, env_config={"duration": 5}, hyperparameters=tiny
-    )
+    folder = train_rllib(RllibOptions(
+        env_id="TransfusorHighwayFast-v0", out=tmp_path, timesteps=32, env_runners=2,
+        env_config={"duration": 5}, hyperparameters=tiny,
+    ))  # fmt: skip
     record = json.loads((folder / "policy.json").read_text())
     assert record["algo"] == "ppo" and record["training"]["trainer"] == "rllib"
     assert record["training"]["env_runners"] == 2 and record["training"]["timesteps"] >= 32

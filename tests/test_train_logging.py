@@ -14,7 +14,7 @@ def _pretend_tensorboard(monkeypatch, installed: bool) -> None:
             return real_find_spec("json") if installed else None
         return real_find_spec(name, *args, **kwargs)
 
-    monkeypatch.setattr(agents_train.importlib.util, "find_spec", find_spec)
+    monkeypatch.setattr(importlib.util, "find_spec", find_spec)
 
 
 def test_tensorboard_logs_only_when_installed_or_asked(monkeypatch):
