@@ -21,6 +21,7 @@ from transfusor_env.generation.checkpoint_files import load_numpy_checkpoint
 from transfusor_env.generation.diffusion import SAMPLERS, Diffusion, DiffusionConfig
 from transfusor_env.generation.numpy_diffusion import CHUNK, NumpyDiffusion
 from transfusor_env.generation.sampler import TrajectorySampler
+from transfusor_env.generation.schedule import SamplerPlan
 from transfusor_env.labels import LABELS
 from transfusor_env.model import Transfusor, TransfusorConfig
 from transfusor_env.model.numpy_transfusor import NumpyTransfusor, parameter_shapes
@@ -99,7 +100,19 @@ def test_numpy_denoiser_equals_torch_on_the_shipped_checkpoint(shipped):
     ("sampler", "spacing"), [(s, "linspace") for s in SAMPLERS] + [("sde-dpmsolver++", "karras")]
 )
 @pytest.mark.parametrize("guidance", [1.0, 2.0, 0.0])
-def test_numpy_loop_equals_the_torch_loop_on_the_same_noise(shipped, sampler, spacing, guidance):
+def test_numpy_loop_equals_the_torch_loop_step_by_step(shipped, sampler, spacing, guidance, monkeypatch):
+    """The deliberate twins (Diffusion.sample, NumpyDiffusion.sample): every step's sample agrees."""
+    visited = {"torch": [], "numpy": []}
+    backend = ["torch"]
+    update = SamplerPlan.update
+
+    def recorded_update(self, i, x, *args):
+        x, denoised = update(self, i, x, *args)
+        as_numpy = x.float().numpy() if isinstance(x, torch.Tensor) else x
+        visited[backend[0]].append((i, np.array(as_numpy, dtype=np.float32)))
+        return x, denoised
+
+    monkeypatch.setattr(SamplerPlan, "update", recorded_update)
     torch_checkpoint, numpy_checkpoint = shipped
     diffusion = Diffusion(torch_checkpoint.diffusion)
     numpy_diffusion = NumpyDiffusion(numpy_checkpoint.model, numpy_checkpoint.diffusion)
@@ -119,6 +132,7 @@ def test_numpy_loop_equals_the_torch_loop_on_the_same_noise(shipped, sampler, sp
         record_steps=record,
         initial_noise=initial,
     )
+    backend[0] = "numpy"
     got, got_steps = numpy_diffusion.sample(
         classes.numpy(),
         speed.numpy(),
@@ -135,6 +149,10 @@ def test_numpy_loop_equals_the_torch_loop_on_the_same_noise(shipped, sampler, sp
     assert sorted(got_steps) == sorted(expected_steps)
     for k, value in expected_steps.items():
         np.testing.assert_allclose(got_steps[k], value.numpy(), rtol=1e-4, atol=1e-4)
+    calls = torch_checkpoint.diffusion.num_steps if sampler == "ddpm" else steps
+    assert [i for i, _ in visited["numpy"]] == [i for i, _ in visited["torch"]] == list(range(calls))
+    for (i, torch_x), (_, numpy_x) in zip(visited["torch"], visited["numpy"], strict=True):
+        np.testing.assert_allclose(numpy_x, torch_x, rtol=1e-4, atol=1e-4, err_msg=f"step {i}")
 
 
 def test_parallel_chunks_equal_one_batch(shipped):
