@@ -9,13 +9,14 @@ nodes; the driver only sends tasks and gathers results.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Iterator
+from types import ModuleType
 from typing import Any
 
 # Tasks submitted per actor beyond the one it runs: enough that no actor waits for the driver.
 TASKS_AHEAD_PER_ACTOR = 2
 
 
-def require_ray():
+def require_ray() -> ModuleType:
     """Import ray, or say how to install it."""
     try:
         import ray

@@ -17,6 +17,8 @@ face the same limits as a learned policy:
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import gymnasium as gym
 import numpy as np
 from highway_env.envs.common.action import DiscreteMetaAction
@@ -68,6 +70,7 @@ class IDMDriver:
     def __init__(
         self,
         env: gym.Env,
+        *,
         desired_speed: float | None = None,
         time_headway: float | None = None,
         comfort_deceleration: float | None = None,
@@ -110,8 +113,12 @@ class IDMDriver:
         return self.idle
 
 
-def reference_driver(name: str, env: gym.Env):
-    """The driver ``name`` (one of DRIVERS) on ``env``: a callable observation -> action."""
+def reference_driver(name: str, env: gym.Env) -> Callable[[np.ndarray], int]:
+    """The driver ``name`` (one of DRIVERS) on ``env``: a callable observation -> action.
+
+    :param name: one of DRIVERS
+    :param env: the environment it drives in
+    """
     if name == "idm":
         return IDMDriver(env)
     if name == "constant":
