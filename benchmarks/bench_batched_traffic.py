@@ -47,7 +47,9 @@ def per_episode(env, seed: int) -> tuple[bool, list[np.ndarray], str, int]:
     raise RuntimeError("the episode did not end")
 
 
-def batched(engine_class, config: dict | None, seeds: list[int], batch: int) -> dict[int, tuple]:
+def batched(
+    engine_class, config: dict | None, seeds: list[int], batch: int, batch_sampling: bool
+) -> dict[int, tuple]:
     """seed -> (crashed, observations, kind) of every seed's episode on the batched engine."""
     queue = list(seeds)[::-1]
     running: dict[int, int] = {}
@@ -58,7 +60,7 @@ def batched(engine_class, config: dict | None, seeds: list[int], batch: int) -> 
         running[slot] = queue.pop()
         return running[slot], None
 
-    engine = engine_class(min(batch, len(seeds)), source, config)
+    engine = engine_class(min(batch, len(seeds)), source, config, batch_sampling)
     results: dict[int, tuple] = {}
     observations = engine.reset()
     recorded = {slot: [observations[slot]] for slot in np.flatnonzero(engine.active)}
@@ -88,6 +90,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--scenario", choices=("traffic", "mixture"), default="traffic")
     parser.add_argument("--episodes", type=int, default=40, help="episodes (seeds 0..episodes-1)")
     parser.add_argument("--batch", type=int, default=20, help="batched episodes at once")
+    parser.add_argument(
+        "--exact-sampling", action="store_true", help="the engines' batch_sampling off: bit-for-bit samples"
+    )
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.batch < 1:
         parser.error("--episodes and --batch must be >= 1")
@@ -102,7 +107,7 @@ def main(argv: list[str] | None = None) -> None:
     reference = {seed: per_episode(env, seed) for seed in seeds}
     reference_s = time.process_time() - started
     started = time.process_time()
-    results = batched(engine_class, config, seeds, args.batch)
+    results = batched(engine_class, config, seeds, args.batch, not args.exact_sampling)
     batched_s = time.process_time() - started
     crash_mismatches, observation_mismatches, length_mismatches = [], [], []
     for seed in seeds:
@@ -119,7 +124,8 @@ def main(argv: list[str] | None = None) -> None:
                 observation_mismatches.append((seed, kind, t, error, *lengths))
                 break
     n = len(seeds)
-    print(f"scenario {args.scenario}: {n} episodes, batch {args.batch}")
+    sampling = "exact" if args.exact_sampling else "batch (drawn rows only)"
+    print(f"scenario {args.scenario}: {n} episodes, batch {args.batch}, sampling {sampling}")
     print(f"crash outcome identical: {n - len(crash_mismatches)}/{n}")
     print(f"observations within {TOLERANCE:g} over the first {DECISIONS_COMPARED} decisions: "
           f"{n - len(observation_mismatches)}/{n}")  # fmt: skip

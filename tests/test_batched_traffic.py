@@ -32,10 +32,11 @@ def per_episode_run(env, seed: int) -> tuple[list[np.ndarray], bool]:
     raise AssertionError("the episode did not end")
 
 
-def batched_run(engine_class, config, seeds) -> tuple[dict, object]:
-    """seed -> (observations, crashed) with each slot running one seed, and the engine."""
+def batched_run(engine_class, config, seeds, batch_sampling: bool = True) -> tuple[dict, object]:
+    """seed -> (observations, crashed) with each slot running one seed, and (the engine, lanes changed)."""
     queue = list(seeds)
-    engine = engine_class(len(seeds), lambda slot: (queue.pop(0), None) if queue else None, config)
+    source = lambda slot: (queue.pop(0), None) if queue else None  # noqa: E731
+    engine = engine_class(len(seeds), source, config, batch_sampling)
     observations = engine.reset()
     recorded = {slot: [observations[slot]] for slot in range(len(seeds))}
     results, step = {}, 0
@@ -56,8 +57,9 @@ def batched_run(engine_class, config, seeds) -> tuple[dict, object]:
     return results, (engine, changed)
 
 
-def test_traffic_episodes_match_the_per_episode_env():
-    results, (engine, changed) = batched_run(BatchedHighwayEngine, TRAFFIC, SEEDS)
+@pytest.mark.parametrize("batch_sampling", [True, False])
+def test_traffic_episodes_match_the_per_episode_env(batch_sampling):
+    results, (engine, changed) = batched_run(BatchedHighwayEngine, TRAFFIC, SEEDS, batch_sampling)
     env = TransfusorHighwayFastEnv(config=TRAFFIC)
     for seed in SEEDS:
         observations, crashed = per_episode_run(env, seed)

@@ -40,9 +40,38 @@ from transfusor_env.envs.batched.traffic import (
 from transfusor_env.envs.planner import LaneChangePlanner
 from transfusor_env.envs.transfusor_highway import TransfusorHighwayFastEnv
 from transfusor_env.envs.vehicles import CutInEvent, Manoeuvre, TrafficVehicle, TransfusorVehicle
+from transfusor_env.generation.sampler import FillCall, RowRequest, TrajectoryBank
 
 # PATH stands for a Transfusor-driven vehicle here (its lane changes follow sampled paths).
 HIGHWAY_KINDS: dict[type, int] = {MDPVehicle: EGO, TrafficVehicle: IDM, TransfusorVehicle: PATH}
+ROW_OPTIONS = ("steps", "guidance", "sampler")  # the bank options TrajectorySampler.sample_rows takes
+
+
+class RowBank(TrajectoryBank):
+    """A TrajectoryBank that draws what TrajectoryBank draws but samples only the drawn rows.
+
+    A fill keeps, instead of ``per_bin`` trajectories, which row of its sample call each one is;
+    a draw samples that row alone (TrajectorySampler.sample_rows: the call's trajectory up to
+    float32 rounding). An episode draws most bins once: a fill's other rows are never sampled.
+    """
+
+    @classmethod
+    def from_bank(cls, bank: TrajectoryBank) -> RowBank:
+        """The same sampler, generator, bins and options, with no stock (a fresh episode's bank)."""
+        if len(bank):
+            raise ValueError("a RowBank replaces a bank before its first draw")
+        return cls(bank.sampler, bank.rng, bank.per_bin, bank.speed_bin_width, **bank.sample_options)
+
+    @staticmethod
+    def handles(bank: TrajectoryBank) -> bool:
+        """Whether a bank's rows can be sampled alone (the numpy backend, sample_rows' options)."""
+        return bank.sampler.backend == "numpy" and set(bank.sample_options) <= set(ROW_OPTIONS)
+
+    def sample_fill(self, call: FillCall) -> list:
+        return [RowRequest(call.label, call.n, call.seed, row, call.initial_speed) for row in range(call.n)]
+
+    def draw(self, label, speed: float | None = None) -> np.ndarray:
+        return self.sampler.sample_rows([super().draw(label, speed)], **self.sample_options)[0]
 
 
 class BatchedHighwayEngine(BatchedCutInEngine):
@@ -54,12 +83,18 @@ class BatchedHighwayEngine(BatchedCutInEngine):
     :param n: episodes at once (slots)
     :param source: slot -> the next (seed, reset options) for it, or None
     :param config: TransfusorHighwayFast-v0's config (its defaults under it)
+    :param batch_sampling: sample only the trajectories the planner draws (:class:`RowBank`: the
+        same draws, floats that may differ in the last bits); False: the per-episode env's bank,
+        bit for bit
     """
 
-    def __init__(self, n: int, source: EpisodeSource, config: dict | None = None) -> None:
+    def __init__(
+        self, n: int, source: EpisodeSource, config: dict | None = None, batch_sampling: bool = True
+    ) -> None:
         if n < 1:
             raise ValueError(f"n must be >= 1, got {n}")
         self.n, self.source = n, source
+        self.batch_sampling = batch_sampling
         self._config = copy.deepcopy(config) if config else None
         self.env = TransfusorHighwayFastEnv(config=copy.deepcopy(self._config))
         self.env.reset(seed=0)  # sets the observation's lazily defined feature ranges
@@ -160,6 +195,8 @@ class BatchedHighwayEngine(BatchedCutInEngine):
         self.active[slot] = True
         self.records[slot] = EpisodeRecord(seed)
         self.speeds[slot] = []
+        if self.batch_sampling and RowBank.handles(env.planner.bank):
+            env._bank = env.planner.bank = RowBank.from_bank(env.planner.bank)
 
     # --- the planner's code on the slot's objects ----------------------------------------------
     def _sync(self, slot: int, columns, accelerations: dict | None = None) -> None:

@@ -43,7 +43,7 @@ class BatchedCutInMixEngine:
     :param n: episodes at once (slots)
     :param source: slot -> the next (mixture seed, reset options) for it, or None
     :param config: TransfusorCutInMix-v0's config overrides
-    :param batch_sampling: the cut-in engine's (see :class:`BatchedCutInEngine`)
+    :param batch_sampling: both engines' (see :class:`BatchedCutInEngine` and :class:`BatchedHighwayEngine`)
     """
 
     def __init__(
@@ -56,7 +56,9 @@ class BatchedCutInMixEngine:
         self.cut_in = BatchedCutInEngine(
             n, partial(self._task, CUT_IN), self.config["cut_in"], batch_sampling
         )
-        self.traffic = BatchedHighwayEngine(n, partial(self._task, TRAFFIC), self.config["traffic"])
+        self.traffic = BatchedHighwayEngine(
+            n, partial(self._task, TRAFFIC), self.config["traffic"], batch_sampling
+        )
         for space in ("observation_space", "action_space"):
             if getattr(self.cut_in.env, space) != getattr(self.traffic.env, space):
                 raise ValueError(f'config["traffic"] and config["cut_in"] give different {space}s')
