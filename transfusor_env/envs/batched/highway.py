@@ -10,7 +10,8 @@ the road's order, so they are taken column by column (vectorised over episodes),
 asks for a lane change the planner's own code runs on the slot's vehicle objects, brought up to
 date from the arrays first (:meth:`BatchedHighwayEngine._sync`): the label, the sampled
 trajectory and the fitted path are the per-episode env's. The path is then followed from the
-arrays, and cut-ins are measured by the planner.
+arrays, and cut-ins are measured by the planner. With ``batch_sampling`` the episode's bank samples
+only the rows the planner draws (:class:`RowBank`): the same draws, trajectories to float32 rounding.
 """
 
 from __future__ import annotations
