@@ -14,6 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from highway_env.road.road import LaneIndex
+from highway_env.vehicle.kinematics import Vehicle
 
 from transfusor_env.envs.batched.sampling import LazyRow, LazyTrajectoryBank, generate_rows
 from transfusor_env.envs.cut_in import CutInPlanner, TransfusorCutInEnv, from_lateral_onset
@@ -45,7 +47,9 @@ class DeferredPathPlanner(CutInPlanner):
     """CutInPlanner whose cutter's placeholder gets a stand-in manoeuvre that holds its state:
     :func:`resolve_paths` plans the real one once the batch's rows are sampled."""
 
-    def plan(self, vehicle, trajectory, target_lane_index, label: Label) -> Manoeuvre:
+    def plan(
+        self, vehicle: Vehicle, trajectory: np.ndarray, target_lane_index: LaneIndex, label: Label
+    ) -> Manoeuvre:
         if trajectory is not _DEFERRED:
             return super().plan(vehicle, trajectory, target_lane_index, label)
         positions = np.array([vehicle.position, vehicle.position], dtype=float)
