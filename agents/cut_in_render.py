@@ -14,7 +14,7 @@ from transfusor_env.envs.vehicles import TRANSFUSOR_IDLE_COLOR
 from transfusor_env.labels import AGGRESSIVENESS, AGGRESSIVENESS_COLOURS
 
 EGO_COLOUR = (255, 160, 0)  # orange: unlike the levels' green, blue and red, lilac and highway-env's blue
-LEGEND_HEIGHT = 22  # px of the strip a video frame gets below it
+LEGEND_ROW_HEIGHT = 22  # px of each row of the legend a video frame gets below it
 SWATCH = 12  # px
 
 
@@ -36,8 +36,20 @@ def paint_ego(env) -> None:
     env.unwrapped.vehicle.color = EGO_COLOUR
 
 
+def _legend_layout(draw, font, width: int) -> list[tuple[int, int, str, tuple[int, int, int]]]:
+    """(x, row, name, colour) of each entry, wrapped onto a new row where the frame's width ends."""
+    layout, x, row = [], 4, 0
+    for name, colour in legend_entries():
+        entry_width = SWATCH + 10 + int(draw.textlength(name, font=font))
+        if x > 4 and x + entry_width > width:
+            x, row = 4, row + 1
+        layout.append((x, row, name, colour))
+        x += entry_width
+    return layout
+
+
 def with_legend(frame: np.ndarray) -> np.ndarray:
-    """The RGB frame with a strip below it naming each colour of :func:`legend_entries`.
+    """The RGB frame with rows below it naming each colour of :func:`legend_entries`.
 
     :param frame: an ``rgb_array`` render, height x width x 3, uint8
     """
@@ -45,12 +57,14 @@ def with_legend(frame: np.ndarray) -> np.ndarray:
 
     if frame.ndim != 3 or frame.shape[2] != 3:
         raise ValueError(f"frame must be an RGB image (height, width, 3), got shape {frame.shape}")
-    image = Image.new("RGB", (frame.shape[1], frame.shape[0] + LEGEND_HEIGHT), "white")
+    height, width = frame.shape[:2]
+    font = ImageFont.load_default()
+    layout = _legend_layout(ImageDraw.Draw(Image.new("RGB", (1, 1))), font, width)
+    image = Image.new("RGB", (width, height + LEGEND_ROW_HEIGHT * (layout[-1][1] + 1)), "white")
     image.paste(Image.fromarray(frame), (0, 0))
-    draw, font = ImageDraw.Draw(image), ImageFont.load_default()
-    x, top = 4, frame.shape[0] + (LEGEND_HEIGHT - SWATCH) // 2
-    for name, colour in legend_entries():
+    draw = ImageDraw.Draw(image)
+    for x, row, name, colour in layout:
+        top = height + row * LEGEND_ROW_HEIGHT + (LEGEND_ROW_HEIGHT - SWATCH) // 2
         draw.rectangle((x, top, x + SWATCH, top + SWATCH), fill=colour, outline="black")
         draw.text((x + SWATCH + 3, top), name, fill="black", font=font)
-        x += SWATCH + 10 + int(draw.textlength(name, font=font))
     return np.asarray(image)

@@ -43,15 +43,18 @@ DEFAULT_BUDGET = 600  # episodes of the naturalistic suite per policy: about 10 
 NATURALISTIC_METHODS = ("adaptive", "crude")
 
 
-def _option(name: str) -> str:
-    """A parameter with its command-line option, for messages that serve both: 'seed (--seed)'."""
+def option_label(name: str) -> str:
+    """A parameter with its command-line option, for messages that serve both: 'seed (--seed)'.
+
+    :param name: the Python parameter, e.g. ``plain_episodes``
+    """
     flag = "policy" if name == "policies" else name.replace("_", "-")
     return f"{name} (--{flag})"
 
 
 def _check_count(value: object, name: str, high: int, low: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-        raise ValueError(f"{_option(name)} must be an int in {low}..{high}, got {value!r}")
+        raise ValueError(f"{option_label(name)} must be an int in {low}..{high}, got {value!r}")
     return value
 
 
@@ -71,7 +74,7 @@ def _check_workers(workers: int | None, backend: str, address: str | None) -> in
         high = min(MAX_STRESS_TEST_WORKERS, MAX_LOCAL_WORKERS_PER_CORE * cores)
         if isinstance(workers, int) and not isinstance(workers, bool) and workers > high:
             raise ValueError(
-                f"{_option('workers')} must be an int in 1..{high} on this machine "
+                f"{option_label('workers')} must be an int in 1..{high} on this machine "
                 f"({MAX_LOCAL_WORKERS_PER_CORE} per core, {cores} cores; a Ray cluster given by --address "
                 f"may have up to {MAX_STRESS_TEST_WORKERS}), got {workers!r}"
             )
@@ -82,12 +85,12 @@ def _check_grid(values: Sequence[float], what: str) -> tuple[float, ...]:
     try:
         values = tuple(float(v) for v in values)
     except (TypeError, ValueError):
-        raise ValueError(f"{_option(what)} must be a list of numbers, got {values!r}") from None
+        raise ValueError(f"{option_label(what)} must be a list of numbers, got {values!r}") from None
     if not values or len(set(values)) != len(values) or not all(math.isfinite(v) for v in values):
-        raise ValueError(f"{_option(what)} must be distinct finite numbers, got {list(values)}")
+        raise ValueError(f"{option_label(what)} must be distinct finite numbers, got {list(values)}")
     if len(values) > MAX_STRESS_TEST_GRID_VALUES:
         raise ValueError(
-            f"{_option(what)} takes at most {MAX_STRESS_TEST_GRID_VALUES} values, got {len(values)}"
+            f"{option_label(what)} takes at most {MAX_STRESS_TEST_GRID_VALUES} values, got {len(values)}"
         )
     return values
 
@@ -96,11 +99,11 @@ def _check_labels(labels: Sequence[str]) -> tuple[str, ...]:
     labels = (labels,) if isinstance(labels, str) else tuple(labels)
     unknown = sorted({str(label) for label in labels} - set(CUT_IN_LABELS))
     if unknown or not labels:
-        raise ValueError(f"unknown cut-in label(s) {unknown or list(labels)!r} in {_option('labels')}; "
+        raise ValueError(f"unknown cut-in label(s) {unknown or list(labels)!r} in {option_label('labels')}; "
                          f"valid: {', '.join(CUT_IN_LABELS)}")  # fmt: skip
     repeated = sorted({label for label in labels if labels.count(label) > 1})
     if repeated:  # a repeated label would report its cells twice, each with both copies' episodes
-        raise ValueError(f"{_option('labels')} repeats {repeated}; give each label once")
+        raise ValueError(f"{option_label('labels')} repeats {repeated}; give each label once")
     return labels
 
 
@@ -116,7 +119,7 @@ def _check_scenario_grid(env_overrides: dict, gaps: Sequence[float], speeds: Seq
         try:  # the environment's own ranges (relative speeds depend on the ego's speed)
             merge_cut_in_scenario(scenario, {key: [min(values), max(values)]})
         except ValueError as error:
-            raise ValueError(f"{_option(name)} {list(values)} is out of range: {error}") from None
+            raise ValueError(f"{option_label(name)} {list(values)} is out of range: {error}") from None
 
 
 @dataclass(frozen=True)
@@ -198,9 +201,10 @@ class StressTestOptions:
         _check_scenario_grid(env_overrides, gaps, speeds)
         out = None if self.out is None else Path(os.path.abspath(self.out))
         self._check_outputs(out)
-        resolved = {"plain_episodes": plain_episodes, "workers": workers, "gaps": gaps,
-                    "relative_speeds": speeds,
-                    "labels": labels, "env_overrides": env_overrides, "out": out}  # fmt: skip
+        resolved = {
+            "plain_episodes": plain_episodes, "workers": workers, "gaps": gaps, "relative_speeds": speeds,
+            "labels": labels, "env_overrides": env_overrides, "out": out,
+        }  # fmt: skip
         for name, value in resolved.items():  # a frozen dataclass normalises its own fields, once, here
             object.__setattr__(self, name, value)
 

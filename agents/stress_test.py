@@ -3,6 +3,7 @@
     python -m agents.stress_test --policy P [--policy Q ...] [--suite cut-in|plain|all|naturalistic]
         [--episodes N] [--plain-episodes M] [--budget B] [--method adaptive|crude] [--exposure FILE]
         [--json] [--out DIR] [--video] [--backend local|ray]
+    transfusor stress-test ...   (the same options)
 
 ``cut-in`` (the default) runs TransfusorCutIn-v0 over a grid of bumper gaps x relative speeds
 (cutter minus ego, at the start of the cutter's lateral movement) x the 12 labels and
@@ -72,7 +73,7 @@ from transfusor_agents.stress_options import (
     RELATIVE_SPEEDS,
     SUITES,
     StressTestOptions,
-    _option,
+    option_label,
 )
 from transfusor_agents.stress_report import comparison_table, markdown_tables, plot_heat_maps, plot_min_ttc
 from transfusor_agents.stress_results import (
@@ -338,10 +339,11 @@ def policy_names(policies: Sequence[str | Path]) -> dict[str, str]:
     ``OUT/b/ego``). A policy given twice is refused rather than run twice under one name.
     """
     if isinstance(policies, (str, Path)) or not policies:
-        raise ValueError(f"{_option('policies')} must name at least one policy, got {policies!r}")
+        raise ValueError(f"{option_label('policies')} must name at least one policy, got {policies!r}")
     if len(policies) > MAX_STRESS_TEST_POLICIES:
         raise ValueError(
-            f"{_option('policies')} compares at most {MAX_STRESS_TEST_POLICIES} policies, got {len(policies)}"
+            f"{option_label('policies')} compares at most {MAX_STRESS_TEST_POLICIES} policies, "
+            f"got {len(policies)}"
         )
     given: dict[str, str | Path] = {}
     for policy in policies:
@@ -352,7 +354,7 @@ def policy_names(policies: Sequence[str | Path]) -> dict[str, str]:
                 "" if first == str(policy) == resolved else f" ({first} and {policy!s} are both {resolved})"
             )
             raise ValueError(
-                f"{_option('policies')} names one policy twice: {policy!s}{both}; give each policy once"
+                f"{option_label('policies')} names one policy twice: {policy!s}{both}; give each policy once"
             )
         given[resolved] = policy
     parts = {p: (p,) if p in DRIVERS else Path(os.path.normpath(p)).parts[1:] for p in given}

@@ -101,8 +101,7 @@ def test_naturalistic_estimate_weights_cells_by_the_measured_cut_ins():
 
 
 def test_reference_drivers_and_shipped_policies_resolve_and_act():
-    scenario = {"label": "highway-env", "onset_gap": 6.0}
-    env = gym.make("TransfusorCutIn-v0", config={"cut_in_scenario": scenario})
+    env = gym.make("TransfusorCutIn-v0", config={"cut_in_scenario": {"label": "highway-env", "gap": 6.0}})
     obs, _ = env.reset(seed=0)
     assert resolve_policy_name("idm") == "idm" and isinstance(reference_driver("idm", env), IDMDriver)
     assert isinstance(reference_driver("constant", env), ConstantDriver)
@@ -110,8 +109,8 @@ def test_reference_drivers_and_shipped_policies_resolve_and_act():
     assert action in range(5)
     # IDM ignores the cutter until highway-env's neighbour search puts it in the ego's lane, then
     # (20 m ahead, closing at 5 m/s) asks to slow down.
-    scenario = {"label": "highway-env", "onset_gap": 20.0, "relative_speed": -5.0}
-    env = gym.make("TransfusorCutIn-v0", config={"cut_in_scenario": scenario})
+    env = gym.make("TransfusorCutIn-v0", config={"cut_in_scenario": {"label": "highway-env", "gap": 20.0,
+                                                                     "relative_speed": -5.0}})  # fmt: skip
     obs, _ = env.reset(seed=0)
     core, idm = env.unwrapped, IDMDriver(env)
     while core.road.neighbour_vehicles(core.vehicle, core.vehicle.lane_index)[0] is not core.cutter:
@@ -133,7 +132,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
 def test_a_render_paints_the_ego_unlike_every_label_and_names_each_colour():
     from transfusor_agents.cut_in_render import (
         EGO_COLOUR,
-        LEGEND_HEIGHT,
+        LEGEND_ROW_HEIGHT,
         legend_entries,
         paint_ego,
         with_legend,
@@ -150,7 +149,8 @@ def test_a_render_paints_the_ego_unlike_every_label_and_names_each_colour():
     env.close()
     assert (frame == EGO_COLOUR).all(axis=-1).any(), "no pixel of the ego's colour in the render"
     shown = with_legend(frame)
-    assert shown.shape == (frame.shape[0] + LEGEND_HEIGHT, frame.shape[1], 3)
+    assert shown.shape[1:] == frame.shape[1:] and (shown.shape[0] - frame.shape[0]) % LEGEND_ROW_HEIGHT == 0
+    assert (shown[: frame.shape[0]] == frame).all()
     strip = shown[frame.shape[0]:]
     for colour in entries.values():
         assert (strip == colour).all(axis=-1).any(), f"the legend lacks {colour}"
