@@ -101,7 +101,8 @@ def test_naturalistic_estimate_weights_cells_by_the_measured_cut_ins():
 
 
 def test_reference_drivers_and_shipped_policies_resolve_and_act():
-    env = gym.make("TransfusorCutIn-v0", config={"cut_in_scenario": {"label": "highway-env", "gap": 6.0}})
+    scenario = {"label": "highway-env", "onset_gap": 6.0}
+    env = gym.make("TransfusorCutIn-v0", config={"cut_in_scenario": scenario})
     obs, _ = env.reset(seed=0)
     assert resolve_policy_name("idm") == "idm" and isinstance(reference_driver("idm", env), IDMDriver)
     assert isinstance(reference_driver("constant", env), ConstantDriver)
@@ -109,8 +110,8 @@ def test_reference_drivers_and_shipped_policies_resolve_and_act():
     assert action in range(5)
     # IDM ignores the cutter until highway-env's neighbour search puts it in the ego's lane, then
     # (20 m ahead, closing at 5 m/s) asks to slow down.
-    env = gym.make("TransfusorCutIn-v0", config={"cut_in_scenario": {"label": "highway-env", "gap": 20.0,
-                                                                     "relative_speed": -5.0}})  # fmt: skip
+    scenario = {"label": "highway-env", "onset_gap": 20.0, "relative_speed": -5.0}
+    env = gym.make("TransfusorCutIn-v0", config={"cut_in_scenario": scenario})
     obs, _ = env.reset(seed=0)
     core, idm = env.unwrapped, IDMDriver(env)
     while core.road.neighbour_vehicles(core.vehicle, core.vehicle.lane_index)[0] is not core.cutter:
