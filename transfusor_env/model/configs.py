@@ -6,7 +6,7 @@ numpy denoiser (:mod:`transfusor_env.model.numpy_transfusor`) are built from the
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 GATES = ("condition", "x")
 
@@ -15,16 +15,16 @@ class ArchitectureConfig:
     """What the model configs share: validation of sizes, heads and gate; speed flag; JSON form.
 
     Subclasses are frozen dataclasses with ``width``, ``heads``, ``gate`` and ``speed_dim``
-    fields and list their size fields, which must be >= 1, in ``POSITIVE_FIELDS``.
+    fields; every int field is a size, which must be >= 1, except ``speed_dim`` (0: no speed).
     """
-
-    POSITIVE_FIELDS: tuple[str, ...] = ()
 
     def check_architecture(self) -> None:
         name = type(self).__name__
-        for field in self.POSITIVE_FIELDS:
-            if int(getattr(self, field)) < 1:
-                raise ValueError(f"{name}.{field} must be >= 1, got {getattr(self, field)}")
+        # The annotations are strings (from __future__ import annotations).
+        sizes = [field.name for field in fields(self) if field.type == "int" and field.name != "speed_dim"]
+        for size in sizes:
+            if int(getattr(self, size)) < 1:
+                raise ValueError(f"{name}.{size} must be >= 1, got {getattr(self, size)}")
         if self.width % self.heads:
             raise ValueError(
                 f"{name}.heads {self.heads} must divide {name}.width {self.width} (each attention head "
@@ -70,17 +70,6 @@ class TransfusorConfig(ArchitectureConfig):
     num_classes: int = 12
     gate: str = "condition"
 
-    POSITIVE_FIELDS = (
-        "tokens",
-        "channels",
-        "width",
-        "heads",
-        "layers",
-        "feedforward",
-        "class_dim",
-        "step_dim",
-        "num_classes",
-    )
 
     def __post_init__(self) -> None:
         self.check_architecture()
@@ -121,18 +110,6 @@ class CVAEConfig(ArchitectureConfig):
     gate: str = "condition"
     kl_weight: float = 1e-3
 
-    POSITIVE_FIELDS = (
-        "tokens",
-        "channels",
-        "width",
-        "heads",
-        "layers",
-        "feedforward",
-        "latent_dim",
-        "hidden_dim",
-        "class_dim",
-        "num_classes",
-    )
 
     def __post_init__(self) -> None:
         self.check_architecture()

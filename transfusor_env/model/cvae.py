@@ -15,7 +15,9 @@ from torch import nn
 from transfusor_env.model.configs import CVAEConfig
 from transfusor_env.model.layers import (
     ConditionInducedLinear,
+    fused_condition,
     positional_encoding,
+    speed_embedding,
     transformer_encoder,
 )
 
@@ -34,11 +36,7 @@ class CVAE(nn.Module):
         self.class_embedding = nn.Embedding(config.num_classes, config.class_dim)
         condition_dim = config.class_dim
         if config.speed_conditioned:
-            self.speed_embedding = nn.Sequential(
-                nn.Linear(1, config.speed_dim),
-                nn.SiLU(),
-                nn.Linear(config.speed_dim, config.speed_dim),
-            )
+            self.speed_embedding = speed_embedding(config.speed_dim)
             condition_dim += config.speed_dim
         flat = config.tokens * config.width
         self.register_buffer(
@@ -66,14 +64,8 @@ class CVAE(nn.Module):
 
     def condition(self, class_index: torch.Tensor, speed: torch.Tensor | None) -> torch.Tensor:
         """(batch, 1, condition) embedding of the class and (for a speed model) the speed."""
-        parts = [self.class_embedding(class_index)]
-        if self.config.speed_conditioned:
-            if speed is None:
-                raise ValueError("this CVAE is speed-conditioned: pass the normalised speed")
-            parts.append(self.speed_embedding(speed.float().reshape(-1, 1)))
-        elif speed is not None:
-            raise ValueError("this CVAE is not speed-conditioned: speed must be None")
-        return torch.cat(parts, dim=-1)[:, None, :]
+        speed_mlp = self.speed_embedding if self.config.speed_conditioned else None
+        return fused_condition([self.class_embedding(class_index)], speed_mlp, speed, "CVAE")
 
     def encode(self, x: torch.Tensor, condition: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Latent mean and log-variance of (batch, tokens, channels) increments."""
@@ -99,10 +91,8 @@ class CVAE(nn.Module):
     ) -> torch.Tensor:
         """Reconstruction MSE + kl_weight * KL(q(z|x,c) || N(0, I)) per trajectory.
 
-        :param x: (batch, tokens, channels) normalised increments
-        :param class_index: (batch,) class indices
-        :param speed: (batch,) normalised initial speed for a speed-conditioned model
-        :param generator: source of the reparameterisation noise
+        The arguments are those of :meth:`transfusor_env.generation.models.GenerativeModel.loss`;
+        ``generator`` draws the reparameterisation noise.
         """
         condition = self.condition(class_index, speed)
         mean, log_variance = self.encode(x, condition)

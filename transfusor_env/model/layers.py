@@ -93,3 +93,27 @@ def transformer_encoder(width: int, heads: int, layers: int, feedforward: int) -
         d_model=width, nhead=heads, dim_feedforward=feedforward, dropout=0.0, batch_first=True
     )
     return nn.TransformerEncoder(block, num_layers=layers, enable_nested_tensor=False)
+
+
+def speed_embedding(dim: int) -> nn.Sequential:
+    """A smooth MLP of the normalised initial speed (1 -> dim): nearby speeds get nearby embeddings."""
+    return nn.Sequential(nn.Linear(1, dim), nn.SiLU(), nn.Linear(dim, dim))
+
+
+def fused_condition(
+    parts: list[torch.Tensor], speed_mlp: nn.Module | None, speed: torch.Tensor | None, model: str
+) -> torch.Tensor:
+    """(batch, 1, condition): the embeddings ``parts`` and, for a speed-conditioned model, the speed's.
+
+    :param parts: (batch, size) embeddings of the other conditions (class, diffusion step)
+    :param speed_mlp: the model's :func:`speed_embedding`; None for a labels-only model
+    :param speed: (batch,) normalised initial speed; required exactly where ``speed_mlp`` is given
+    :param model: how error messages name the model ("CVAE", "denoiser")
+    """
+    if speed_mlp is not None:
+        if speed is None:
+            raise ValueError(f"this {model} is speed-conditioned: pass the normalised speed")
+        parts = [*parts, speed_mlp(speed.float().reshape(-1, 1))]
+    elif speed is not None:
+        raise ValueError(f"this {model} is not speed-conditioned: speed must be None")
+    return torch.cat(parts, dim=-1)[:, None, :]

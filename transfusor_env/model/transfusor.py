@@ -14,7 +14,9 @@ from transfusor_env.model.configs import TransfusorConfig
 from transfusor_env.model.layers import (
     ConditionInducedLinear,
     SinusoidalMLPEmbedding,
+    fused_condition,
     positional_encoding,
+    speed_embedding,
     transformer_encoder,
 )
 
@@ -35,12 +37,7 @@ class Transfusor(nn.Module):
         self.step_embedding = SinusoidalMLPEmbedding(config.step_dim)
         condition_dim = config.class_dim + config.step_dim
         if config.speed_conditioned:
-            # A smooth MLP of the normalised speed: nearby speeds get nearby embeddings.
-            self.speed_embedding = nn.Sequential(
-                nn.Linear(1, config.speed_dim),
-                nn.SiLU(),
-                nn.Linear(config.speed_dim, config.speed_dim),
-            )
+            self.speed_embedding = speed_embedding(config.speed_dim)
             condition_dim += config.speed_dim
         self.input_layer = nn.Linear(config.channels, config.width)
         self.fusion = ConditionInducedLinear(config.width, config.width, condition_dim, config.gate)
@@ -56,13 +53,8 @@ class Transfusor(nn.Module):
     ) -> torch.Tensor:
         """(batch, 1, condition) embedding of step, class and (for a speed model) speed."""
         parts = [self.class_embedding(class_index), self.step_embedding(step)]
-        if self.config.speed_conditioned:
-            if speed is None:
-                raise ValueError("this denoiser is speed-conditioned: pass the normalised speed")
-            parts.append(self.speed_embedding(speed.float().reshape(-1, 1)))
-        elif speed is not None:
-            raise ValueError("this denoiser is not speed-conditioned: speed must be None")
-        return torch.cat(parts, dim=-1)[:, None, :]
+        speed_mlp = self.speed_embedding if self.config.speed_conditioned else None
+        return fused_condition(parts, speed_mlp, speed, "denoiser")
 
     def forward(
         self,
