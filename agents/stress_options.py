@@ -115,7 +115,7 @@ def _check_scenario_grid(env_overrides: dict, gaps: Sequence[float], speeds: Seq
         env.close()
     else:
         scenario = CUT_IN_SCENARIO_DEFAULTS
-    for key, name, values in (("gap", "gaps", gaps), ("relative_speed", "relative_speeds", speeds)):
+    for key, name, values in (("onset_gap", "gaps", gaps), ("relative_speed", "relative_speeds", speeds)):
         try:  # the environment's own ranges (relative speeds depend on the ego's speed)
             merge_cut_in_scenario(scenario, {key: [min(values), max(values)]})
         except ValueError as error:

@@ -224,7 +224,7 @@ def run_episode(task: Task, record_to: Path | None = None) -> dict:
 
 def task_scenario(task: Task) -> dict:
     """The ``config["cut_in_scenario"]`` of a cut-in task."""
-    scenario = {"label": task.label, "gap": task.gap, "relative_speed": task.relative_speed}
+    scenario = {"label": task.label, "onset_gap": task.gap, "relative_speed": task.relative_speed}
     if task.ego_speed is not None:
         scenario["ego_speed"] = task.ego_speed
     return scenario
