@@ -5,8 +5,8 @@ settings (MLP 256x256, its learning rate, buffer, warm-up, train frequency, targ
 for the same number of environment steps on (a) the per-episode env in a DummyVecEnv and (b) the
 batched mixture (:class:`~transfusor_env.envs.batched.mixture.BatchedCutInMixVecEnv`) with
 ``--n-envs`` episodes in one process. Printed: each run's environment steps per second of process
-time (one thread each) and wall time, their ratio, and with ``--profile`` the batched run's top
-functions by cumulative time.
+time (one thread each) and wall time, their ratio, and with ``--profile`` the top functions by
+cumulative process time of a second, profiled batched run.
 
     python benchmarks/bench_batched_training.py --steps 3000 --n-envs 64
 """
@@ -48,25 +48,29 @@ def dqn_settings() -> tuple[str, dict]:
     return policy, kwargs
 
 
-def steps_per_second(env, steps: int, seed: int, profile: bool) -> tuple[float, float, str]:
-    """(steps per process-second, steps per wall-second, profile text) of DQN learning ``steps``."""
+def make_model(env, seed: int) -> DQN:
+    """DQN with dqn.yml's TransfusorCutInMix-v0 settings on ``env``."""
     policy, kwargs = dqn_settings()
-    model = DQN(policy, env, seed=seed, verbose=0, device="cpu", **kwargs)
-    profiler = cProfile.Profile() if profile else None
+    return DQN(policy, env, seed=seed, verbose=0, device="cpu", **kwargs)
+
+
+def steps_per_second(env, steps: int, seed: int) -> tuple[float, float]:
+    """(steps per process-second, steps per wall-second) of DQN learning ``steps`` environment steps."""
+    model = make_model(env, seed)
     cpu, wall = time.process_time(), time.perf_counter()
-    if profiler:
-        profiler.enable()
     model.learn(total_timesteps=steps)
-    if profiler:
-        profiler.disable()
     cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
-    text = ""
-    if profiler:
-        out = io.StringIO()
-        pstats.Stats(profiler, stream=out).sort_stats("cumulative").print_stats(25)
-        text = out.getvalue()
-    done = model.num_timesteps
-    return done / cpu, done / wall, text
+    return model.num_timesteps / cpu, model.num_timesteps / wall
+
+
+def profile_of(env, steps: int, seed: int) -> str:
+    """The top functions by cumulative process time of DQN learning ``steps`` on ``env``."""
+    model = make_model(env, seed)
+    profiler = cProfile.Profile(time.process_time)
+    profiler.runcall(model.learn, total_timesteps=steps)
+    out = io.StringIO()
+    pstats.Stats(profiler, stream=out).sort_stats("cumulative").print_stats(30)
+    return out.getvalue()
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -81,12 +85,11 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(1)  # one core each, as the issue's targets count
     per_episode = DummyVecEnv([lambda: gym.make(ENV_ID)])
     per_episode.seed(args.seed)
-    reference_cpu, reference_wall, _ = steps_per_second(per_episode, args.steps, args.seed, False)
+    reference_cpu, reference_wall = steps_per_second(per_episode, args.steps, args.seed)
     per_episode.close()
     batched = BatchedCutInMixVecEnv(args.n_envs)
     batched.seed(args.seed)
-    batched_cpu, batched_wall, profile = steps_per_second(batched, args.steps, args.seed, args.profile)
-    batched.close()
+    batched_cpu, batched_wall = steps_per_second(batched, args.steps, args.seed)
     print(f"{ENV_ID}, DQN ({HYPERPARAMS.name}), {args.steps} environment steps each")
     rows = (("per-episode DummyVecEnv(1)", reference_cpu, reference_wall),
             (f"batched VecEnv({args.n_envs})", batched_cpu, batched_wall))  # fmt: skip
@@ -94,8 +97,9 @@ def main(argv: list[str] | None = None) -> None:
         print(f"{name:28s} {cpu:8.1f} steps/s process time, {wall:8.1f} steps/s wall")
     cpu_ratio, wall_ratio = batched_cpu / reference_cpu, batched_wall / reference_wall
     print(f"ratio: {cpu_ratio:.2f}x process time, {wall_ratio:.2f}x wall (target >= 10x)")
-    if profile:
-        print(profile)
+    if args.profile:  # a second batched run, profiled (in process time)
+        print(profile_of(batched, args.steps, args.seed))
+    batched.close()
 
 
 if __name__ == "__main__":
