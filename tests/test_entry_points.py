@@ -188,16 +188,10 @@ def test_transfusor_bad_argument_exits_2(tmp_path, args, message):
 CHECKOUT = Path(__file__).resolve().parents[1]
 
 
-def _agent_commands() -> list:
-    from transfusor_agents import policy_io
+def _agent_commands() -> list[tuple[str, str]]:
     from transfusor_env.cli import AGENT_COMMANDS
 
-    # policy_io's converter command lands with issue 23 item 5; its dispatch is here already.
-    pending = pytest.mark.skipif(not hasattr(policy_io, "main"), reason="policy_io has no main(argv) yet")
-    return [
-        pytest.param(command, module, marks=pending if module.endswith("policy_io") else ())
-        for command, (module, _) in AGENT_COMMANDS.items()
-    ]
+    return [(command, module) for command, (module, _) in AGENT_COMMANDS.items()]
 
 
 @pytest.mark.parametrize("command, module", _agent_commands())

@@ -579,7 +579,7 @@ AGENT_COMMANDS: dict[str, tuple[str, str]] = {
     "train-ego": ("transfusor_agents.train", "train one SB3 ego policy"),
     "train-egos": ("transfusor_agents.train_egos", "train the ego policies of both setups over seeds"),
     "train-rllib": ("transfusor_agents.train_rllib", "train an ego policy with RLlib, on Ray"),
-    "convert-policy": ("transfusor_agents.policy_io", "convert an SB3 or rl-zoo3 model into a policy folder"),
+    "convert-policy": ("transfusor_agents.convert_policy", "an SB3 or rl-zoo3 .zip to a policy folder"),
 }
 
 
