@@ -2,6 +2,9 @@ site_name: transfusor-env
 site_description: Controllable, human-like lane changes (Transfusor) for highway-env, and a cut-in benchmark
 docs_dir: docs
 strict: true
+# included into cut_in_benchmark.md by pymdownx.snippets, not a page of its own
+exclude_docs: |
+  stress_test_comparison.md
 validation:
   omitted_files: warn
   absolute_links: warn
@@ -25,6 +28,10 @@ markdown_extensions:
   - pymdownx.highlight
   - pymdownx.superfences
   - pymdownx.details
+  # includes files that commands write (the main job's comparison table) verbatim
+  - pymdownx.snippets:
+      base_path: [docs]
+      check_paths: true
 
 plugins:
   - search

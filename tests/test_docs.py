@@ -84,3 +84,10 @@ def test_readme_is_short_and_links_existing_pages():
     assert len(readme.encode()) <= README_LIMIT_BYTES
     for target in re.findall(r"\]\((docs/[^)#]+)", readme):
         assert (REPOSITORY / target).is_file(), target
+
+
+def test_readme_results_are_the_main_jobs_comparison_table():
+    """The README's results table is the main job's stress_test/comparison.md, as docs/ holds it."""
+    comparison = (DOCS / "stress_test_comparison.md").read_text().strip()
+    assert comparison.startswith("| crash probability [95% CI] |")
+    assert comparison in (REPOSITORY / "README.md").read_text()
