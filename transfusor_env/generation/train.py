@@ -243,16 +243,28 @@ def _trim_loss_log(path: Path, epoch: int) -> None:
     atomic_write_text(path, buffer.getvalue())
 
 
-def _optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict, dict]:
+def optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], list]:
+    """An optimiser's state as safetensors-ready tensors (``optimizer.{index}.{name}``, copies on the
+    CPU) and its parameter groups (JSON-ready), for a resume state without pickle.
+
+    :param optimizer: the optimiser whose state to save
+    """
     state = optimizer.state_dict()
-    tensors = {}
-    for index, values in state["state"].items():
-        for name, value in values.items():
-            tensors[f"optimizer.{index}.{name}"] = torch.as_tensor(value).clone()
-    return tensors, {"param_groups": state["param_groups"]}
+    tensors = {
+        f"optimizer.{index}.{name}": torch.as_tensor(value).detach().cpu().clone().contiguous()
+        for index, values in state["state"].items()
+        for name, value in values.items()
+    }
+    return tensors, state["param_groups"]
 
 
-def _restore_optimizer(optimizer: torch.optim.Optimizer, tensors: dict, groups: list) -> None:
+def restore_optimizer(optimizer: torch.optim.Optimizer, tensors: dict, groups: list) -> None:
+    """Load into ``optimizer`` the state :func:`optimizer_tensors` saved.
+
+    :param optimizer: the optimiser to restore (built over the same parameters)
+    :param tensors: the saved tensors; keys not starting with ``optimizer.`` are ignored
+    :param groups: the saved parameter groups
+    """
     state: dict[int, dict] = {}
     for key, value in tensors.items():
         if key.startswith("optimizer."):
@@ -526,7 +538,7 @@ class _TrainingRun:
                 {k[6:]: v for k, v in weights.items() if k.startswith("model.")}
             )
             self.ema.load_state_dict({k[4:]: v for k, v in weights.items() if k.startswith("ema.")})
-            _restore_optimizer(self.optimizer, tensors, state["param_groups"])
+            restore_optimizer(self.optimizer, tensors, state["param_groups"])
         except (RuntimeError, ValueError, KeyError, TypeError) as error:
             first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
             raise ValueError(
@@ -650,8 +662,8 @@ class _TrainingRun:
                 f"{error}; stopped. The last good checkpoint (epoch {self.saved_epoch}) is kept in "
                 f"{self.out}; try a lower --lr or a longer --warmup-steps"
             ) from None
-        optimizer_tensors, optimizer_groups = _optimizer_tensors(self.optimizer)
-        tensors.update(optimizer_tensors)
+        saved_optimizer, param_groups = optimizer_tensors(self.optimizer)
+        tensors.update(saved_optimizer)
         tensors["rng"] = self.generator.get_state()
         state = {
             "options": dataclasses.asdict(options),
@@ -659,7 +671,7 @@ class _TrainingRun:
             "epoch": self.epoch,
             "global_step": self.global_step,
             "wall_time_s": wall,
-            **optimizer_groups,
+            "param_groups": param_groups,
         }
         # One group with the checkpoint: the training state never disagrees with it.
         training_state = {
