@@ -6,7 +6,11 @@ import numpy as np
 import pytest
 
 from transfusor_env.envs.batched.highway import BatchedHighwayEngine
-from transfusor_env.envs.batched.mixture import BatchedCutInMixEngine, BatchedCutInMixVecEnv
+from transfusor_env.envs.batched.mixture import (
+    BatchedCutInMixEngine,
+    BatchedCutInMixVecEnv,
+    BatchedCutInMixVectorEnv,
+)
 from transfusor_env.envs.batched.state import IDM, PATH
 from transfusor_env.envs.cut_in_mixture import TransfusorCutInMixEnv
 from transfusor_env.envs.transfusor_highway import TransfusorHighwayFastEnv
@@ -112,6 +116,21 @@ def test_mixture_vec_env_resets_in_place_and_names_each_episode_kind():
     assert kinds == expected_kinds
     assert ended >= 4
     vec_env.close()
+
+
+def test_mixture_vector_env_gives_the_final_observations_of_ended_episodes():
+    config = {"traffic": {"duration": 2}, "cut_in": {"duration": 2}}
+    vector_env = BatchedCutInMixVectorEnv(2, config=config)
+    observations, _ = vector_env.reset(seed=5)
+    assert observations.shape == (2, *vector_env.single_observation_space.shape)
+    for _ in range(5):  # 2 s at 2.5 decisions per second
+        observations, _, terminated, truncated, infos = vector_env.step(np.ones(2, dtype=np.int64))
+        assert set(infos["episode_kind"][infos["_episode_kind"]]) <= {"traffic", "cut-in"}
+    ended = terminated | truncated
+    assert ended.all()
+    np.testing.assert_array_equal(infos["_final_obs"], ended)
+    assert all(obs.shape == vector_env.single_observation_space.shape for obs in infos["final_obs"])
+    vector_env.close()
 
 
 def test_the_engine_refuses_traffic_it_has_no_model_of():
