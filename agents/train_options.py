@@ -230,6 +230,8 @@ class TrainOptions:
     command: str | None = None
 
     def __post_init__(self) -> None:
+        if not isinstance(self.env_id, str) or not self.env_id:
+            raise ValueError(f"env_id (--env) must be a registered env id, got {self.env_id!r}")
         object.__setattr__(self, "out", Path(self.out))
         object.__setattr__(self, "hyperparameters", dict(self.hyperparameters or {}))
         if self.algo not in ALGORITHMS:

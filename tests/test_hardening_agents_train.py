@@ -397,7 +397,7 @@ def test_an_out_that_is_a_file_is_refused(tmp_path, capsys):
 @pytest.mark.parametrize("error", [SafetensorError("I/O error: No space left on device (os error 28)"),
                                    OSError(28, "No space left on device")])  # fmt: skip
 def test_a_failed_write_is_reported_and_the_run_resumes(tmp_path, capsys, monkeypatch, error):
-    real, states = agents_train.save_file, []
+    real, states = resume_module.save_file, []
 
     def failing(tensors, path, metadata=None):
         states.extend([path] if Path(path).name.startswith(f".{Path(STATE_WEIGHTS).stem}-") else [])
