@@ -20,9 +20,10 @@ CPU second, 8.8x, 78 % of the batched engine's time in the episode starts (the T
 ~2/3 of it, then highway-env's reset).
 
 Measured on 4f13abb (sample_rows, the planner seam, plan_manoeuvre vectorised on straight lanes;
-load ~15 on the 2 cores): parity on 390 episodes (seed 0) all within tolerance, no mismatch,
-largest observation difference 5.4e-7; speed on 300 idm episodes: 3.57 vs 33.8 episodes per CPU
-second, 9.5x (target 10x missed), 77 % of the batched time in the starts. Per batched episode
+load ~15 on the 2 cores): parity on 1,020 episodes (--episodes 390, 300 --seed 1, 330 --seed 2)
+all within tolerance, no mismatch, largest observation difference 5.4e-7; speed on 300 idm
+episodes: 3.57 vs 33.8 episodes per CPU second, 9.5x (target 10x missed), 77 % of the batched
+time in the starts. Per batched episode
 (~30 ms CPU): its cutter's one sampled row ~18-19 ms (20 network passes of ~0.95 ms: the default
 10-step DPM-Solver++ with guidance, compute-bound, no faster per row in larger batches), highway-env's
 reset 3.2 ms, path fitting 1.5 ms, the batched simulation 5.8 ms. The sampling alone caps the
