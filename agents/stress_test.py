@@ -290,7 +290,7 @@ def pool_runner(pool, policy: str, bar, workers: int) -> EpisodeRunner:
 
     def run(items: Sequence[tuple[dict, int]]) -> list[dict]:
         tasks = enumerate(
-            Task(policy, "cut-in", s["label"], s["gap"], s["relative_speed"], k, seed, s["ego_speed"])
+            Task(policy, "cut-in", s["label"], s["onset_gap"], s["relative_speed"], k, seed, s["ego_speed"])
             for k, (s, seed) in enumerate(items)
         )
         outcomes: list[dict] = [{}] * len(items)

@@ -60,11 +60,10 @@ def synthetic_runner(gap: float, speed: float, calls: list | None = None) -> acc
             calls.append(list(items))
         out = []
         for scenario, _seed in items:
-            x = np.array([[scenario["gap"], scenario["relative_speed"], scenario["ego_speed"]]])
-            ttc = 0.3 * max(scenario["gap"] - gap, 0.0) + max(scenario["relative_speed"] - speed, 0.0)
-            out.append(
-                {"crashed": bool(_crashes(x, gap, speed)[0]), "min_ttc": ttc, "min_gap": scenario["gap"]}
-            )
+            x = np.array([[scenario["onset_gap"], scenario["relative_speed"], scenario["ego_speed"]]])
+            ttc = 0.3 * max(scenario["onset_gap"] - gap, 0.0) + max(scenario["relative_speed"] - speed, 0.0)
+            crashed = bool(_crashes(x, gap, speed)[0])
+            out.append({"crashed": crashed, "min_ttc": ttc, "min_gap": scenario["onset_gap"]})
         return out
 
     return run
@@ -155,10 +154,10 @@ def test_failures_are_distinct_replayable_and_ranked_by_naturalistic_density(exp
     assert density == sorted(density, reverse=True)
     for failure in failures:
         scenario = failure["cut_in_scenario"]
-        assert set(scenario) == {"label", "gap", "relative_speed", "ego_speed"}
-        assert scenario["gap"] < 4.0 and scenario["relative_speed"] < -2.0  # each one is a crash
+        assert set(scenario) == {"label", "onset_gap", "relative_speed", "ego_speed"}
+        assert scenario["onset_gap"] < 4.0 and scenario["relative_speed"] < -2.0  # each one is a crash
         assert failure["openscenario"] is None
-        x = [[scenario["gap"], scenario["relative_speed"], scenario["ego_speed"]]]
+        x = [[scenario["onset_gap"], scenario["relative_speed"], scenario["ego_speed"]]]
         assert failure["naturalistic_density"] == pytest.approx(
             math.exp(exposure.log_density([scenario["label"]], x)[0])
         )
@@ -170,7 +169,7 @@ def test_the_runner_sees_playable_scenarios_and_distinct_seeds(exposure):
     items = [item for call in calls for item in call]
     seeds = [seed for _, seed in items]
     assert len(set(seeds)) == len(seeds)
-    x = np.array([[s["gap"], s["relative_speed"], s["ego_speed"]] for s, _ in items])
+    x = np.array([[s["onset_gap"], s["relative_speed"], s["ego_speed"]] for s, _ in items])
     assert exposure.in_support(x).all()
 
 

@@ -108,9 +108,11 @@ class CutInDraws:
 
 
 def scenario_of(label: str, x: Sequence[float]) -> dict:
-    """``{"label", "gap", "relative_speed", "ego_speed"}`` of one cut-in, for ``cut_in_scenario``."""
-    gap, relative_speed, ego_speed = (float(v) for v in x)
-    return {"label": str(label), "gap": gap, "relative_speed": relative_speed, "ego_speed": ego_speed}
+    """``{"label", "onset_gap", "relative_speed", "ego_speed"}`` of one cut-in, for ``cut_in_scenario``."""
+    onset_gap, relative_speed, ego_speed = (float(v) for v in x)
+    return {
+        "label": str(label), "onset_gap": onset_gap, "relative_speed": relative_speed, "ego_speed": ego_speed
+    }
 
 
 @dataclass(frozen=True, eq=False)
