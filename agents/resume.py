@@ -27,6 +27,7 @@ from transfusor_agents.policy_io import check_weights, policy_state
 from transfusor_agents.train_options import check_count
 from transfusor_env.files import read_json, replace_together
 from transfusor_env.generation.checkpoint import non_finite_tensors
+from transfusor_env.generation.train import optimizer_tensors
 from transfusor_env.limits import MAX_TRAINING_TIMESTEPS
 
 RESUME, STATE_WEIGHTS, STATE_JSON = "resume", "state.safetensors", "state.json"
@@ -295,16 +296,6 @@ def trimmed_csv(path: Path, header: tuple[str, ...], timesteps: int) -> str | No
     return "".join(",".join(row) + "\n" for row in kept)
 
 
-def _optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict, list]:
-    state = optimizer.state_dict()
-    tensors = {
-        f"optimizer.{index}.{key}": torch.as_tensor(value).detach().cpu().contiguous()
-        for index, entry in state["state"].items()
-        for key, value in entry.items()
-    }
-    return tensors, state["param_groups"]
-
-
 def checked_policy_state(model: BaseAlgorithm, path: Path) -> dict:
     """The model's policy weights, refused (ValueError) if training diverged to NaN or huge values.
 
@@ -327,7 +318,7 @@ def save_training_state(model: BaseAlgorithm, folder: Path, record: RunRecord) -
     :param record: what the run is (algo, env, seed, target timesteps, cumulative wall time...)
     """
     weights = {f"policy.{name}": tensor for name, tensor in checked_policy_state(model, folder).items()}
-    optimizer, param_groups = _optimizer_tensors(model.policy.optimizer)
+    optimizer, param_groups = optimizer_tensors(model.policy.optimizer)
     counters = {
         "num_timesteps": int(model.num_timesteps), "n_updates": int(model._n_updates),
         "episode_num": int(model._episode_num), "n_calls": int(getattr(model, "_n_calls", 0)),
