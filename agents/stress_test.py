@@ -281,12 +281,21 @@ def load_naturalistic(path: str | Path | None = None) -> dict:
     return json.loads(path.read_text())
 
 
-def pool_runner(pool, policy: str, bar, workers: int) -> EpisodeRunner:
+def pool_runner(pool, policy: str, bar, workers: int, engine: str = "episode") -> EpisodeRunner:
     """The accelerated estimators' episode runner on the stress test's pool (one policy).
 
-    A list of (cut_in_scenario, seed) becomes Tasks run by run_episode, in order; each outcome is
-    run_episode's dict (crashed, min_ttc, min_gap, progress...).
+    A list of (cut_in_scenario, seed) becomes Tasks run in order by ``engine`` (run_episode, or the
+    batched engine's chunks); each outcome is the dict both engines report (crashed, min_ttc,
+    min_gap, progress...).
+
+    :param pool: the stress test's pool (:func:`_pool`)
+    :param policy: a reference driver's name or a policy folder
+    :param bar: a tqdm bar advanced per episode
+    :param workers: the pool's workers
+    :param engine: one of :data:`ENGINES`
     """
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
 
     def run(items: Sequence[tuple[dict, int]]) -> list[dict]:
         tasks = enumerate(
@@ -294,8 +303,8 @@ def pool_runner(pool, policy: str, bar, workers: int) -> EpisodeRunner:
             for k, (s, seed) in enumerate(items)
         )
         outcomes: list[dict] = [{}] * len(items)
-        for chunk in _chunks(tasks, TASKS_PER_WORKER_PER_CHUNK * workers):
-            for index, result in pool.imap(_indexed, chunk):
+        for chunk in _chunks(tasks, _chunk_length(engine) * workers):
+            for index, result in _run_chunk(pool, chunk, engine, workers):
                 outcomes[index] = result
                 bar.update()
         return outcomes
@@ -629,7 +638,8 @@ def _naturalistic_suite(
         disable=not options.progress, unit="ep",
     ) as bar:  # fmt: skip
         for name, policy in resolved.items():
-            estimate = estimator(exposure, pool_runner(pool, policy, bar, workers), budget, seed)
+            runner = pool_runner(pool, policy, bar, workers, options.engine)
+            estimate = estimator(exposure, runner, budget, seed)
             documents[name] = naturalistic_document(estimate, exposure, exposure_path)
             cpu_s += sum(r["outcome"]["cpu_s"] for r in estimate.records)
     apply_progress_floor(documents)
@@ -642,7 +652,7 @@ def _naturalistic_suite(
         },
         "action_space": {"cut-in": benchmark_action_space()},
         "policies": documents,
-        "timing": {"workers": workers, "episode_cpu_s": round(cpu_s, 1)},
+        "timing": {"workers": workers, "engine": options.engine, "episode_cpu_s": round(cpu_s, 1)},
     }  # fmt: skip
 
 
@@ -748,7 +758,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--labels", nargs="+", default=list(CUT_IN_LABELS), help="grid labels")
     parser.add_argument("--video", action="store_true", help="record one cut-in per aggressiveness level")
     parser.add_argument("--engine", default="episode",
-                        help=f"cut-in suite's engine: {' | '.join(ENGINES)} (default episode)")  # fmt: skip
+                        help=f"cut-in and naturalistic suites' engine: {' | '.join(ENGINES)} "
+                             "(default episode)")  # fmt: skip
     parser.add_argument("--backend", default="local", help=f"{' | '.join(BACKENDS)} (default local)")
     parser.add_argument("--address", default=None, help="with --backend ray: the Ray cluster to join")
     _add_naturalistic_options(parser)

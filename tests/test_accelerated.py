@@ -313,3 +313,41 @@ def test_bad_naturalistic_arguments_are_refused_before_any_episode(tmp_path, mon
     ):
         assert stress_module.main([*base, *extra]) == 2
         assert message in capsys.readouterr().err
+
+
+class _InProcessPool:
+    """The stress test's pool interface, run here: both engines' workers in this process."""
+
+    imap = staticmethod(map)
+
+
+class _NoBar:
+    def update(self, count: int = 1) -> None:
+        pass
+
+
+def test_the_batched_engine_gives_the_per_episode_outcomes_for_the_same_draws(tmp_path):
+    from transfusor_agents import stress_test as stress_module
+    from transfusor_env.evaluation.exposure import load_exposure
+
+    exposure = load_exposure(_dangerous_exposure(tmp_path / "exposure.json"))
+    stress_module._init_worker({})
+    runs = {}
+    for engine in ("episode", "batched"):
+        runner = stress_module.pool_runner(_InProcessPool(), "constant", _NoBar(), 1, engine)
+        runs[engine] = acc.crude_monte_carlo(exposure, runner, 12, seed=5)
+    episode, batched = runs["episode"].records, runs["batched"].records
+    assert [r["seed"] for r in episode] == [r["seed"] for r in batched]
+    assert any(r["outcome"]["crashed"] for r in episode) and not all(r["outcome"]["crashed"] for r in episode)
+    for one, other in zip(episode, batched, strict=True):
+        assert one["outcome"]["crashed"] == other["outcome"]["crashed"], one["cut_in_scenario"]
+        for key in ("min_ttc", "min_gap"):
+            assert one["outcome"][key] == pytest.approx(other["outcome"][key], rel=1e-4, abs=1e-4)
+    assert runs["episode"].value == runs["batched"].value
+
+
+def test_an_unknown_engine_is_refused_by_the_runner():
+    from transfusor_agents.stress_test import pool_runner
+
+    with pytest.raises(ValueError, match="episode, batched"):
+        pool_runner(_InProcessPool(), "constant", _NoBar(), 1, "gpu")
