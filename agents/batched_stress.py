@@ -13,7 +13,11 @@ import time
 
 import numpy as np
 
-from transfusor_agents.reference_drivers import REFERENCE_DRIVERS
+from transfusor_agents.reference_drivers import (
+    CAUTIOUS_COMFORT_DECELERATION,
+    CAUTIOUS_TIME_HEADWAY,
+    REFERENCE_DRIVERS,
+)
 from transfusor_agents.stress_test import episode_result, task_scenario
 
 BATCH = 256  # episodes at once: beyond it the batch's arrays outgrow the CPU's caches for little gain
@@ -36,6 +40,11 @@ def _actor(policy: str):
 
     if policy in REFERENCE_DRIVERS:
         return lambda engine: batched_driver(policy, engine)
+    if policy == "idm_cautious":
+        return lambda engine: batched_driver(
+            "idm", engine, time_headway=CAUTIOUS_TIME_HEADWAY,
+            comfort_deceleration=CAUTIOUS_COMFORT_DECELERATION,
+        )  # fmt: skip
 
     def build(engine):
         from transfusor_agents.policy_io import load_policy

@@ -326,7 +326,8 @@ class _NoBar:
         pass
 
 
-def test_the_batched_engine_gives_the_per_episode_outcomes_for_the_same_draws(tmp_path):
+@pytest.mark.parametrize("policy", ["constant", "idm_cautious"])
+def test_the_batched_engine_gives_the_per_episode_outcomes_for_the_same_draws(tmp_path, policy):
     from transfusor_agents import stress_test as stress_module
     from transfusor_env.evaluation.exposure import load_exposure
 
@@ -334,11 +335,13 @@ def test_the_batched_engine_gives_the_per_episode_outcomes_for_the_same_draws(tm
     stress_module._init_worker({})
     runs = {}
     for engine in ("episode", "batched"):
-        runner = stress_module.pool_runner(_InProcessPool(), "constant", _NoBar(), 1, engine)
+        runner = stress_module.pool_runner(_InProcessPool(), policy, _NoBar(), 1, engine)
         runs[engine] = acc.crude_monte_carlo(exposure, runner, 12, seed=5)
     episode, batched = runs["episode"].records, runs["batched"].records
     assert [r["seed"] for r in episode] == [r["seed"] for r in batched]
-    assert any(r["outcome"]["crashed"] for r in episode) and not all(r["outcome"]["crashed"] for r in episode)
+    if policy == "constant":  # the cautious driver crashes in few of these
+        crashed = [r["outcome"]["crashed"] for r in episode]
+        assert any(crashed) and not all(crashed)
     for one, other in zip(episode, batched, strict=True):
         assert one["outcome"]["crashed"] == other["outcome"]["crashed"], one["cut_in_scenario"]
         for key in ("min_ttc", "min_gap"):

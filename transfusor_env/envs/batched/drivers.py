@@ -33,10 +33,24 @@ class BatchedConstantDriver:
 
 
 class BatchedIDMDriver:
-    """reference_drivers.IDMDriver for every slot (its desired speed: the ego's at the episode's start)."""
+    """reference_drivers.IDMDriver for every slot (its desired speed: the ego's at the episode's start).
 
-    def __init__(self, engine: BatchedCutInEngine) -> None:
+    :param engine: the batch it drives
+    :param time_headway: IDM's desired time headway in s; None: TrafficVehicle's
+    :param comfort_deceleration: IDM's comfortable deceleration (negative) in m/s^2; None: TrafficVehicle's
+    """
+
+    def __init__(
+        self,
+        engine: BatchedCutInEngine,
+        time_headway: float | None = None,
+        comfort_deceleration: float | None = None,
+    ) -> None:
         self.engine = engine
+        self.time_headway = IDMVehicle.TIME_WANTED if time_headway is None else time_headway
+        self.comfort_deceleration = (
+            IDMVehicle.COMFORT_ACC_MIN if comfort_deceleration is None else comfort_deceleration
+        )
         self.idle, self.faster, self.slower = (_index(engine, a) for a in ("IDLE", "FASTER", "SLOWER"))
 
     def acceleration(self) -> np.ndarray:
@@ -55,8 +69,8 @@ class BatchedIDMDriver:
             for p in (
                 IDMVehicle.DELTA,
                 IDMVehicle.COMFORT_ACC_MAX,
-                IDMVehicle.COMFORT_ACC_MIN,
-                IDMVehicle.TIME_WANTED,
+                self.comfort_deceleration,
+                self.time_headway,
                 IDMVehicle.DISTANCE_WANTED,
             )
         )
@@ -76,10 +90,15 @@ class BatchedIDMDriver:
         ).astype(np.int64)
 
 
-def batched_driver(name: str, engine: BatchedCutInEngine):
-    """The batched reference driver ``name`` ('idm' or 'constant'): observations (N, ...) -> actions (N,)."""
+def batched_driver(name: str, engine: BatchedCutInEngine, **idm_parameters):
+    """The batched reference driver ``name`` ('idm' or 'constant'): observations (N, ...) -> actions (N,).
+
+    :param name: one of :data:`BATCHED_DRIVERS`
+    :param engine: the batch it drives
+    :param idm_parameters: ``idm``'s time_headway and comfort_deceleration (:class:`BatchedIDMDriver`)
+    """
     if name == "idm":
-        return BatchedIDMDriver(engine)
+        return BatchedIDMDriver(engine, **idm_parameters)
     if name == "constant":
         return BatchedConstantDriver(engine)
     raise ValueError(f"unknown reference driver {name!r}; valid: {', '.join(BATCHED_DRIVERS)}")
