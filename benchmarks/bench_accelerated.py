@@ -8,7 +8,14 @@ adaptive estimates' mean, their relative half-widths and acceleration factors (m
 wall time of each. Prints one JSON document (and writes it to --out).
 
 Usage: python benchmarks/bench_accelerated.py [--policy P ...] [--budget N] [--crude-budget M]
-       [--repetitions R] [--workers W] [--exposure FILE] [--out FILE] [--quick]
+       [--repetitions R] [--workers W] [--engine episode|batched] [--exposure FILE] [--out FILE] [--quick]
+
+The episodes run on the stress test's pool, on the batched engine by default (``--engine``, the
+stress test's; tests/test_accelerated.py checks that both engines give the same outcomes for the
+same draws). ``--crude-budget 0`` skips the crude reference (the acceleration factor needs none:
+it is crude Monte Carlo's episodes for the same relative half-width by the binomial formula). The
+machine's load average is recorded beside the figures: on a shared machine the wall times are
+upper bounds.
 
 Targets (issue 22; 2 cores):
 - unbiased: for ``constant``, ``idm`` and a policy with p near 1e-2, the adaptive interval covers the
@@ -28,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
@@ -38,7 +46,7 @@ from tqdm import tqdm
 
 from transfusor_agents.policy_io import shipped_policies
 from transfusor_agents.reference_drivers import DRIVERS
-from transfusor_agents.stress_test import _pool, policy_names, pool_runner
+from transfusor_agents.stress_test import ENGINES, _pool, policy_names, pool_runner
 from transfusor_env.evaluation.accelerated import (
     acceleration_factor,
     adaptive_importance_sampling,
@@ -59,6 +67,7 @@ def run(
     repetitions: int,
     workers: int,
     exposure_path: str | None,
+    engine: str = "batched",
 ) -> dict:
     exposure = load_exposure(exposure_path)
     names = policy_names(policies)
@@ -66,9 +75,11 @@ def run(
     total = len(names) * (crude_budget + repetitions * budget)
     with _pool("local", workers, {}, None) as pool, tqdm(total=total, file=sys.stderr, unit="ep") as bar:
         for name, policy in names.items():
-            runner = pool_runner(pool, policy, bar, workers)
+            runner = pool_runner(pool, policy, bar, workers, engine)
             started = time.perf_counter()
-            crude = crude_monte_carlo(exposure, runner, crude_budget, seed=10_000_000)
+            crude = None
+            if crude_budget:
+                crude = crude_monte_carlo(exposure, runner, crude_budget, seed=10_000_000)
             crude_s = time.perf_counter() - started
             runs = []
             for repetition in range(repetitions):
@@ -83,14 +94,15 @@ def run(
                     "effective_sample_size": estimate.effective_sample_size, "crashes": estimate.crashes,
                     "wall_s": round(time.perf_counter() - started, 1),
                 })  # fmt: skip
-            covered = sum(r["low"] <= crude.value <= r["high"] for r in runs)
+            covered = sum(r["low"] <= crude.value <= r["high"] for r in runs) if crude else None
             factors = [r["acceleration_factor"] for r in runs if r["acceleration_factor"] is not None]
             widths = [r["relative_half_width"] for r in runs if np.isfinite(r["relative_half_width"])]
             results[name] = {
                 "crude": {**crude.interval, "episodes": crude.episodes, "crashes": crude.crashes,
-                          "relative_half_width": crude.relative_half_width, "wall_s": round(crude_s, 1)},
+                          "relative_half_width": crude.relative_half_width, "wall_s": round(crude_s, 1)}
+                         if crude else None,
                 "adaptive": runs,
-                "covered": f"{covered} of {repetitions}",
+                "covered": f"{covered} of {repetitions}" if crude else None,
                 "mean_adaptive": float(np.mean([r["value"] for r in runs])),
                 "median_relative_half_width": float(np.median(widths)) if widths else None,
                 "median_acceleration_factor": float(np.median(factors)) if factors else None,
@@ -109,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--crude-budget", type=int, default=5000, help="episodes of the crude reference")
     parser.add_argument("--repetitions", type=int, default=10)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--engine", default="batched", choices=ENGINES, help="the episodes' engine")
     parser.add_argument("--exposure", default=None, help="exposure JSON (default: the shipped one)")
     parser.add_argument("--out", default=None, help="also write the JSON here")
     parser.add_argument("--quick", action="store_true", help="a smoke run: its numbers are no measurement")
@@ -118,10 +131,19 @@ def main(argv: list[str] | None = None) -> int:
         args.budget, args.crude_budget, args.repetitions = 60, 200, 2
     policies = args.policy or [*DRIVERS, *shipped_policies()]
     started = time.perf_counter()
-    results = run(policies, args.budget, args.crude_budget, args.repetitions, args.workers, args.exposure)
+    if args.crude_budget < 0:
+        parser.error(f"--crude-budget must be >= 0 (0 skips the crude reference), got {args.crude_budget}")
+    load_before = os.getloadavg()
+    results = run(
+        policies, args.budget, args.crude_budget, args.repetitions, args.workers, args.exposure, args.engine
+    )
     document = {
         "command": " ".join(["python benchmarks/bench_accelerated.py", *(argv or sys.argv[1:])]),
-        "machine": {"python": platform.python_version(), "workers": args.workers},
+        "machine": {
+            "python": platform.python_version(), "workers": args.workers, "cpus": os.cpu_count(),
+            "load_average_1_5_15_min": {"before": load_before, "after": os.getloadavg()},
+        },
+        "engine": args.engine,
         "quick": args.quick,
         "budget": args.budget,
         "crude_budget": args.crude_budget,
