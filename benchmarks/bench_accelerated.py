@@ -9,6 +9,7 @@ wall time of each. Prints one JSON document (and writes it to --out).
 
 Usage: python benchmarks/bench_accelerated.py [--policy P ...] [--budget N] [--crude-budget M]
        [--repetitions R] [--workers W] [--engine episode|batched] [--exposure FILE] [--out FILE] [--quick]
+       [--suite-policy P [--suite-budget N] [--suite-only]]
 
 The episodes run on the stress test's pool, on the batched engine by default (``--engine``, the
 stress test's; tests/test_accelerated.py checks that both engines give the same outcomes for the
@@ -16,6 +17,13 @@ same draws). ``--crude-budget 0`` skips the crude reference (the acceleration fa
 it is crude Monte Carlo's episodes for the same relative half-width by the binomial formula). The
 machine's load average is recorded beside the figures: on a shared machine the wall times are
 upper bounds.
+
+``--suite-policy P`` also runs the stress test's naturalistic suite for P (``python -m
+agents.stress_test --suite naturalistic --engine E --budget N``) and times it, then replays each
+failure it lists on TransfusorCutIn-v0 (its ``cut_in_scenario`` and seed alone, the per-episode
+engine), counts those that crash again with the same minimum gap, writes each as OpenSCENARIO +
+OpenDRIVE and checks both against the ASAM schemas and the .xosc with the ASAM quality checker
+(where ``asam-qc-openscenarioxml`` is installed); the replay and export are timed apart.
 
 Targets (issue 22; 2 cores):
 - unbiased: for ``constant``, ``idm`` and a policy with p near 1e-2, the adaptive interval covers the
@@ -113,6 +121,57 @@ def run(
     return results
 
 
+def suite(policy: str, budget: int, workers: int, engine: str, exposure_path: str | None, out: Path) -> dict:
+    """The naturalistic suite of ``policy`` timed, its failures replayed, exported and checked."""
+    import importlib.util
+
+    from transfusor_agents.stress_test import main as stress_test_main
+    from transfusor_agents.stress_test import make_actor
+    from transfusor_env.export.openscenario import quality_issues, schema_errors, write_openscenario
+    from transfusor_env.export.recording import record_cut_in
+
+    argv = ["--policy", policy, "--suite", "naturalistic", "--budget", str(budget), "--engine", engine,
+            "--workers", str(workers), "--out", str(out), "--no-progress"]  # fmt: skip
+    if exposure_path:
+        argv += ["--exposure", exposure_path]
+    started = time.perf_counter()
+    if stress_test_main(argv) != 0:
+        raise RuntimeError(f"the naturalistic suite failed: python -m agents.stress_test {' '.join(argv)}")
+    suite_s = time.perf_counter() - started
+    document = json.loads((out / "stress_test.json").read_text())
+    natural = document["policies"][policy]["naturalistic"]
+    failures = natural["failures"]
+    checker = importlib.util.find_spec("qc_openscenario") is not None
+    started = time.perf_counter()
+    replayed, exported_clean, problems = 0, 0, []
+    for k, failure in enumerate(failures):
+        recording = record_cut_in(
+            failure["cut_in_scenario"], failure["seed"], make_actor=lambda env: make_actor(policy, env)
+        )
+        cut_in = recording.metadata["cut_in"]
+        crashed = bool(cut_in.get("collided_with_cutter") or cut_in.get("collided_with_other"))
+        same = crashed and np.isclose(cut_in["min_gap"], failure["min_gap"], rtol=1e-6, atol=1e-6)
+        replayed += bool(same)
+        path = write_openscenario(recording, out / "openscenario", f"failure_{k:03d}")
+        issues = schema_errors(path) + schema_errors(path.with_suffix(".xodr"))
+        issues += quality_issues(path) if checker else []
+        exported_clean += not issues
+        if not same or issues:
+            problems.append({"failure": k, "replayed_crash": crashed, "min_gap": cut_in.get("min_gap"),
+                             "listed_min_gap": failure["min_gap"], "issues": issues[:5]})  # fmt: skip
+    return {
+        "policy": policy, "engine": engine, "budget": budget,
+        "command": f"python -m agents.stress_test {' '.join(argv)}",
+        "suite_wall_s": round(suite_s, 1),
+        "replay_and_export_wall_s": round(time.perf_counter() - started, 1),
+        "crash_probability_per_cut_in": natural["crash_probability_per_cut_in"],
+        "acceleration_factor": natural["acceleration_factor"], "episodes": natural["episodes"],
+        "failures_listed": len(failures), "failures_replayed_to_the_same_crash": replayed,
+        "failures_exported_clean": exported_clean, "checker": "schemas + asam-qc-openscenarioxml"
+        if checker else "schemas", "problems": problems,
+    }  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", action="append", default=None,
@@ -125,6 +184,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--exposure", default=None, help="exposure JSON (default: the shipped one)")
     parser.add_argument("--out", default=None, help="also write the JSON here")
     parser.add_argument("--quick", action="store_true", help="a smoke run: its numbers are no measurement")
+    parser.add_argument("--suite-policy", default=None, help="also time this policy's naturalistic suite")
+    parser.add_argument("--suite-budget", type=int, default=600, help="the suite's --budget")
+    parser.add_argument("--suite-out", default="/tmp/bench_accelerated_suite", help="the suite's --out")
+    parser.add_argument("--suite-only", action="store_true", help="only the suite (with --suite-policy)")
     args = parser.parse_args(argv)
     if args.quick:
         args.policy = args.policy or ["constant", "idm"]
@@ -134,9 +197,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.crude_budget < 0:
         parser.error(f"--crude-budget must be >= 0 (0 skips the crude reference), got {args.crude_budget}")
     load_before = os.getloadavg()
-    results = run(
+    if args.suite_only and not args.suite_policy:
+        parser.error("--suite-only needs --suite-policy")
+    results = {} if args.suite_only else run(
         policies, args.budget, args.crude_budget, args.repetitions, args.workers, args.exposure, args.engine
     )
+    suite_result = None
+    if args.suite_policy:
+        suite_result = suite(args.suite_policy, args.suite_budget, args.workers, args.engine, args.exposure,
+                             Path(args.suite_out))  # fmt: skip
     document = {
         "command": " ".join(["python benchmarks/bench_accelerated.py", *(argv or sys.argv[1:])]),
         "machine": {
@@ -154,6 +223,7 @@ def main(argv: list[str] | None = None) -> int:
             "suite_wall_s": SUITE_TARGET_S,
         },
         "policies": results,
+        "suite": suite_result,
         "wall_s": round(time.perf_counter() - started, 1),
     }
     text = json.dumps(document, indent=2, default=lambda v: None)
