@@ -158,6 +158,8 @@ class StressTestOptions:
         ``openscenario`` the .xosc's path relative to ``out``; 0: none (``openscenario`` null)
     :param engine: the cut-in suite's engine: 'episode' (TransfusorCutIn-v0, the reference) or
         'batched' (agents/batched_stress.py: the same episodes, many at once per worker)
+    :param trust_pickle: accept SB3 ``.zip`` policies: each is unpickled once (this runs code from the
+        file: only for files you trust) and converted to a policy folder for the run
     """
 
     suite: str = "cut-in"
@@ -180,6 +182,7 @@ class StressTestOptions:
     exposure: str | Path | None = None
     export_failures: int = 0
     engine: str = "episode"
+    trust_pickle: bool = False
 
     def __post_init__(self) -> None:
         _check_choice(self.suite, "suite", SUITES)

@@ -48,6 +48,7 @@ import math
 import multiprocessing
 import os
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
@@ -483,6 +484,35 @@ def stress_test(
     if options is not None and not isinstance(options, StressTestOptions):
         raise TypeError(f"options must be a StressTestOptions, got {type(options).__name__}")
     options = options if options is not None else StressTestOptions(**fields)
+    with _converted_zips(policies, options) as policies:
+        return _stress_test(policies, options)
+
+
+@contextlib.contextmanager
+def _converted_zips(policies: Sequence[str | Path], options: StressTestOptions) -> Iterator[list]:
+    """The policies with each SB3 ``.zip`` converted once into a temporary folder named after it.
+
+    Only with ``options.trust_pickle`` (unpickling runs the file's code); without it a ``.zip`` is
+    refused by :func:`resolve_policy_name` with the ways to use it. Workers then load safetensors.
+    """
+    from transfusor_agents.convert_policy import ConvertOptions, convert
+    from transfusor_agents.policy_io import is_sb3_zip
+
+    if not options.trust_pickle or isinstance(policies, (str, Path)):
+        yield policies
+        return
+    with tempfile.TemporaryDirectory(prefix="transfusor-zip-") as folder:
+        converted = []
+        for policy in policies:
+            if is_sb3_zip(policy):
+                out = Path(folder) / str(len(converted)) / Path(policy).stem
+                given = ConvertOptions(model=Path(policy), out=out, env_config=options.env_overrides)
+                policy = convert(given)
+            converted.append(policy)
+        yield converted
+
+
+def _stress_test(policies: Sequence[str | Path], options: StressTestOptions) -> dict:
     resolved = policy_names(policies)
     _check_total(options, len(resolved))
     # The grid's naturalistic estimate weighs every label: a grid over a subset of labels has none.
@@ -765,6 +795,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_naturalistic_options(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     parser.add_argument("--json", action="store_true", help="print the JSON document on stdout")
+    parser.add_argument(
+        "--trust-pickle",
+        action="store_true",
+        help="accept SB3 .zip policies given to --policy: unpickling runs code from the file, only for "
+        "files you trust (or convert once: transfusor convert-policy)",
+    )
     return parser
 
 
@@ -795,7 +831,7 @@ def _run(args: argparse.Namespace) -> int:
         gaps=args.gaps, relative_speeds=args.relative_speeds, labels=args.labels, video=args.video,
         progress=not args.no_progress, backend=args.backend, address=args.address,
         plain_episodes=args.plain_episodes, budget=args.budget, method=args.method, exposure=args.exposure,
-        export_failures=args.export_failures, engine=args.engine,
+        export_failures=args.export_failures, engine=args.engine, trust_pickle=args.trust_pickle,
     )  # fmt: skip
     document = stress_test(args.policy, options=options)
     if args.json:

@@ -85,3 +85,17 @@ def test_a_file_that_is_not_an_sb3_zip_is_named(tmp_path, capsys):
     fake.write_bytes(b"not a zip")
     assert convert_main([str(fake), "--out", str(tmp_path / "p")]) == 2
     assert f"{fake} is not a model saved by SB3's model.save" in capsys.readouterr().err
+
+
+def test_the_stress_test_runs_a_trusted_zip_as_its_converted_folder(sb3_zip, tmp_path, capsys):
+    from transfusor_agents.stress_test import stress_test
+
+    cell = {"gaps": [10.0], "relative_speeds": [-5.0], "labels": ["car-left-over"], "episodes": 1}
+    with pytest.raises(ValueError, match="--trust-pickle"):
+        stress_test([str(sb3_zip)], out=None, workers=1, progress=False, **cell)
+    folder = tmp_path / "model"  # the name the stress test gives the zip
+    assert convert_main([str(sb3_zip), "--env", BENCHMARK, "--out", str(folder)]) == 0
+    from_folder = stress_test([str(folder)], out=None, workers=1, progress=False, **cell)
+    from_zip = stress_test([str(sb3_zip)], out=None, workers=1, progress=False, trust_pickle=True, **cell)
+    assert list(from_zip["policies"]) == ["model"]
+    assert from_zip["policies"]["model"] == from_folder["policies"]["model"]
