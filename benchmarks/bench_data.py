@@ -2,9 +2,9 @@
 
 Each stage runs as its own `transfusor` command (as a user would run it), so its peak resident
 memory is measured on its own. Prints one JSON document, then the fixed- and dynamic-window
-Table 1 beside the paper's (../shared/reference/highd_table1.json when present).
+Table 1, beside the paper's with --reference (its Table 1 of real highD as JSON).
 
-Usage: python benchmarks/bench_data.py [--out DIR] [--recordings 60] [--seed 0]
+Usage: python benchmarks/bench_data.py [--out DIR] [--recordings 60] [--seed 0] [--reference TABLE1.json]
 Targets: at most 5 minutes and 2 GB of memory on 2 cores.
 """
 
@@ -22,7 +22,6 @@ from pathlib import Path
 from transfusor_env.data.dataset import LaneChangeDataset
 from transfusor_env.data.labelling import format_table1
 
-REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "highd_table1.json"
 TOLERANCE = {"count": 0.10, "mean": 0.10, "std": 0.25, "share_points": 0.03}
 
 
@@ -63,6 +62,10 @@ def main() -> int:
     parser.add_argument("--out", default=None, help="work folder (default: a temporary one)")
     parser.add_argument("--recordings", type=int, default=60)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--reference", type=Path, default=None,
+        help="the paper's Table 1 as JSON (fixed_window / dynamic_window rows), printed beside",
+    )  # fmt: skip
     args = parser.parse_args()
     work = Path(args.out or tempfile.mkdtemp(prefix="transfusor-bench-"))
     highd, fixed, dynamic = work / "highd", work / "fixed.npz", work / "dynamic.npz"
@@ -108,14 +111,14 @@ def main() -> int:
         "fixed_rows": fixed_data.table1(),
         "dynamic_rows": dynamic_data.table1(),
     }
-    if REFERENCE.is_file():
-        reference = json.loads(REFERENCE.read_text())
+    reference = json.loads(args.reference.read_text()) if args.reference else None
+    if reference:
         report["fixed_vs_paper"] = compare(report["fixed_rows"], reference["fixed_window"]["rows"])
         report["fixed_within_tolerance"] = all(all(r["ok"].values()) for r in report["fixed_vs_paper"])
     print(json.dumps(report, indent=2))
     print(format_table1(report["fixed_rows"], "synthetic corpus, fixed window"), file=sys.stderr)
     print(format_table1(report["dynamic_rows"], "synthetic corpus, dynamic window"), file=sys.stderr)
-    if REFERENCE.is_file():
+    if reference:
         print(
             format_table1(reference["fixed_window"]["rows"], "paper (real highD), fixed window"),
             file=sys.stderr,

@@ -14,7 +14,7 @@ left-skewed (15.7 % less, 13.8 % over), needed a start with short, widely spread
 (median 4 s, log sigma 0.5), where the window saturates for quick changes and only slow ones
 reach the lower tail.
 
-Usage: python scripts/fit_synthetic_profiles.py [--n 8000] [--table ../shared/reference/highd_table1.json]
+Usage: python scripts/fit_synthetic_profiles.py [--n 8000] --table TABLE1.json
 """
 
 from __future__ import annotations
@@ -102,7 +102,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=8000, help="simulated lane changes per evaluation")
     parser.add_argument(
-        "--table", default=str(Path(__file__).resolve().parents[2] / "shared/reference/highd_table1.json")
+        "--table", required=True,
+        help="the paper's Table 1 of real highD as JSON (fixed_window.rows: per vehicle type and direction)",
     )
     parser.add_argument("--only", default=None, help="fit one row, e.g. truck-left")
     args = parser.parse_args()
