@@ -118,6 +118,8 @@ def record_samples(work: Path) -> dict:
         for sampler in SAMPLERS if checkpoint != "cvae" else (None,):
             out = work / f"sample_{checkpoint}_{sampler}.npz"
             chosen = ["--sampler", sampler] if sampler else []
+            # dpmsolver++ takes fewer steps than the schedule has (transfusor_paper: 100 of 100).
+            chosen += ["--steps", "20"] if sampler == "dpmsolver++" else []
             transfusor("sample", "--checkpoint", checkpoint, "--label", "car-left-over", "--n", "6",
                        *chosen, "--seed", "5", *speed, "--out", str(out))  # fmt: skip
             samples[f"{checkpoint}/{sampler}"] = npz_digests(out)
