@@ -5,7 +5,7 @@ reference), then ``--repetitions`` independent adaptive (cross-entropy importanc
 of ``--budget`` episodes each, seeds apart. Reports per policy the crude estimate with its Wilson
 interval, in how many repetitions the adaptive 95 % interval covers the crude estimate, the
 adaptive estimates' mean, their relative half-widths and acceleration factors (median), and the
-wall time of each. Prints one JSON document (and writes it to --out).
+wall time of each. Prints one JSON document (and writes it to --out, its tables beside it as .md).
 
 Usage: python benchmarks/bench_accelerated.py [--policy P ...] [--budget N] [--crude-budget M]
        [--repetitions R] [--workers W] [--engine episode|batched] [--exposure FILE] [--out FILE] [--quick]
@@ -172,6 +172,35 @@ def suite(policy: str, budget: int, workers: int, engine: str, exposure_path: st
     }  # fmt: skip
 
 
+def markdown(document: dict) -> str:
+    """The document's figures as markdown tables, the command and the machine's load above them."""
+    load = document["machine"]["load_average_1_5_15_min"]
+    lines = [f"`{document['command']}` (engine {document['engine']}; {document['machine']['cpus']} CPUs, "
+             f"load average {load['before'][0]:.1f} before, {load['after'][0]:.1f} after)", ""]  # fmt: skip
+    if document["policies"]:
+        lines += ["| policy | crude (Wilson 95 %) | adaptive mean | median relative half-width | "
+                  "median acceleration factor | covered | median wall s |", "|---|---|---|---|---|---|---|"]
+        for name, r in document["policies"].items():
+            crude = r["crude"]
+            crude_text = "-" if crude is None else (
+                f"{crude['value']:.3g} [{crude['low']:.3g}, {crude['high']:.3g}] ({crude['episodes']} episodes)")
+            width, factor = _number(r["median_relative_half_width"]), _number(r["median_acceleration_factor"])
+            lines.append(f"| {name} | {crude_text} | {r['mean_adaptive']:.3g} | {width} | {factor} "
+                         f"| {r['covered'] or '-'} | {r['median_wall_s']} |")  # fmt: skip
+    if document.get("suite"):
+        suite_result = document["suite"]
+        lines += ["", f"`{suite_result['command']}`", "", "| figure | value |", "|---|---|"]
+        lines += [f"| {key} | {_number(suite_result[key]) if isinstance(suite_result[key], float) else
+                                suite_result[key]} |" for key in (
+            "suite_wall_s", "replay_and_export_wall_s", "episodes", "acceleration_factor", "failures_listed",
+            "failures_replayed_to_the_same_crash", "failures_exported_clean", "checker")]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def _number(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3g}"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", action="append", default=None,
@@ -230,6 +259,7 @@ def main(argv: list[str] | None = None) -> int:
     print(text)
     if args.out:
         Path(args.out).write_text(text + "\n")
+        Path(args.out).with_suffix(".md").write_text(markdown(document))
     return 0
 
 
