@@ -183,15 +183,14 @@ def markdown(document: dict) -> str:
         for name, r in document["policies"].items():
             crude = r["crude"]
             crude_text = "-" if crude is None else (
-                f"{crude['value']:.3g} [{crude['low']:.3g}, {crude['high']:.3g}] ({crude['episodes']} episodes)")
+                f"{crude['value']:.3g} [{crude['low']:.3g}, {crude['high']:.3g}] ({crude['episodes']} ep.)")
             width, factor = _number(r["median_relative_half_width"]), _number(r["median_acceleration_factor"])
             lines.append(f"| {name} | {crude_text} | {r['mean_adaptive']:.3g} | {width} | {factor} "
                          f"| {r['covered'] or '-'} | {r['median_wall_s']} |")  # fmt: skip
     if document.get("suite"):
         suite_result = document["suite"]
         lines += ["", f"`{suite_result['command']}`", "", "| figure | value |", "|---|---|"]
-        lines += [f"| {key} | {_number(suite_result[key]) if isinstance(suite_result[key], float) else
-                                suite_result[key]} |" for key in (
+        lines += [f"| {key} | {_cell(suite_result[key])} |" for key in (
             "suite_wall_s", "replay_and_export_wall_s", "episodes", "acceleration_factor", "failures_listed",
             "failures_replayed_to_the_same_crash", "failures_exported_clean", "checker")]  # fmt: skip
     return "\n".join(lines) + "\n"
@@ -199,6 +198,10 @@ def markdown(document: dict) -> str:
 
 def _number(value: float | None) -> str:
     return "-" if value is None else f"{value:.3g}"
+
+
+def _cell(value: object) -> str:
+    return _number(value) if isinstance(value, float) else str(value)
 
 
 def main(argv: list[str] | None = None) -> int:
