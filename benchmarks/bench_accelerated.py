@@ -21,7 +21,8 @@ upper bounds.
 ``--suite-policy P`` also runs the stress test's naturalistic suite for P (``python -m
 agents.stress_test --suite naturalistic --engine E --budget N``) and times it, then replays each
 failure it lists on TransfusorCutIn-v0 (its ``cut_in_scenario`` and seed alone, the per-episode
-engine), counts those that crash again with the same minimum gap, writes each as OpenSCENARIO +
+engine), counts those that crash again and those that do with the same minimum gap (to 1e-6: the
+batched engine's parity is to a tolerance, not bit for bit), writes each as OpenSCENARIO +
 OpenDRIVE and checks both against the ASAM schemas and the .xosc with the ASAM quality checker
 (where ``asam-qc-openscenarioxml`` is installed); the replay and export are timed apart.
 
@@ -143,7 +144,7 @@ def suite(policy: str, budget: int, workers: int, engine: str, exposure_path: st
     failures = natural["failures"]
     checker = importlib.util.find_spec("qc_openscenario") is not None
     started = time.perf_counter()
-    replayed, exported_clean, problems = 0, 0, []
+    crashed_again, replayed, exported_clean, problems = 0, 0, 0, []
     for k, failure in enumerate(failures):
         recording = record_cut_in(
             failure["cut_in_scenario"], failure["seed"], make_actor=lambda env: make_actor(policy, env)
@@ -151,6 +152,7 @@ def suite(policy: str, budget: int, workers: int, engine: str, exposure_path: st
         cut_in = recording.metadata["cut_in"]
         crashed = bool(cut_in.get("collided_with_cutter") or cut_in.get("collided_with_other"))
         same = crashed and np.isclose(cut_in["min_gap"], failure["min_gap"], rtol=1e-6, atol=1e-6)
+        crashed_again += crashed
         replayed += bool(same)
         path = write_openscenario(recording, out / "openscenario", f"failure_{k:03d}")
         issues = schema_errors(path) + schema_errors(path.with_suffix(".xodr"))
@@ -166,7 +168,8 @@ def suite(policy: str, budget: int, workers: int, engine: str, exposure_path: st
         "replay_and_export_wall_s": round(time.perf_counter() - started, 1),
         "crash_probability_per_cut_in": natural["crash_probability_per_cut_in"],
         "acceleration_factor": natural["acceleration_factor"], "episodes": natural["episodes"],
-        "failures_listed": len(failures), "failures_replayed_to_the_same_crash": replayed,
+        "failures_listed": len(failures), "failures_crashed_again": crashed_again,
+        "failures_replayed_to_the_same_crash": replayed,
         "failures_exported_clean": exported_clean, "checker": "schemas + asam-qc-openscenarioxml"
         if checker else "schemas", "problems": problems,
     }  # fmt: skip
@@ -192,7 +195,8 @@ def markdown(document: dict) -> str:
         lines += ["", f"`{suite_result['command']}`", "", "| figure | value |", "|---|---|"]
         lines += [f"| {key} | {_cell(suite_result[key])} |" for key in (
             "suite_wall_s", "replay_and_export_wall_s", "episodes", "acceleration_factor", "failures_listed",
-            "failures_replayed_to_the_same_crash", "failures_exported_clean", "checker")]  # fmt: skip
+            "failures_crashed_again", "failures_replayed_to_the_same_crash", "failures_exported_clean",
+            "checker") if key in suite_result]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
