@@ -110,3 +110,23 @@ def write_tiny_recording(folder: Path, recording_id: int = 1) -> Path:
         vehicle_track(4, logistic_lane_change(300, 150, -4.0), 2, 23.0, length=12.0, first_frame=40),
     ]
     return write_test_recording(folder, tracks, recording_id=recording_id, classes={4: "Truck"})
+
+
+def cut_in_pairs_recording(folder: Path, pairs: int = 5, frames: int = 300) -> Path:
+    """Recording 01 of ``pairs`` cut-ins one after the other (600 frames apart): a car changes left in
+    front of a follower 30 + 10 i m behind it, closing at i m/s.
+
+    :param folder: where the recording's three files are written
+    :param pairs: cut-ins
+    :param frames: frames of each vehicle, its lane change crossing at frame 150
+    """
+    tracks = []
+    for i in range(pairs):
+        first = 1 + 600 * i
+        changer = vehicle_track(
+            2 * i + 1, logistic_lane_change(frames, 150, 4.0, 4.0), UPPER, 10.5, speed=25.0, first_frame=first
+        )
+        follower = vehicle_track(2 * i + 2, np.zeros(frames), UPPER, 14.5, speed=25.0 + i, first_frame=first)
+        follower["x"] += 30.0 + 10 * i
+        tracks += [changer, follower]
+    return write_test_recording(folder, tracks)

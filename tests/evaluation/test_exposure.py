@@ -1,4 +1,4 @@
-"""Naturalistic cut-in exposure: cut-ins found in recordings, the fitted density, its files and CLI."""
+"""Naturalistic cut-in exposure: the fitted density, its files and CLI."""
 
 from __future__ import annotations
 
@@ -10,11 +10,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from highd_builders import UPPER, logistic_lane_change, vehicle_track, write_test_recording
+from highd_builders import (
+    cut_in_pairs_recording,
+)
 
-from transfusor_env.data.cut_ins import CutInEvents, find_cut_ins, lateral_onset_index
-from transfusor_env.data.extract import extract_lane_changes
-from transfusor_env.envs.cut_in import CUT_IN_SCENARIO_DEFAULTS, from_lateral_onset, merge_cut_in_scenario
+from transfusor_env.envs.cut_in import CUT_IN_SCENARIO_DEFAULTS, merge_cut_in_scenario
 from transfusor_env.evaluation.exposure import (
     CUTTER_SPEED_RANGE,
     SCENARIO_LIMITS,
@@ -22,109 +22,10 @@ from transfusor_env.evaluation.exposure import (
     fit_exposure,
 )
 
-FRAMES = 300
-
-
-def _recording(folder: Path, with_follower: bool = True) -> Path:
-    """Vehicle 1 (car, 25 m/s) changes left into the lane of vehicle 2 (30 m/s, 40 m further back
-    at the first frame); vehicle 3 drives ahead in the target lane, vehicle 4 behind vehicle 2."""
-    changer = vehicle_track(1, logistic_lane_change(FRAMES, 150, 4.0, duration=4.0), UPPER, 10.5, speed=25.0)
-    tracks = [changer]
-    if with_follower:
-        follower = vehicle_track(2, np.zeros(FRAMES), UPPER, 14.5, speed=30.0)
-        follower["x"] += 40.0  # the upper carriageway drives toward -x: +x is behind
-        farther = vehicle_track(4, np.zeros(FRAMES), UPPER, 14.5, speed=30.0)
-        farther["x"] += 90.0
-        tracks += [follower, farther]
-    ahead = vehicle_track(3, np.zeros(FRAMES), UPPER, 14.5, speed=25.0)
-    ahead["x"] -= 60.0
-    tracks.append(ahead)
-    return write_test_recording(folder, tracks)
-
-
-def _pairs_recording(folder: Path, pairs: int = 5) -> Path:
-    """``pairs`` cut-ins one after the other (600 frames apart): a car changes left in front of a
-    follower 30 + 10 i m behind it, closing at i m/s."""
-    tracks = []
-    for i in range(pairs):
-        first = 1 + 600 * i
-        changer = vehicle_track(
-            2 * i + 1, logistic_lane_change(FRAMES, 150, 4.0, 4.0), UPPER, 10.5, speed=25.0, first_frame=first
-        )
-        follower = vehicle_track(2 * i + 2, np.zeros(FRAMES), UPPER, 14.5, speed=25.0 + i, first_frame=first)
-        follower["x"] += 30.0 + 10 * i
-        tracks += [changer, follower]
-    return write_test_recording(folder, tracks)
-
-
-def test_a_known_cut_in_is_found_with_its_exact_gap_and_speeds(tmp_path):
-    _recording(tmp_path)
-    events = find_cut_ins(tmp_path)
-    assert len(events) == 1
-    assert events.label.tolist() == ["car-left-normal"]
-    assert events.vehicle_id.tolist() == [1] and events.follower_id.tolist() == [2]
-    # The onset is the benchmark's: from_lateral_onset drops the sample's points before it.
-    lane_change = extract_lane_changes(tmp_path)
-    start = 15 - len(from_lateral_onset(lane_change.positions[0], "left"))
-    assert start == lateral_onset_index(lane_change.positions[0], "left") == 1  # 0.4 s after the origin
-    onset = int(lane_change.cbt_frame[0]) - 75 + 10 * start
-    assert events.frame.tolist() == [onset]
-    # Centres 40 m apart at frame 1, closing at 5 m/s; 4.5 m cars.
-    t = (onset - 1) / 25.0
-    assert events.gap[0] == pytest.approx(40.0 - 4.5 - 5.0 * t, abs=0.02)
-    assert events.relative_speed[0] == pytest.approx(-5.0, abs=1e-6)
-    assert events.ego_speed[0] == pytest.approx(30.0, abs=1e-6)
-    # Every vehicle's travel from 3 s after its first frame to 3 s before its last (149 frames).
-    assert events.follower_km == pytest.approx((25 + 30 + 30 + 25) * 149 / 25 / 1000, rel=1e-3)
-    assert events.total_km == pytest.approx((25 + 30 + 30 + 25) * 299 / 25 / 1000, rel=1e-3)
-
-
-def test_a_follower_entering_the_view_after_the_onset_is_traced_back_to_it(tmp_path):
-    tracked = find_cut_ins(_recording(tmp_path / "tracked"))
-    onset, cbt = int(tracked.frame[0]), int(tracked.cbt_frame[0])
-    first = (onset + cbt) // 2  # the follower is first seen between the onset and the CBT
-    changer = vehicle_track(1, logistic_lane_change(FRAMES, 150, 4.0, 4.0), UPPER, 10.5, speed=25.0)
-    follower = vehicle_track(2, np.zeros(FRAMES - first + 1), UPPER, 14.5, speed=30.0, first_frame=first)
-    follower["x"] += 40.0 - 30.0 * (first - 1) / 25.0  # on the same line as in _recording
-    write_test_recording(tmp_path / "late", [changer, follower])
-    late = find_cut_ins(tmp_path / "late")
-    assert late.extrapolated.tolist() == [True] and tracked.extrapolated.tolist() == [False]
-    assert late.frame.tolist() == [onset] and late.follower_id.tolist() == [2]
-    assert late.gap[0] == pytest.approx(tracked.gap[0], abs=0.02)
-    assert late.relative_speed[0] == pytest.approx(-5.0, abs=1e-6)
-
-
-def test_a_lane_change_into_an_empty_lane_is_no_cut_in(tmp_path):
-    _recording(tmp_path, with_follower=False)
-    with pytest.warns(UserWarning, match="no cut-in"):
-        events = find_cut_ins(tmp_path)
-    assert len(events) == 0 and events.skipped["no_follower"] == 1 and events.lane_changes == 1
-
-
-def _events(n: int = 600, seed: int = 0) -> CutInEvents:
-    rng = np.random.default_rng(seed)
-    labels = rng.choice(
-        ["car-left-normal", "car-right-over", "truck-right-normal"], size=n, p=[0.6, 0.37, 0.03]
-    )
-    gap = rng.gamma(2.0, 10.0, n)
-    gap[:5] = -3.0  # beside the follower at the onset: the environment cannot play these
-    return CutInEvents(
-        label=labels,
-        gap=gap,
-        relative_speed=rng.normal(-2.0, 3.0, n),
-        ego_speed=rng.normal(28.0, 4.0, n),
-        recording_id=np.zeros(n),
-        vehicle_id=np.arange(n),
-        follower_id=np.arange(n) + n,
-        frame=np.zeros(n),
-        cbt_frame=np.zeros(n),
-        follower_km=150.0,
-    )
-
 
 @pytest.fixture(scope="module")
-def exposure() -> CutInExposure:
-    return fit_exposure(_events(), 150.0, components=3, seed=0, normaliser_samples=200_000)
+def exposure(cut_in_events) -> CutInExposure:
+    return fit_exposure(cut_in_events(unplayable=5), 150.0, components=3, seed=0, normaliser_samples=200_000)
 
 
 def test_the_fit_counts_shares_and_excludes_what_the_environment_cannot_play(exposure):
@@ -254,19 +155,10 @@ def test_load_refuses_a_file_that_is_not_json(tmp_path):
         CutInExposure.load(path)
 
 
-def test_several_cut_ins_in_a_row(tmp_path):
-    _pairs_recording(tmp_path)
-    events = find_cut_ins(tmp_path)
-    assert events.follower_id.tolist() == [2, 4, 6, 8, 10]
-    np.testing.assert_allclose(events.relative_speed, -np.arange(5.0), atol=1e-6)
-    t = (events.frame - (1 + 600 * np.arange(5))) / 25.0
-    np.testing.assert_allclose(events.gap, 30.0 + 10 * np.arange(5) - 4.5 - np.arange(5) * t, atol=0.02)
-
-
-def test_fit_refuses_bad_inputs():
-    events = _events(100)
+def test_fit_refuses_bad_inputs(cut_in_events):
+    events = cut_in_events(100, unplayable=5)
     with pytest.raises(ValueError, match="at least 4"):
-        fit_exposure(_events(8), 1.0, components=2, seed=0)  # 3 with a gap >= 0
+        fit_exposure(cut_in_events(8, unplayable=5), 1.0, components=2, seed=0)  # 3 with a gap >= 0
     with pytest.raises(ValueError, match="events must be CutInEvents"):
         fit_exposure({"gap": []}, 1.0, components=2, seed=0)
     with pytest.raises(ValueError, match="follower_km"):
@@ -308,7 +200,7 @@ def test_the_shipped_exposure_loads_and_its_draws_are_playable():
 
 
 def test_cli_writes_an_exposure_from_a_highd_folder(tmp_path):
-    _pairs_recording(tmp_path / "highd")
+    cut_in_pairs_recording(tmp_path / "highd")
     out = tmp_path / "exposure.json"
     done = subprocess.run(
         [sys.executable, "-m", "transfusor_env.cli", "exposure", "--highd", str(tmp_path / "highd"),

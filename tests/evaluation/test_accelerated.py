@@ -21,31 +21,9 @@ from transfusor_env.evaluation.exposure import CutInExposure, fit_exposure
 LABELS = ["car-left-normal", "car-right-over", "truck-right-normal"]
 
 
-def _exposure(n: int = 600, seed: int = 0) -> CutInExposure:
-    rng = np.random.default_rng(seed)
-    return fit_exposure(
-        CutInEvents(
-            label=rng.choice(LABELS, size=n, p=[0.6, 0.37, 0.03]),
-            gap=rng.gamma(2.0, 10.0, n),
-            relative_speed=rng.normal(-2.0, 3.0, n),
-            ego_speed=rng.normal(28.0, 4.0, n),
-            recording_id=np.zeros(n),
-            vehicle_id=np.arange(n),
-            follower_id=np.arange(n) + n,
-            frame=np.zeros(n),
-            cbt_frame=np.zeros(n),
-            follower_km=150.0,
-        ),
-        150.0,
-        components=1,
-        seed=0,
-        normaliser_samples=100_000,
-    )
-
-
 @pytest.fixture(scope="module")
-def exposure() -> CutInExposure:
-    return _exposure()
+def exposure(cut_in_events) -> CutInExposure:
+    return fit_exposure(cut_in_events(), 150.0, components=1, seed=0, normaliser_samples=100_000)
 
 
 def _crashes(x: np.ndarray, gap: float, speed: float) -> np.ndarray:

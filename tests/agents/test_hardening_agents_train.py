@@ -21,6 +21,8 @@ import pytest
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
+from tiny_models import AGENTS_TRAIN_ENV as ENV
+from tiny_models import agents_train_argv as argv
 
 from transfusor_agents import policy_io
 from transfusor_agents import resume as resume_module
@@ -33,24 +35,14 @@ from transfusor_agents.train import (
     STATE_JSON,
     STATE_WEIGHTS,
     TRAINING_EPISODES,
+    parse_policy_kwargs,
 )
 from transfusor_agents.train_egos import SETUPS
 from transfusor_agents.train_egos import main as train_egos_main
 from transfusor_agents.train_options import TrainOptions
 from transfusor_env.files import run_folder_lock
 
-ROOT = Path(__file__).resolve().parents[1]
-ENV = "highway-fast-v0"
-# The issue's RUN: python -m agents.train --env highway-fast-v0 --timesteps 30 --eval-freq 30
-# --eval-episodes 1 --checkpoint-freq 10 --out RUN (plus no progress bar, no TensorBoard).
-TINY = ["--eval-freq", "30", "--eval-episodes", "1", "--checkpoint-freq", "10", "--no-progress",
-        "--no-tensorboard"]  # fmt: skip
-
-
-def argv(out: Path, *extra: str, timesteps: int = 30, env: str = ENV) -> list[str]:
-    return ["--env", env, "--timesteps", str(timesteps), *TINY, "--out", str(out), *extra]
-
-
+ROOT = Path(__file__).resolve().parents[2]
 def run_module(module: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
     """``python -m module args`` as a user runs it, from a folder outside the checkout."""
     environment = {
@@ -487,9 +479,9 @@ def test_weights_files_keep_the_users_umask(finished_run):
 
 
 def test_a_kill_before_the_final_policy_leaves_a_run_resume_finishes(run, monkeypatch):
-    """Issue 26 (kill window found by tests/test_kill_resume.py): the periodic resume state is not
-    written at the run's last step, so a kill before the final policy write leaves a state short of
-    the target and the same ``--resume`` finishes the run instead of refusing it."""
+    """Issue 26 (kill window found by tests/agents/test_agents_train_kill.py): the periodic resume
+    state is not written at the run's last step, so a kill before the final policy write leaves a state
+    short of the target and the same ``--resume`` finishes the run instead of refusing it."""
 
     def killed(*args, **kwargs):
         raise KeyboardInterrupt  # stands for SIGKILL just before the final policy is written
@@ -503,3 +495,18 @@ def test_a_kill_before_the_final_policy_leaves_a_run_resume_finishes(run, monkey
     assert state["num_timesteps"] < 40
     assert agents_train.main(longer) == 0
     assert json.loads((run / "policy.json").read_text())["training"]["timesteps"] == 40
+
+
+def test_policy_kwargs_are_parsed_not_evaluated():
+    assert parse_policy_kwargs("dict(net_arch=dict(pi=[256, 256], vf=[256, 256]))") == {
+        "net_arch": {"pi": [256, 256], "vf": [256, 256]}
+    }
+    assert parse_policy_kwargs("dict(net_arch=[64, 64])") == {"net_arch": [64, 64]}
+    for escape in (
+        "dict(x=().__class__.__base__.__subclasses__())",
+        "dict(x=[c for c in ().__class__.__base__.__subclasses__()])",
+        "dict(**{'a': 1})",
+        "dict(x=__import__('os').getcwd())",
+    ):
+        with pytest.raises(ValueError, match="policy_kwargs"):
+            parse_policy_kwargs(escape)

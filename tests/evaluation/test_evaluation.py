@@ -7,7 +7,6 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-import torch
 from tiny_models import TINY, TINY_CVAE
 
 from transfusor_env.cli import main
@@ -71,15 +70,6 @@ def tiny_dataset(n: int = 240, seed: int = 0) -> LaneChangeDataset:
         cbt_frame=np.full(n, 100),
         duration=np.full(n, 6.0),
     )
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    # Tiny models on a busy 2-core machine: thread hand-offs cost 50x the arithmetic.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")

@@ -23,17 +23,10 @@ from transfusor_env.data.highd import read_recording
 from transfusor_env.data.synthetic import generate
 
 
-@pytest.fixture(scope="module")
-def pristine(tmp_path_factory) -> Path:
-    folder = tmp_path_factory.mktemp("pristine")
-    write_tiny_recording(folder)
-    return folder
-
-
 @pytest.fixture
-def recording(pristine, tmp_path) -> Path:
+def recording(tiny_recording, tmp_path) -> Path:
     """A fresh copy of the tiny recording to corrupt."""
-    for path in pristine.iterdir():
+    for path in tiny_recording.iterdir():
         shutil.copy(path, tmp_path / path.name)
     return tmp_path
 
@@ -141,15 +134,15 @@ def test_recording_id_must_match_the_file_name(recording):
         read_recording(recording / "01_tracks.csv")
 
 
-def test_truncated_dataset_is_a_value_error_naming_the_file(pristine, tmp_path):
-    path = extract_lane_changes(pristine).save(tmp_path / "lane_changes.npz")
+def test_truncated_dataset_is_a_value_error_naming_the_file(tiny_recording, tmp_path):
+    path = extract_lane_changes(tiny_recording).save(tmp_path / "lane_changes.npz")
     path.write_bytes(path.read_bytes()[:300])
     with pytest.raises(ValueError, match=r"lane_changes.npz is not a \(complete\) lane-change dataset"):
         LaneChangeDataset.load(path)
 
 
-def test_interrupted_save_keeps_the_previous_dataset(pristine, tmp_path, monkeypatch):
-    dataset = extract_lane_changes(pristine)
+def test_interrupted_save_keeps_the_previous_dataset(tiny_recording, tmp_path, monkeypatch):
+    dataset = extract_lane_changes(tiny_recording)
     path = dataset.save(tmp_path / "lane_changes.npz")
     before = path.read_bytes()
 
@@ -239,8 +232,8 @@ def test_synth_refuses_a_folder_that_holds_recordings(recording, capsys):
     assert sorted(recording.iterdir()) == before
 
 
-def test_atomically_written_files_get_ordinary_permissions(pristine, tmp_path):
-    path = extract_lane_changes(pristine).save(tmp_path / "lane_changes.npz")
+def test_atomically_written_files_get_ordinary_permissions(tiny_recording, tmp_path):
+    path = extract_lane_changes(tiny_recording).save(tmp_path / "lane_changes.npz")
     umask = os.umask(0)
     os.umask(umask)
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask  # not tempfile's private 0600
@@ -252,9 +245,9 @@ def test_extract_writes_nothing_when_its_split_fails(recording, tmp_path, capsys
     assert "needs at least 2 recordings" in capsys.readouterr().err and not out.exists()
 
 
-def test_synth_overwrite_replaces_the_old_recordings_only(recording, pristine, monkeypatch):
+def test_synth_overwrite_replaces_the_old_recordings_only(recording, tiny_recording, monkeypatch):
     kinds = ("tracks", "tracksMeta", "recordingMeta")
-    frames = tuple(pd.read_csv(pristine / f"01_{kind}.csv") for kind in kinds)
+    frames = tuple(pd.read_csv(tiny_recording / f"01_{kind}.csv") for kind in kinds)
     monkeypatch.setattr(generate, "generate_recording", lambda *args: frames)  # the slow part, stubbed
     for path in recording.glob("01_*.csv"):
         path.rename(recording / path.name.replace("01_", "07_"))  # an old recording 07
