@@ -12,7 +12,7 @@ Usage: python benchmarks/bench_accelerated.py [--policy P ...] [--budget N] [--c
        [--suite-policy P [--suite-budget N] [--suite-only]]
 
 The episodes run on the stress test's pool, on the batched engine by default (``--engine``, the
-stress test's; tests/test_accelerated.py checks that both engines give the same outcomes for the
+stress test's; tests/evaluation/test_accelerated.py checks that both engines give the same outcomes for the
 same draws). ``--crude-budget 0`` skips the crude reference (the acceleration factor needs none:
 it is crude Monte Carlo's episodes for the same relative half-width by the binomial formula). The
 machine's load average is recorded beside the figures: on a shared machine the wall times are

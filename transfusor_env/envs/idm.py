@@ -5,7 +5,7 @@
 scalar (about 10 us each, eight a vehicle a step) becomes ``min``/``max``, and the bicycle
 model's cos/sin come from ``math`` (glibc's, which numpy's float64 cos/sin also use). Functions
 whose numpy versions round differently from ``math`` here (arcsin, arctan, tan, power, dot) stay
-numpy calls. The parity test (tests/test_core.py) drives it against highway-env step by step.
+numpy calls. The parity test (tests/envs/test_core.py) drives it against highway-env step by step.
 """
 
 from __future__ import annotations

@@ -99,7 +99,7 @@ LABEL_FLOOR = 0.1  # share of pi spread evenly over the labels: a label CE saw f
 # failure region's spread (a few dozen elites, uneven weights), and a proposal thinner than the
 # region leaves part of it to the defensive component, whose rare hits make the estimate skewed
 # (intervals that undercover). Wider costs a little efficiency, thinner costs coverage: on a
-# synthetic failure region (tests/test_accelerated.py) 2 covered the truth in 7 of 10 runs, 4 in 7
+# synthetic failure region (tests/evaluation/test_accelerated.py) 2 covered the truth in 7 of 10 runs, 4 in 7
 # and 9 of 10, 9 in 9 and 9 of 10 at about the same acceleration.
 COVARIANCE_INFLATION = 9.0
 # Added to each fitted covariance (m, m/s, m/s): elites that nearly coincide (one crash corner)

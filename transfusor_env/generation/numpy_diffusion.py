@@ -177,7 +177,7 @@ class NumpyDiffusion:
         terms = self.guided_terms(class_index, speed, guidance)
         denoised_before = None
         # A deliberate twin of Diffusion.sample's torch loop (diffusion.py), for a run time without torch:
-        # change both together; tests/test_numpy_runtime.py checks every step agrees.
+        # change both together; tests/generation/test_numpy_runtime.py checks every step agrees.
         for i, t in enumerate(plan.timesteps):
             noise = self.guided_noise(x, terms + self.step_terms(t), guidance)
             x, denoised_before = plan.update(

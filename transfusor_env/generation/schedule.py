@@ -28,7 +28,7 @@ decided (the model sees the nearest integer timestep, the solver the exact level
 
 The coefficients are a few dozen floats; they reproduce diffusers' DDPMScheduler,
 DDIMScheduler (``timestep_spacing="trailing"``) and DPMSolverMultistepScheduler on the same
-noise (tests/test_schedule.py compares them; ``"sde-dpmsolver++"`` is diffusers'
+noise (tests/generation/test_schedule.py compares them; ``"sde-dpmsolver++"`` is diffusers'
 ``algorithm_type="sde-dpmsolver++"``, ``"karras"`` its ``use_karras_sigmas=True``), without
 importing diffusers at run time.
 
