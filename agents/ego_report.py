@@ -22,13 +22,14 @@ import importlib
 import json
 import re
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from transfusor_agents.command_line import UsageError, run_command
 from transfusor_agents.stress_report import format_interval
+from transfusor_env.evaluation.results import Target
 from transfusor_env.files import atomic_savefig
 from transfusor_env.limits import MAX_REPORT_BIN_STEPS
 
@@ -51,15 +52,6 @@ class Run:
     @property
     def name(self) -> str:
         return self.folder.name
-
-
-@dataclass(frozen=True)
-class Target:
-    """One target, its measured values and whether it is met."""
-
-    name: str
-    measured: str
-    met: bool
 
 
 def find_runs(runs: Path) -> list[Run]:
@@ -267,7 +259,7 @@ def best_seeds(runs: list[Run], policies: dict) -> dict[str, tuple[Run, str]]:
 
 def targets_table(targets: list[Target]) -> str:
     lines = ["| target | measured | |", "|---|---|---|"]
-    lines += [f"| {t.name} | {t.measured} | {'met' if t.met else 'missed'} |" for t in targets]
+    lines += [f"| {t.target} | {t.value} | {'met' if t.met else 'missed'} |" for t in targets]
     return "\n".join(lines)
 
 
@@ -330,7 +322,7 @@ def _run(args: argparse.Namespace) -> int:
     except KeyError as error:  # a document of another suite: the targets need --suite all's results
         raise ValueError(f"a stress-test document lacks {error}: run agents.stress_test --suite all over the "
                          "runs and idm") from None  # fmt: skip
-    print(json.dumps([asdict(t) for t in targets], indent=2) if args.json else report)
+    print(json.dumps([t.to_dict() for t in targets], indent=2) if args.json else report)
     return 0
 
 

@@ -134,7 +134,7 @@ def test_ego_report_reads_the_runs_and_the_stress_test(work, local_stress_test):
     result = python_m("transfusor_agents.ego_report", *args, "--json", cwd=work)
     assert_ok(result)
     targets = json.loads(result.stdout)
-    assert targets and all(set(target) == {"name", "measured", "met"} for target in targets)
+    assert targets and all(set(target) == {"target", "value", "met"} for target in targets)
 
 
 def test_ego_report_bad_argument_exits_2(work):

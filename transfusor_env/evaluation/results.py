@@ -344,15 +344,15 @@ class CeilingResult:
 
 @dataclass(frozen=True)
 class Target:
-    """One of the project's quality targets, and whether it is met.
+    """One of the project's quality targets, and whether it is met (evaluation and ego_report alike).
 
     :param target: what is required, in words
-    :param value: what was measured
+    :param value: what was measured: a number, or in words where it is several (intervals, speeds)
     :param met: whether it is met
     """
 
     target: str
-    value: float
+    value: float | str
     met: bool
 
     def to_dict(self) -> dict:
