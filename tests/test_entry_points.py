@@ -110,7 +110,7 @@ def test_stress_test_with_ray_gives_the_local_backends_document(work, local_stre
 @pytest.mark.parametrize(
     "args, message",
     [
-        # Two of them; tests/test_hardening_stress_test.py has the rest, in-process.
+        # Two of them; tests/agents/test_hardening_stress_test.py has the rest, in-process.
         (["--workers", "-1"], "workers (--workers) must be an int in 1.."),
         (["--out", "runs/highway_seed0/policy.json"], "is a file, not a folder"),
     ],
