@@ -101,6 +101,8 @@ def run(
                     "episodes": estimate.episodes, "relative_half_width": estimate.relative_half_width,
                     "acceleration_factor": acceleration_factor(estimate),
                     "effective_sample_size": estimate.effective_sample_size, "crashes": estimate.crashes,
+                    "max_weight": estimate.max_weight,
+                    "defensive_share_of_estimate": estimate.defensive_share_of_estimate,
                     "wall_s": round(time.perf_counter() - started, 1),
                 })  # fmt: skip
             covered = sum(r["low"] <= crude.value <= r["high"] for r in runs) if crude else None
