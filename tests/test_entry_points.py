@@ -82,6 +82,7 @@ def local_stress_test(work) -> dict:
 # --- python -m agents.stress_test ----------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_stress_test_writes_its_documented_outputs(work, local_stress_test):
     out = work / "stress_local"
     assert list(local_stress_test["policies"]) == ["highway_seed0", "transfusor_seed0", "idm"]
@@ -93,6 +94,7 @@ def test_stress_test_writes_its_documented_outputs(work, local_stress_test):
         assert cell["episodes"] == 1 and document["plain"]["episodes"] == 1
 
 
+@pytest.mark.slow
 def test_stress_test_with_ray_gives_the_local_backends_document(work, local_stress_test):
     # CI sets TRANSFUSOR_REQUIRE_RAY=1: there a missing extra fails instead of skipping.
     if os.environ.get("TRANSFUSOR_REQUIRE_RAY") != "1":
@@ -107,6 +109,7 @@ def test_stress_test_with_ray_gives_the_local_backends_document(work, local_stre
     assert json.loads((work / "stress_ray" / "stress_test.json").read_text()) == document
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "args, message",
     [
@@ -125,6 +128,7 @@ def test_stress_test_bad_argument_exits_2(work, args, message):
 # --- python -m agents.ego_report -----------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_ego_report_reads_the_runs_and_the_stress_test(work, local_stress_test):
     args = ["--runs", "runs", "--stress-test", "stress_local/stress_test.json", "--out", "report"]
     result = python_m("transfusor_agents.ego_report", *args, cwd=work)
@@ -137,6 +141,7 @@ def test_ego_report_reads_the_runs_and_the_stress_test(work, local_stress_test):
     assert targets and all(set(target) == {"target", "value", "met"} for target in targets)
 
 
+@pytest.mark.slow
 def test_ego_report_bad_argument_exits_2(work):
     result = python_m("transfusor_agents.ego_report", "--runs", "runs", "--stress-test", "runs", cwd=work)
     assert_refused(result, "agents.ego_report", "--stress-test runs: cannot read it as JSON")
@@ -147,6 +152,7 @@ def test_ego_report_bad_argument_exits_2(work):
 # --- the transfusor console command --------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_transfusor_synth_extract_stats(tmp_path):
     assert_ok(transfusor("synth", "--out", "rec", "--recordings", "1", cwd=tmp_path))
     assert sorted(p.name for p in (tmp_path / "rec").iterdir()) == [
@@ -162,6 +168,7 @@ def test_transfusor_synth_extract_stats(tmp_path):
     assert sum(row["count"] for row in rows) == summary["lane_changes"]
 
 
+@pytest.mark.slow
 def test_transfusor_sample_with_the_shipped_checkpoint(tmp_path):
     args = ["--label", "car-left-normal", "--n", "2", "--sampler", "ddim", "--steps", "5", "--out", "s.npz"]
     assert_ok(transfusor("sample", *args, cwd=tmp_path))
@@ -170,6 +177,7 @@ def test_transfusor_sample_with_the_shipped_checkpoint(tmp_path):
     assert positions.shape == (2, 15, 2) and np.isfinite(positions).all()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "args, message",
     [
@@ -194,6 +202,7 @@ def _agent_commands() -> list[tuple[str, str]]:
     return [(command, module) for command, (module, _) in AGENT_COMMANDS.items()]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command, module", _agent_commands())
 def test_transfusor_agent_command_prints_its_modules_help(tmp_path, command, module):
     console = transfusor(command, "--help", cwd=tmp_path)
@@ -211,6 +220,7 @@ def test_transfusor_lists_the_agent_commands(tmp_path):
     assert all(command in result.stdout for command in AGENT_COMMANDS)
 
 
+@pytest.mark.slow
 def test_transfusor_stress_test_gives_python_m_agents_stress_tests_document(tmp_path):
     args = ["--policy", "idm", *ONE_CELL, "--workers", "1", "--no-progress", "--json"]
     console = transfusor("stress-test", *args, "--out", str(tmp_path / "console"), cwd=tmp_path)
@@ -223,12 +233,14 @@ def test_transfusor_stress_test_gives_python_m_agents_stress_tests_document(tmp_
     assert document["policies"]["idm"]["cells"][0]["episodes"] == 1
 
 
+@pytest.mark.slow
 def test_python_m_agents_stress_test_help_from_the_checkout():
     result = python_m("agents.stress_test", "--help", cwd=CHECKOUT)
     assert_ok(result)
     assert result.stdout.startswith("usage: python -m agents.stress_test")
 
 
+@pytest.mark.slow
 def test_transfusor_stress_test_bad_argument_exits_2(tmp_path):
     result = transfusor("stress-test", "--policy", "idm", "--workers", "-1", cwd=tmp_path)
     assert_refused(result, "agents.stress_test", "workers (--workers) must be an int in 1..")

@@ -108,6 +108,7 @@ def test_interrupted_sample_keeps_the_previous_file(tmp_path, monkeypatch, capsy
     assert out.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["samples.npz"]
 
 
+@pytest.mark.slow
 def test_interrupted_figure_keeps_the_previous_image(dataset_file, tmp_path, monkeypatch):
     dataset = LaneChangeDataset.load(dataset_file)
     path = figures.figure4(dataset, tmp_path / "figure4.png", dpi=20)

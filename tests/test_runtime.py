@@ -19,6 +19,7 @@ TRAINING_ONLY = (
 )
 
 
+@pytest.mark.slow
 def test_import_and_env_build_import_nothing_training_needs():
     script = f"""
 import json, sys

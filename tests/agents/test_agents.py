@@ -20,6 +20,7 @@ def tiny_policy(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_dqn_with_two_subprocess_workers_trains_and_saves(tiny_policy):
     config = json.loads((tiny_policy / "policy.json").read_text())
     assert (
@@ -34,6 +35,7 @@ def test_dqn_with_two_subprocess_workers_trains_and_saves(tiny_policy):
     assert model.policy.q_net is not None
 
 
+@pytest.mark.slow
 def test_ppo_with_two_subprocess_workers(tmp_path):
     train(TrainOptions(
         env_id=FAST, out=tmp_path, algo="ppo", timesteps=200, n_envs=2, env_config={"duration": 10},
@@ -42,6 +44,7 @@ def test_ppo_with_two_subprocess_workers(tmp_path):
     assert json.loads((tmp_path / "policy.json").read_text())["algo"] == "ppo"
 
 
+@pytest.mark.slow
 def test_a_trained_policy_folder_runs_in_the_cut_in_benchmark(tiny_policy):
     # Trained with the default DiscreteMetaAction: still Discrete(5) in the benchmark's action space.
     document = stress_test([tiny_policy], suite="cut-in", episodes=1, out=None, workers=1, gaps=[10.0],
@@ -50,6 +53,7 @@ def test_a_trained_policy_folder_runs_in_the_cut_in_benchmark(tiny_policy):
     assert cell["episodes"] == 1 and cell["label"] == "highway-env"
 
 
+@pytest.mark.slow
 def test_clear_errors(tiny_policy, tmp_path):
     assert train_main(["--env", "NoSuchHighway-v0", "--out", str(tmp_path)]) == 2
     with pytest.raises(ValueError, match="unknown env id 'NoSuchHighway-v0'"):
@@ -59,6 +63,7 @@ def test_clear_errors(tiny_policy, tmp_path):
         load_policy(tiny_policy, other_observation)
 
 
+@pytest.mark.slow
 def test_resume_continues_the_counters_buffer_and_curves_of_a_run(tmp_path):
     from transfusor_agents.train import EVALUATIONS, RESUME, STATE_JSON, TRAINING_EPISODES
 
@@ -90,6 +95,7 @@ def test_resume_continues_the_counters_buffer_and_curves_of_a_run(tmp_path):
         train(TrainOptions(timesteps=240, resume=True, **kwargs))
 
 
+@pytest.mark.slow
 def test_every_evaluation_meets_the_same_episodes(tmp_path):
     from transfusor_agents.train import EVALUATIONS
 
@@ -101,6 +107,7 @@ def test_every_evaluation_meets_the_same_episodes(tmp_path):
     assert len(rows) == 3 and rows[0] == rows[1] == rows[2]
 
 
+@pytest.mark.slow
 def test_batched_engine_trains_a_loadable_policy(tmp_path, capsys):
     out = tmp_path / "batched"
     argv = ["--env", "TransfusorCutIn-v0", "--engine", "batched", "--n-envs", "4", "--timesteps", "200",

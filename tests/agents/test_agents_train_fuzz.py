@@ -14,6 +14,8 @@ from tiny_models import agents_train_argv
 
 import transfusor_env  # noqa: F401  (registers the environments)
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def agents_run(tmp_path_factory):

@@ -8,8 +8,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from kill_runs import csv_rows, delays, run, run_killed, timed
 from tiny_models import agents_train_argv
+
+pytestmark = pytest.mark.slow
 
 AGENTS = [sys.executable, "-m", "transfusor_agents.train"]
 

@@ -41,6 +41,7 @@ def greedy_actions(model, observations: np.ndarray) -> list[int]:
     return [int(model.predict(observation, deterministic=True)[0]) for observation in observations]
 
 
+@pytest.mark.slow
 def test_a_converted_sb3_model_acts_as_the_sb3_model(sb3_zip, tmp_path, capsys):
     folder = tmp_path / "my_policy"
     assert convert_main([str(sb3_zip), "--env", BENCHMARK, "--out", str(folder)]) == 0
@@ -57,6 +58,7 @@ def test_a_converted_sb3_model_acts_as_the_sb3_model(sb3_zip, tmp_path, capsys):
     assert np.array_equal(q_original.detach().numpy(), q_converted.detach().numpy())
 
 
+@pytest.mark.slow
 def test_a_zip_is_refused_without_the_opt_in_and_read_with_it(sb3_zip):
     env = gym.make(BENCHMARK)
     with pytest.raises(ValueError) as refused:
@@ -87,6 +89,7 @@ def test_a_file_that_is_not_an_sb3_zip_is_named(tmp_path, capsys):
     assert f"{fake} is not a model saved by SB3's model.save" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_the_stress_test_runs_a_trusted_zip_as_its_converted_folder(sb3_zip, tmp_path, capsys):
     from transfusor_agents.stress_test import stress_test
 

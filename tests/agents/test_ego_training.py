@@ -40,6 +40,7 @@ def test_setups_change_only_the_traffic():
     assert highway_id == "TransfusorHighwayFast-v0" and transfusor == {}  # the mixture's defaults
 
 
+@pytest.mark.slow
 def test_a_run_trains_resumes_and_is_reported(tmp_path, capsys):
     def argv(timesteps):
         return ["--setup", "highway", "--seeds", "0", "--timesteps", str(timesteps), "--jobs", "1",

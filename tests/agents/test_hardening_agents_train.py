@@ -79,6 +79,7 @@ def run(finished_run, tmp_path) -> Path:
 # --- 1: --overwrite validates first, then moves the old run aside whole -----------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "extra, message",
     [
@@ -99,6 +100,7 @@ def test_overwrite_with_a_bad_argument_keeps_the_old_run(run, capsys, extra, mes
     assert not list(run.parent.glob("RUN.replaced-*"))
 
 
+@pytest.mark.slow
 def test_overwrite_with_bad_hyperparameters_keeps_the_old_run(run):
     before = snapshot(run)
     with pytest.raises(ValueError, match=r"dqn.yml with the hyper-parameters given: dqn buffer_size must be"):
@@ -110,6 +112,7 @@ def test_overwrite_with_bad_hyperparameters_keeps_the_old_run(run):
     assert snapshot(run) == before
 
 
+@pytest.mark.slow
 def test_overwrite_moves_the_old_run_aside_whole(run, capsys):
     before = snapshot(run)
     assert agents_train.main(argv(run, "--overwrite", "--seed", "1")) == 0
@@ -126,6 +129,7 @@ def episode_rows(folder: Path) -> list[list[str]]:
     return [line.split(",") for line in (folder / TRAINING_EPISODES).read_text().splitlines()[1:]]
 
 
+@pytest.mark.slow
 def test_a_resumed_run_meets_new_episodes(run):
     first = episode_rows(run)
     # As documented: python -m agents.train ... --resume --timesteps 60 --out RUN
@@ -140,6 +144,7 @@ def test_a_resumed_run_meets_new_episodes(run):
     assert all(row not in [old[1:] for old in first] for row in resumed)
 
 
+@pytest.mark.slow
 def test_a_resumed_model_is_reseeded_past_the_steps_taken(run, monkeypatch):
     seeds = []
     real = agents_train.BaseAlgorithm.set_random_seed
@@ -158,6 +163,7 @@ def test_a_resumed_model_is_reseeded_past_the_steps_taken(run, monkeypatch):
 # --- 9 and 26: weights that are not sane are refused before anything is written -----------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("value", [float("nan"), 1e30])
 def test_resume_from_weights_that_are_not_sane_writes_nothing(run, capsys, value):
     tensors = load_file(run / RESUME / STATE_WEIGHTS)
@@ -172,6 +178,7 @@ def test_resume_from_weights_that_are_not_sane_writes_nothing(run, capsys, value
     assert snapshot(run) == before
 
 
+@pytest.mark.slow
 def test_load_policy_refuses_huge_weights(run):
     state = load_file(run / policy_io.WEIGHTS)
     save_file({k: torch.full_like(v, 1e30) for k, v in state.items()}, run / policy_io.WEIGHTS)
@@ -179,6 +186,7 @@ def test_load_policy_refuses_huge_weights(run):
         policy_io.load_policy(run, gym.make(ENV))
 
 
+@pytest.mark.slow
 def test_a_policy_that_is_not_finite_is_never_saved(finished_run, tmp_path):
     model = policy_io.load_policy(finished_run, gym.make(ENV))
     with torch.no_grad():
@@ -272,6 +280,7 @@ TAMPERING = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", sorted(TAMPERING))
 def test_a_corrupt_resume_file_is_an_error_naming_it(run, capsys, case):
     tamper, message = TAMPERING[case]
@@ -286,6 +295,7 @@ def test_a_corrupt_resume_file_is_an_error_naming_it(run, capsys, case):
 # --- 13: a bad env config with K workers is one clear error from the main process ------------------------
 
 
+@pytest.mark.slow
 def test_n_envs_2_with_a_bad_env_config_is_one_clear_error(tmp_path):
     result = run_module(
         "transfusor_agents.train", "--env", "TransfusorHighwayFast-v0", "--n-envs", "2", "--timesteps", "10",
@@ -300,6 +310,7 @@ def test_n_envs_2_with_a_bad_env_config_is_one_clear_error(tmp_path):
 # --- 14: one writer per run folder; a run named twice is refused -----------------------------------------
 
 
+@pytest.mark.slow
 def test_train_egos_refuses_a_seed_or_setup_named_twice(tmp_path):
     result = run_module(
         "transfusor_agents.train_egos", "--setup", "highway", "--seeds", "0", "0", "--timesteps", "30",
@@ -311,6 +322,7 @@ def test_train_egos_refuses_a_seed_or_setup_named_twice(tmp_path):
     assert not (tmp_path / "egos").exists()
 
 
+@pytest.mark.slow
 def test_a_run_folder_being_written_is_refused(run, capsys):
     before = snapshot(run)
     with run_folder_lock(run):
@@ -320,6 +332,7 @@ def test_a_run_folder_being_written_is_refused(run, capsys):
     assert snapshot(run) == before and not list(run.parent.glob("RUN.replaced-*"))
 
 
+@pytest.mark.slow
 def test_train_egos_reports_a_busy_run_and_trains_the_others(tmp_path, capsys):
     with run_folder_lock(tmp_path / "highway_seed0"):
         code = train_egos_main(["--setup", "highway", "--seeds", "0", "--timesteps", "30", "--jobs", "1",
@@ -332,6 +345,7 @@ def test_train_egos_reports_a_busy_run_and_trains_the_others(tmp_path, capsys):
 # --- 18 for agents: a resume that changes hyper-parameters says which it keeps ---------------------------
 
 
+@pytest.mark.slow
 def test_a_resume_keeps_its_hyperparameters_and_says_which(run, capsys):
     agents_train.train(TrainOptions(env_id=ENV, out=run, timesteps=40, eval_freq=30, eval_episodes=1,
                                     progress_bar=False, tensorboard=False, resume=True, checkpoint_freq=10,
@@ -386,6 +400,7 @@ def test_an_out_that_is_a_file_is_refused(tmp_path, capsys):
 # --- 17: a failed write is reported, and leaves logs and checkpoints consistent --------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("error", [SafetensorError("I/O error: No space left on device (os error 28)"),
                                    OSError(28, "No space left on device")])  # fmt: skip
 def test_a_failed_write_is_reported_and_the_run_resumes(tmp_path, capsys, monkeypatch, error):
@@ -420,6 +435,7 @@ def test_a_failed_write_is_reported_and_the_run_resumes(tmp_path, capsys, monkey
 # --- the entry points as users run them ------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_train_egos_runs_as_documented(tmp_path):
     result = run_module(
         "transfusor_agents.train_egos", "--setup", "highway", "--seeds", "0", "--timesteps", "30",
@@ -436,6 +452,7 @@ def test_train_egos_runs_as_documented(tmp_path):
 # --- a kill -9 at any moment leaves the previous results readable and the run resumable ------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("point", range(2))
 def test_a_kill_at_a_random_moment_leaves_a_resumable_run(tmp_path, point):
     import random
@@ -470,6 +487,7 @@ def test_a_kill_at_a_random_moment_leaves_a_resumable_run(tmp_path, point):
 # --- 23 for agents: the weights files keep the user's umask ---------------------------------------------
 
 
+@pytest.mark.slow
 def test_weights_files_keep_the_users_umask(finished_run):
     umask = os.umask(0)
     os.umask(umask)
@@ -478,6 +496,7 @@ def test_weights_files_keep_the_users_umask(finished_run):
         assert path.stat().st_mode & 0o777 == 0o666 & ~umask, path
 
 
+@pytest.mark.slow
 def test_a_kill_before_the_final_policy_leaves_a_run_resume_finishes(run, monkeypatch):
     """Issue 26 (kill window found by tests/agents/test_agents_train_kill.py): the periodic resume
     state is not written at the run's last step, so a kill before the final policy write leaves a state

@@ -232,6 +232,7 @@ def test_a_second_stress_test_on_a_busy_out_is_refused(tmp_path, capsys, refused
     assert "is being written by another process" in err and "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_stress_tests_sharing_out_leave_only_listed_sub_folders(tmp_path, capsys, instant):
     out = tmp_path / "o"
     for policy in ("idm", "constant"):

@@ -49,6 +49,7 @@ def local_ray():
     ray.shutdown()
 
 
+@pytest.mark.slow
 def test_pool_returns_results_in_task_order_and_initialises_each_worker_once(local_ray):
     with RayPool(2, _count_init, ("policy",)) as pool:
         results = list(pool.imap(_square_with_worker, range(12)))
@@ -58,6 +59,7 @@ def test_pool_returns_results_in_task_order_and_initialises_each_worker_once(loc
     assert {count for _, _, count in results} == {1}  # the initializer ran once per worker
 
 
+@pytest.mark.slow
 def test_pool_reads_its_tasks_as_the_actors_take_them(local_ray):
     read = []
 
@@ -79,6 +81,7 @@ def _fail_on_three(task: int) -> int:
     return task
 
 
+@pytest.mark.slow
 def test_a_failed_task_raises_its_own_error_not_the_workers_traceback(local_ray):
     # As multiprocessing.Pool does: the command line then prints one line (#24).
     with RayPool(1) as pool, pytest.raises(ValueError, match=r"^policy P: bad weights$"):
@@ -90,6 +93,7 @@ def test_pool_refuses_no_workers():
         RayPool(0)
 
 
+@pytest.mark.slow
 def test_exported_weights_give_the_rllib_modules_logits_and_values():
     from ray.rllib.algorithms.ppo.torch.default_ppo_torch_rl_module import DefaultPPOTorchRLModule
     from ray.rllib.core.columns import Columns
@@ -126,6 +130,7 @@ def test_hidden_layers_need_one_mlp_shape():
         hidden_layers({"net_arch": {"pi": [64], "vf": [32]}})
 
 
+@pytest.mark.slow
 def test_tiny_rllib_training_exports_a_policy_that_load_policy_runs(local_ray, tmp_path):
     tiny = {"n_steps": 32, "n_envs": 1, "batch_size": 32, "n_epochs": 1}
     tiny["policy_kwargs"] = "dict(net_arch=[16])"
@@ -148,6 +153,7 @@ def test_tiny_rllib_training_exports_a_policy_that_load_policy_runs(local_ray, t
     assert row["episodes"] == 1 and row["crashes"] in (0, 1)
 
 
+@pytest.mark.slow
 def test_ray_backend_gives_the_local_backends_document(local_ray):
     grid = {"gaps": [8.0, 30.0], "relative_speeds": [-10.0], "labels": ["highway-env", "car-left-over"]}
     options = {"workers": 2, "progress": False, **grid}
@@ -161,6 +167,7 @@ def test_ray_backend_gives_the_local_backends_document(local_ray):
     assert sum(cell["episodes"] for cell in documents[1]["policies"]["idm"]["cells"]) == 8
 
 
+@pytest.mark.slow
 def test_cli_errors_are_one_line(tmp_path, capsys):
     assert main(["--env", "NoSuchHighway-v0", "--timesteps", "10", "--out", str(tmp_path)]) == 2
     assert "unknown env id 'NoSuchHighway-v0'" in capsys.readouterr().err

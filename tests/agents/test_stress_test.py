@@ -31,6 +31,7 @@ def run(tmp_path_factory):
     return out, document
 
 
+@pytest.mark.slow
 def test_document_follows_the_schema_and_counts_per_event(run):
     out, document = run
     assert set(document) >= {"suite", "grid", "action_space", "policies"} and document["suite"] == "all"
@@ -63,6 +64,7 @@ def test_document_follows_the_schema_and_counts_per_event(run):
     assert json.loads((out / "stress_test.json").read_text()) == document
 
 
+@pytest.mark.slow
 def test_same_seeds_reproduce_an_episode_whatever_the_process(run):
     _, document = run
     _init_worker({})
@@ -130,6 +132,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
         stress_test(["idm"], episodes=0, out=None)
 
 
+@pytest.mark.slow
 def test_a_render_paints_the_ego_unlike_every_label_and_names_each_colour():
     from transfusor_agents.cut_in_render import (
         EGO_COLOUR,

@@ -7,7 +7,10 @@ import json
 import sys
 from pathlib import Path
 
+import pytest
 from kill_runs import delays, run, run_killed, timed
+
+pytestmark = pytest.mark.slow
 
 STRESS = [
     sys.executable,

@@ -19,6 +19,7 @@ def one_change(tmp_path, direction, driving_direction, start_centre, n=300, cbt=
     return extract_lane_changes(tmp_path, window="fixed")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "direction, driving_direction, start_centre",
     [

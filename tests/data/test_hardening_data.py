@@ -62,6 +62,7 @@ def test_frame_rate_must_be_physical(recording, rate):
         extract_lane_changes(recording)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "file, column, value, row, message",
     [
@@ -171,6 +172,7 @@ def _tiny_corpus(calls: list, barrier: threading.Barrier | None = None):
     return write_corpus
 
 
+@pytest.mark.slow
 def test_two_builders_at_once_both_get_the_corpus(tmp_path, monkeypatch):
     calls: list = []
     monkeypatch.setattr(corpus, "write_corpus", _tiny_corpus(calls, threading.Barrier(2)))
@@ -193,6 +195,7 @@ def test_two_builders_at_once_both_get_the_corpus(tmp_path, monkeypatch):
     assert sorted(p.name for p in folder.iterdir()) == ["all.npz", "corpus.json", "test.npz", "train.npz"]
 
 
+@pytest.mark.slow
 def test_corrupt_cached_corpus_is_rebuilt_with_a_warning(tmp_path, monkeypatch):
     calls: list = []
     monkeypatch.setattr(corpus, "write_corpus", _tiny_corpus(calls))

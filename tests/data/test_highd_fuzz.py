@@ -20,6 +20,8 @@ from hypothesis import strategies as st
 from transfusor_env.data.extract import extract_lane_changes
 from transfusor_env.labels import LABELS
 
+pytestmark = pytest.mark.slow
+
 FILES = ("tracks", "tracksMeta", "recordingMeta")
 
 

@@ -24,6 +24,7 @@ def corpus(tmp_path_factory):
     return folder
 
 
+@pytest.mark.slow
 def test_every_file_and_column(corpus):
     for recording in ("01", "02"):
         assert list(pd.read_csv(corpus / f"{recording}_tracks.csv", nrows=1).columns) == list(TRACKS_COLUMNS)
@@ -34,6 +35,7 @@ def test_every_file_and_column(corpus):
     assert (corpus / "01_tracks.csv").read_text()[:6] == "frame,"  # no quoting, as in highD
 
 
+@pytest.mark.slow
 def test_two_and_three_lane_recordings_with_both_carriageways(tmp_path):
     for share, lanes in ((0.0, 2), (1.0, 3)):
         folder = tmp_path / str(lanes)
@@ -47,6 +49,7 @@ def test_two_and_three_lane_recordings_with_both_carriageways(tmp_path):
         assert (upper_x_velocity < 0).all()
 
 
+@pytest.mark.slow
 def test_realistic_vehicles_and_no_overlap(corpus):
     for recording in read_recordings(corpus):
         meta = recording.tracks_meta
@@ -63,6 +66,7 @@ def test_realistic_vehicles_and_no_overlap(corpus):
         assert ttc.min() > 0.5
 
 
+@pytest.mark.slow
 def test_measurement_noise_is_a_few_centimetres(corpus):
     recording = next(read_recordings(corpus))
     keepers = recording.tracks_meta.index[recording.tracks_meta["numLaneChanges"] == 0]
@@ -73,6 +77,7 @@ def test_measurement_noise_is_a_few_centimetres(corpus):
     assert 0.01 < jitter.std() < 0.06
 
 
+@pytest.mark.slow
 def test_every_planned_lane_change_is_extracted(corpus):
     data = extract_lane_changes(corpus)
     planned = sum(round(p.count * SMALL.recordings / 60) for p in PROFILES.values())
@@ -82,6 +87,7 @@ def test_every_planned_lane_change_is_extracted(corpus):
     assert skipped["direction_mismatch"] == 0 and skipped["across_two_lanes"] == 0
 
 
+@pytest.mark.slow
 def test_same_seed_same_corpus(tmp_path):
     settings = replace(SMALL, recordings=1)
     write_corpus(tmp_path / "a", settings, seed=5)
@@ -108,6 +114,7 @@ def _speed_swing(recording) -> float:
     return ((speed.max().abs() - speed.min().abs()).abs() / speed.mean().abs()).median()
 
 
+@pytest.mark.slow
 def test_congested_recordings_hold_slow_lane_changes_in_stop_and_go_traffic(tmp_path, corpus):
     settings = replace(DEFAULT_SETTINGS, recordings=1, congested_share=1.0)
     write_corpus(tmp_path, settings, seed=2)

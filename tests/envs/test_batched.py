@@ -37,6 +37,7 @@ def per_episode(seed: int, scenario: dict, driver: str, decisions: int = 20):
     return bool(env.unwrapped.vehicle.crashed), info["cut_in"], observed
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("driver", ["constant", "idm"])
 def test_exact_starts_give_the_per_episode_episodes_bit_for_bit(driver):
     tasks = [(seed, options(scenario)) for seed, scenario in TASKS]
@@ -53,6 +54,7 @@ def test_exact_starts_give_the_per_episode_episodes_bit_for_bit(driver):
     assert any(o.crashed for o in outcomes) and not all(o.crashed for o in outcomes)
 
 
+@pytest.mark.slow
 def test_batch_sampled_starts_match_to_the_benchmarks_tolerances():
     tasks = [(seed, options(scenario)) for seed, scenario in TASKS]
     outcomes, _ = run_episodes(tasks, lambda engine: batched_driver("idm", engine), batch=4, record=20)
@@ -65,6 +67,7 @@ def test_batch_sampled_starts_match_to_the_benchmarks_tolerances():
             np.testing.assert_allclose(a, b, atol=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sampler", ["dpmsolver++", "sde-dpmsolver++"])
 def test_sample_rows_are_their_calls_rows(sampler):
     from transfusor_env.generation.sampler import RowRequest, TrajectorySampler
@@ -85,6 +88,7 @@ def test_sample_rows_are_their_calls_rows(sampler):
         assert np.abs(others - row).max(axis=(1, 2)).min() > 1e-2
 
 
+@pytest.mark.slow
 def test_a_recorded_trajectory_runs_batched_bit_for_bit():
     from transfusor_env.generation.sampler import TrajectorySampler
 
@@ -100,6 +104,7 @@ def test_a_recorded_trajectory_runs_batched_bit_for_bit():
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.slow
 def test_ended_episodes_restart_in_place_from_their_own_seeds():
     seeds = iter([21, 22, 23, 24, 25])
     scenario = {"label": "car-left-over", "onset_gap": 5.0, "relative_speed": -20.0}  # short episodes
@@ -141,6 +146,7 @@ def test_info_cut_in_has_the_per_episode_keys():
     assert infos[0]["cut_in"] == reference["cut_in"]
 
 
+@pytest.mark.slow
 def test_vector_env_steps_the_batch_and_resets_in_the_same_step():
     from transfusor_env.envs.batched.vector_env import BatchedCutInVectorEnv
 
@@ -177,6 +183,7 @@ def test_sb3_dqn_learns_on_the_batched_vec_env():
     assert actions.shape == (4,)
 
 
+@pytest.mark.slow
 def test_stress_test_runs_its_cut_in_suite_on_the_batched_engine():
     from transfusor_agents.stress_test import stress_test
 

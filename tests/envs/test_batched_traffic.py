@@ -61,6 +61,7 @@ def batched_run(engine_class, config, seeds, batch_sampling: bool = True) -> tup
     return results, (engine, changed)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("batch_sampling", [True, False])
 def test_traffic_episodes_match_the_per_episode_env(batch_sampling):
     results, (engine, changed) = batched_run(BatchedHighwayEngine, TRAFFIC, SEEDS, batch_sampling)
@@ -80,6 +81,7 @@ def test_traffic_episodes_match_the_per_episode_env(batch_sampling):
     assert any(engine.envs[slot].planner.lane_changes for slot in range(len(SEEDS)))
 
 
+@pytest.mark.slow
 def test_mixture_episodes_are_the_mixture_env_episodes_of_their_seeds():
     config = {"traffic": {"duration": 8}, "cut_in_share": 0.5}
     seeds = (0, 1, 2, 3)
@@ -94,6 +96,7 @@ def test_mixture_episodes_are_the_mixture_env_episodes_of_their_seeds():
         )
 
 
+@pytest.mark.slow
 def test_mixture_vec_env_resets_in_place_and_names_each_episode_kind():
     config = {"traffic": {"duration": 2}, "cut_in": {"duration": 2}, "cut_in_share": 0.5}
     vec_env = BatchedCutInMixVecEnv(4, config=config)
@@ -118,6 +121,7 @@ def test_mixture_vec_env_resets_in_place_and_names_each_episode_kind():
     vec_env.close()
 
 
+@pytest.mark.slow
 def test_mixture_vector_env_gives_the_final_observations_of_ended_episodes():
     config = {"traffic": {"duration": 2}, "cut_in": {"duration": 2}}
     vector_env = BatchedCutInMixVectorEnv(2, config=config)

@@ -7,12 +7,15 @@ import warnings
 
 import gymnasium as gym
 import numpy as np
+import pytest
 from fuzzing import FUZZ, SMALL
 from hypothesis import event, given
 from hypothesis import strategies as st
 
 import transfusor_env  # noqa: F401  (registers the environments)
 from transfusor_env.labels import LABELS
+
+pytestmark = pytest.mark.slow
 
 # Values of every type a JSON config can carry, valid or not.
 ANY_VALUE = st.one_of(

@@ -45,6 +45,7 @@ def _episode_mismatch(reference, accelerated, seed: int, steps: int, infos=None)
     return None
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "parent, ours, seeds, steps",
     [
@@ -63,6 +64,7 @@ def test_disabled_env_gives_the_parents_episodes_step_by_step(parent, ours, seed
     assert background and all(type(v) is FastIDMVehicle for v in background)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "observation",
     [
@@ -101,6 +103,7 @@ class _ParentCoreFastEnv(TransfusorHighwayFastEnv):
         return observation_factory(self, self.config["observation"])
 
 
+@pytest.mark.slow
 def test_enabled_env_on_the_core_matches_it_on_highway_envs_road_and_is_reproducible():
     # Transfusor-driven vehicles, trucks, cut-ins and collision checks included.
     settings = {"vehicles_count": 12, "transfusor": {"share": 0.6, "cut_in": {"probability_per_second": 1.0}}}
@@ -147,6 +150,7 @@ def _network(kind: str) -> RoadNetwork:
     return network
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["axis", "rotated", "mixed"])
 @pytest.mark.parametrize("ties", [False, True])
 def test_lane_index_neighbours_equal_highway_envs_scan(kind, ties):
@@ -174,6 +178,7 @@ def test_axis_lanes_and_closest_lane_give_highway_envs_floats():
             assert lane_a.local_coordinates(position) == lane_b.local_coordinates(position)
 
 
+@pytest.mark.slow
 def test_batched_collision_checks_match_highway_envs_pairwise_loop():
     rng = np.random.default_rng(2)
     network = accelerate_network(RoadNetwork.straight_road_network(3))

@@ -44,6 +44,7 @@ def test_registered_with_the_benchmark_action_space_and_frequencies():
     assert env.action_space == gym.spaces.Discrete(5)  # the shipped policies' space
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("label", ["truck-left-over", "car-right-less", "highway-env"])
 def test_gap_and_relative_speed_hold_at_the_start_of_the_lateral_movement(label):
     env = make(label=label, onset_gap=12.0, relative_speed=-4.0)
@@ -90,6 +91,7 @@ def test_unavoidable_cut_in_crashes_into_the_cutter_and_a_clear_one_settles():
     assert 30.0 < event["min_gap"] <= 40.0 + 1e-6 and event["peak_deceleration"] == 0.0
 
 
+@pytest.mark.slow
 def test_idm_brakes_for_a_slow_transfusor_cutter():
     env = make(label="car-left-over", onset_gap=25.0, relative_speed=-8.0)
     info, _, _ = run(env, IDMDriver(env), seed=3)
@@ -125,6 +127,7 @@ def test_bad_scenario_is_a_clear_error(scenario, message):
         make(**scenario)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("ego_speed", "relative_speed"), [(25.0, -20.0), (8.0, -5.0)])
 def test_every_label_cuts_in_from_slow_traffic(ego_speed, relative_speed):
     """The grid's slowest cutter (5 m/s) and a jam's (3 m/s): a gentle lane change there moves a few
@@ -177,6 +180,7 @@ def test_cut_in_settings_that_failed_at_reset_fail_at_make(config, message):
         gym.make(ENV, config=config)
 
 
+@pytest.mark.slow
 def test_two_lanes_are_enough_for_cut_ins_from_the_side_that_exists():
     scenario = {"label": "car-left-over"}
     env = gym.make(ENV, config={"lanes_count": 2, "initial_lane_id": 0, "cut_in_scenario": scenario})
@@ -228,6 +232,7 @@ def test_the_old_gap_name_edited_in_place_is_moved_to_onset_gap():
         env.reset(seed=1)
 
 
+@pytest.mark.slow
 def test_the_scenario_is_checked_once_per_configure(monkeypatch):
     env = gym.make(ENV).unwrapped
     built = []

@@ -12,6 +12,7 @@ def episode_kinds(env, seeds):
     return [env.reset(seed=seed)[1]["episode_kind"] for seed in seeds]
 
 
+@pytest.mark.slow
 def test_both_kinds_drive_with_the_benchmark_ego_and_the_share_sets_their_mix():
     env = gym.make(ENV, config={"cut_in_share": 0.5})
     kinds = episode_kinds(env, range(40))
@@ -23,6 +24,7 @@ def test_both_kinds_drive_with_the_benchmark_ego_and_the_share_sets_their_mix():
     assert episode_kinds(gym.make(ENV, config={"cut_in_share": 1.0}), range(10)) == ["cut-in"] * 10
 
 
+@pytest.mark.slow
 def test_a_cut_in_episode_holds_one_controlled_cut_in_over_the_benchmark_range():
     env = gym.make(ENV, config={"cut_in_share": 1.0})
     for seed in range(4):
@@ -32,6 +34,7 @@ def test_a_cut_in_episode_holds_one_controlled_cut_in_over_the_benchmark_range()
         assert -20.0 - 1e-6 <= event["relative_speed_at_start"] <= 1e-6
 
 
+@pytest.mark.slow
 def test_seeded_resets_repeat_their_episodes_step_by_step():
     env = gym.make(ENV)
     runs = []

@@ -23,6 +23,7 @@ def _make_in_fresh_process(env_id):
     return obs.shape
 
 
+@pytest.mark.slow
 def test_registration_is_idempotent_and_works_in_spawned_processes():
     transfusor_env.register_envs()
     transfusor_env.register_envs()
@@ -141,6 +142,7 @@ def test_crashed_transfusor_vehicle_stops_following_its_trajectory():
     assert vehicle.speed < 5.0
 
 
+@pytest.mark.slow
 def test_reset_with_seed_reproduces_the_episode_exactly():
     def rollout(env, seed):
         # highway-env makes a new action space at every reset: draw the actions apart from it.
@@ -167,6 +169,7 @@ def test_reset_with_seed_reproduces_the_episode_exactly():
     assert not np.array_equal(unseeded[0], unseeded[1])
 
 
+@pytest.mark.slow
 def test_info_reports_cut_ins_and_the_episode_summary():
     env = gym.make(
         FAST, config={"duration": 10, "transfusor": {"share": 1.0, "cut_in": {"probability_per_second": 5.0}}}
@@ -196,6 +199,7 @@ def test_box_time_to_collision_counts_lateral_motion():
     assert box_time_to_collision(np.array([20.0, 0.0]), np.array([1.0, 0.0]), half) == float("inf")
 
 
+@pytest.mark.slow
 def test_over_cut_ins_are_more_critical_than_less_ones():
     """Over seeded episodes, 'over' cut-ins ahead of an idling ego have a lower median minimum TTC."""
     medians = {}
@@ -226,6 +230,7 @@ def test_over_cut_ins_are_more_critical_than_less_ones():
     assert medians["over"] < medians["less"]
 
 
+@pytest.mark.slow
 def test_gymnasium_and_sb3_env_checkers_pass():
     from gymnasium.utils.env_checker import check_env as gym_check_env
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
@@ -234,6 +239,7 @@ def test_gymnasium_and_sb3_env_checkers_pass():
     sb3_check_env(gym.make(FAST).unwrapped)
 
 
+@pytest.mark.slow
 def test_random_actions_keep_everything_on_the_road_and_finite():
     env = gym.make(FAST, config={"transfusor": {"share": 0.6, "cut_in": {"probability_per_second": 1.0}}})
     for seed in range(3):

@@ -106,6 +106,7 @@ def test_traffic_that_would_leave_the_road_is_warned_of():
         gym.make("TransfusorHighway-v0").reset(seed=0)  # highway-v0's 40 s and 50 vehicles stay on it
 
 
+@pytest.mark.slow
 def test_an_in_place_edit_of_a_count_is_checked_at_reset():
     """10**7 vehicles edited into the config would hang the reset that builds them."""
     env = gym.make("TransfusorHighwayFast-v0")

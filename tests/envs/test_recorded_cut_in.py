@@ -41,6 +41,7 @@ def sampled():
     return recording, recording.metadata["cut_in_scenario"]
 
 
+@pytest.mark.slow
 def test_replay_scenario_holds_the_draws_and_the_cutters_trajectory(sampled):
     recording, replay = sampled
     assert replay["label"] == "car-left-normal"
@@ -56,6 +57,7 @@ def test_a_recorded_trajectory_from_a_sampled_episode_replays_bit_for_bit(sample
     assert_same_episode(original, record_cut_in(stored, seed=7, make_actor=IDMDriver))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("suffix", [".npz", ".csv"])
 def test_a_trajectory_file_replays_bit_for_bit(sampled, tmp_path, suffix):
     original, replay = sampled

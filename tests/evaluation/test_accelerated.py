@@ -53,6 +53,7 @@ def truth(exposure) -> dict:
     return {region: float(np.mean(_crashes(draws.x, *region))) for region in ((4.0, -2.0), (1.5, -6.0))}
 
 
+@pytest.mark.slow
 def test_crude_monte_carlo_is_the_crash_share_with_a_wilson_interval(exposure, truth):
     calls: list = []
     estimate = acc.crude_monte_carlo(exposure, synthetic_runner(4.0, -2.0, calls), 2000, seed=3)
@@ -64,6 +65,7 @@ def test_crude_monte_carlo_is_the_crash_share_with_a_wilson_interval(exposure, t
     assert 0.6 < acc.acceleration_factor(estimate) < 1.6
 
 
+@pytest.mark.slow
 def test_adaptive_estimate_is_unbiased_and_its_interval_covers(exposure, truth):
     p = truth[(4.0, -2.0)]
     estimates = [
@@ -79,6 +81,7 @@ def test_adaptive_estimate_is_unbiased_and_its_interval_covers(exposure, truth):
         assert 0 < e.effective_sample_size <= e.draws
 
 
+@pytest.mark.slow
 def test_a_rare_failure_is_estimated_far_faster_than_crude_monte_carlo(exposure, truth):
     p = truth[(1.5, -6.0)]
     assert 5e-4 < p < 3e-3
@@ -162,6 +165,7 @@ def test_bad_budgets_are_refused(exposure, budget):
         acc.adaptive_importance_sampling(exposure, synthetic_runner(4.0, -2.0), budget)
 
 
+@pytest.mark.slow
 def test_the_proposal_density_matches_its_draws(exposure):
     proposal = acc.Proposal(
         exposure,
@@ -199,6 +203,7 @@ def _dangerous_exposure(path) -> str:
     return str(path)
 
 
+@pytest.mark.slow
 def test_the_naturalistic_suite_reports_the_estimate_and_failures_that_replay(tmp_path):
     import gymnasium as gym
 
@@ -304,6 +309,7 @@ class _NoBar:
         pass
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("policy", ["constant", "idm_cautious"])
 def test_the_batched_engine_gives_the_per_episode_outcomes_for_the_same_draws(tmp_path, policy):
     from transfusor_agents import stress_test as stress_module

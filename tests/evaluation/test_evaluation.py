@@ -303,6 +303,7 @@ def test_speed_bands_split_both_sides_by_their_own_initial_speed(splits):
     assert counts == [0, 0, len(test), 0]
 
 
+@pytest.mark.slow
 def test_evaluate_report_cli_and_bad_checkpoint(tmp_path, splits, tiny_checkpoints, capsys):
     train, test = splits
     reference = test.subset(test.labels != int(np.bincount(test.labels, minlength=12).argmax()))
@@ -345,6 +346,7 @@ def test_evaluate_report_cli_and_bad_checkpoint(tmp_path, splits, tiny_checkpoin
     assert "needs --train" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_figures_write_pngs(tmp_path, splits, tiny_checkpoints):
     train, _ = splits
     written = write_figures(
@@ -362,6 +364,7 @@ def test_figures_write_pngs(tmp_path, splits, tiny_checkpoints):
         write_figures(tmp_path / "again", train, transfusor=str(tiny_checkpoints["cvae"]), cvae=None)
 
 
+@pytest.mark.slow
 def test_the_checkpoint_from_checkpoint_loads_is_marked_default(splits):
     from transfusor_env.generation.checkpoint import DEFAULT_CHECKPOINT
 

@@ -54,6 +54,7 @@ def init_states(path) -> dict[str, tuple[tuple[float, float, float], float]]:
     return states
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("minor", range(4))
 def test_the_xosc_and_its_xodr_validate_against_the_asam_schemas(exported, minor):
     path = exported[minor]
@@ -70,6 +71,7 @@ def test_the_asam_quality_checker_passes_the_xosc(exported, minor):
     assert quality_issues(exported[minor]) == []
 
 
+@pytest.mark.slow
 def test_the_schema_check_finds_a_broken_file(exported, tmp_path):
     broken = tmp_path / "broken.xosc"
     text = exported[0].read_text(encoding="utf-8")
@@ -137,6 +139,7 @@ def test_every_vehicle_follows_its_recorded_path_at_every_simulation_step(export
     assert float(stop.get("value")) == failure.times[-1]
 
 
+@pytest.mark.slow
 def test_a_failure_exports_from_its_replay_scenario_with_what_replays_it(failure, tmp_path):
     replay = failure.metadata["cut_in_scenario"]
     stored = json.loads(json.dumps(replay))  # as the stress test's failure list holds it
@@ -154,6 +157,7 @@ def test_a_failure_exports_from_its_replay_scenario_with_what_replays_it(failure
     assert world_positions(replayed.find("Storyboard")) == world_positions(original.find("Storyboard"))
 
 
+@pytest.mark.slow
 def test_an_external_ego_has_its_initial_state_only(failure, tmp_path):
     path = write_openscenario(failure, tmp_path, "external", ego="external", osc_minor_version=3)
     root = ET.parse(path).getroot()
@@ -178,6 +182,7 @@ def test_bad_export_arguments_are_refused(failure, tmp_path, kwargs, message):
         write_openscenario(failure, tmp_path, **{"name": "x", **kwargs})
 
 
+@pytest.mark.slow
 def test_the_command_line_exports_a_failure_record(failure, tmp_path, capsys):
     from transfusor_env.cli import main
 

@@ -28,6 +28,7 @@ def exposure(cut_in_events) -> CutInExposure:
     return fit_exposure(cut_in_events(unplayable=5), 150.0, components=3, seed=0, normaliser_samples=200_000)
 
 
+@pytest.mark.slow
 def test_the_fit_counts_shares_and_excludes_what_the_environment_cannot_play(exposure):
     assert exposure.excluded["gap_below_0_m"] == 5
     assert exposure.cut_ins == 595 and exposure.cut_ins_per_km == pytest.approx(595 / 150.0)
@@ -39,6 +40,7 @@ def test_the_fit_counts_shares_and_excludes_what_the_environment_cannot_play(exp
     assert exposure.bounds[0, 0] == 0.0  # the data's box, cut at the environment's gap >= 0
 
 
+@pytest.mark.slow
 def test_each_label_density_is_normalised_on_its_box(exposure):
     rng = np.random.default_rng(1)
     low, high = exposure.bounds[:, 0], exposure.bounds[:, 1]
@@ -199,6 +201,7 @@ def test_the_shipped_exposure_loads_and_its_draws_are_playable():
         merge_cut_in_scenario(CUT_IN_SCENARIO_DEFAULTS, draws.scenario(i))
 
 
+@pytest.mark.slow
 def test_cli_writes_an_exposure_from_a_highd_folder(tmp_path):
     cut_in_pairs_recording(tmp_path / "highd")
     out = tmp_path / "exposure.json"

@@ -79,6 +79,7 @@ def test_the_target_is_where_one_student_step_lands_on_the_teachers_two():
     torch.testing.assert_close(target[point == 1], x_next[point == 1])
 
 
+@pytest.mark.slow
 def test_distil_writes_a_student_per_round_that_samples_in_its_steps(teacher, tmp_path):
     folder, data = teacher
     options = DistillOptions(start_steps=8, final_steps=2, iterations=3, batch_size=16, checkpoint_every=2)

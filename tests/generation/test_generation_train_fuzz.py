@@ -13,6 +13,8 @@ from hypothesis import strategies as st
 
 from transfusor_env.data.extract import extract_lane_changes
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):

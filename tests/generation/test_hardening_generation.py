@@ -355,6 +355,7 @@ CORRUPT_STATES = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", sorted(CORRUPT_STATES))
 def test_a_corrupt_resume_state_is_one_error_naming_the_file_and_nothing_is_written(run, case, capsys):
     """#10 (8 tracebacks) and #9 (NaN EMA: `checkpoint written`, the good model overwritten)."""
@@ -371,6 +372,7 @@ def test_a_corrupt_resume_state_is_one_error_naming_the_file_and_nothing_is_writ
     assert snapshot(out) == before
 
 
+@pytest.mark.slow
 def test_corrupt_resume_states_as_users_run_the_command(run):
     """#10 as a subprocess of the documented command: exit 2, one line, no traceback."""
     data, out = run
@@ -401,6 +403,7 @@ def test_corrupt_resume_states_as_users_run_the_command(run):
         assert re.search(message, result.stderr), result.stderr
 
 
+@pytest.mark.slow
 def test_resume_says_when_there_is_nothing_to_train_and_which_settings_it_keeps(run, capsys):
     """#18: `--resume --epochs 1` on a 2-epoch run printed `checkpoint written` and wrote nothing;
     a new --lr/--batch-size on resume was ignored without a word."""
@@ -479,6 +482,7 @@ def test_a_safetensors_write_error_keeps_log_and_checkpoint_in_step(tmp_path, mo
     assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == []  # no temporary left
 
 
+@pytest.mark.slow
 def test_a_full_disk_is_one_error_naming_the_file(checkpoint, tmp_path):
     """#17: `ulimit -f 8; transfusor …` ended in an OSError traceback (cli.py did not catch it)."""
     here = str(Path(transfusor_env.__file__).resolve().parents[1])

@@ -154,6 +154,7 @@ def test_shipped_name_is_not_shadowed_by_a_local_folder(checkpoint, tmp_path, mo
     assert load_checkpoint("./transfusor").model.config.width == TINY["width"]
 
 
+@pytest.mark.slow
 def test_train_refuses_a_folder_with_a_checkpoint_and_resume_keeps_log_and_checkpoint_in_step(
     tmp_path, monkeypatch
 ):
@@ -195,6 +196,7 @@ def checkpoint_epochs(out: Path) -> int:
     return json.loads((out / "config.json").read_text())["training"]["epochs"]
 
 
+@pytest.mark.slow
 def test_overwrite_validates_the_new_run_before_moving_the_old_one_aside(tmp_path, capsys):
     """Issue 26 item 3: `transfusor train --overwrite` with a bad option (here a model too deep)
     leaves the old run whole; a valid one moves it aside in one rename, still readable."""

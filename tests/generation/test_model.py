@@ -111,6 +111,7 @@ def test_guidance_batches_conditional_and_unconditional_passes():
     torch.testing.assert_close(Diffusion.guided_noise(model, x, step, classes, None, 1.0), conditional)
 
 
+@pytest.mark.slow
 def test_diffusion_schedule_loss_and_samplers():
     diffusion = Diffusion(DiffusionConfig())
     betas = 1 - diffusion.alphas_cumprod[1:] / diffusion.alphas_cumprod[:-1]
@@ -161,6 +162,7 @@ def test_both_models_train_and_generate_through_one_interface(kind, hyperparamet
     assert generated.shape == (4, 15, 2) and torch.isfinite(generated).all() and not intermediates
 
 
+@pytest.mark.slow
 def test_tiny_transfusor_overfits_eight_trajectories(tmp_path):
     increments, labels = synthetic_lane_changes(200, seed=1)
     chosen = [int(np.flatnonzero(labels == c)[0]) for c in range(8)]
@@ -190,6 +192,7 @@ def test_tiny_transfusor_overfits_eight_trajectories(tmp_path):
     assert np.median(ade) < 0.3, ade
 
 
+@pytest.mark.slow
 def test_same_seed_same_samples_and_batching(tiny_checkpoints):
     sampler = TrajectorySampler.from_checkpoint(tiny_checkpoints["plain"])
     first = sampler.sample("car-left-normal", n=6, seed=3)
@@ -293,6 +296,7 @@ def test_checkpoint_round_trip_and_errors(tiny_checkpoints, tmp_path):
         shipped_path("nonsense")
 
 
+@pytest.mark.slow
 def test_resume_continues_exactly_after_a_nan_stop(tmp_path, monkeypatch):
     increments, labels = synthetic_lane_changes(32)
     options = TrainOptions(epochs=4, batch_size=32, hyperparameters=TINY, checkpoint_every=1, ema_decay=0.9)
@@ -354,6 +358,7 @@ def test_bank_draws_refill_and_reproduce(tiny_checkpoints):
         sampler.bank(7)
 
 
+@pytest.mark.slow
 def test_cli_train_and_sample(tmp_path):
     from transfusor_env.cli import main
     from transfusor_env.data.dataset import LaneChangeDataset

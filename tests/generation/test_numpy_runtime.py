@@ -96,6 +96,7 @@ def test_numpy_denoiser_equals_torch_on_the_shipped_checkpoint(shipped):
         np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("sampler", "spacing"), [(s, "linspace") for s in SAMPLERS] + [("sde-dpmsolver++", "karras")]
 )
@@ -155,6 +156,7 @@ def test_numpy_loop_equals_the_torch_loop_step_by_step(shipped, sampler, spacing
         np.testing.assert_allclose(numpy_x, torch_x, rtol=1e-4, atol=1e-4, err_msg=f"step {i}")
 
 
+@pytest.mark.slow
 def test_parallel_chunks_equal_one_batch(shipped):
     _, numpy_checkpoint = shipped
     one = NumpyDiffusion(numpy_checkpoint.model, numpy_checkpoint.diffusion)
@@ -239,6 +241,7 @@ def test_sample_with_intermediates_on_numpy(tiny):
     assert sorted(steps) == [0, 50, 100] and steps[0].shape == (2, 15, 2)
 
 
+@pytest.mark.slow
 def test_the_environment_and_the_sampler_import_no_torch():
     script = textwrap.dedent(
         """

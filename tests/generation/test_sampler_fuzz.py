@@ -11,6 +11,8 @@ from hypothesis import strategies as st
 
 from transfusor_env.labels import LABELS
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def sampler():

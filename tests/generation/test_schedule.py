@@ -54,6 +54,7 @@ def test_schedule_matches_diffusers(schedule):
     assert torch.allclose(Diffusion(config).alphas_cumprod, expected, rtol=1e-6, atol=0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("sampler", "steps", "spacing"),
     [

@@ -41,6 +41,7 @@ def test_shipped_configs_record_how_they_were_trained():
             assert key in training, (name, key)
 
 
+@pytest.mark.slow
 def test_left_labels_move_left_and_right_labels_right(shipped):
     labels = [label for label in LABELS for _ in range(20)]
     final_y = shipped.sample(labels, seed=0)[:, -1, 1]
@@ -50,6 +51,7 @@ def test_left_labels_move_left_and_right_labels_right(shipped):
         assert np.mean(np.sign(mine) == wanted) >= 0.95, (label, mine)
 
 
+@pytest.mark.slow
 def test_speed_conditioned_first_increment_follows_the_speed():
     sampler = TrajectorySampler.from_checkpoint("transfusor")
     speeds = np.array([20.0, 25.0, 30.0, 35.0])

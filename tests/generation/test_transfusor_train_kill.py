@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 from kill_runs import BIN, csv_rows, delays, run, run_killed, timed
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def lane_changes(tmp_path_factory) -> Path:
