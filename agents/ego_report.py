@@ -299,7 +299,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--runs", type=Path, default=Path("runs/egos"), help="folder of agents.train_egos runs"
     )
     parser.add_argument(
-        "--stress-test", type=Path, action="append", default=[],
+        "--stress-test",
+        type=Path,
+        action="append",
+        default=[],
         help="stress_test.json of runs (--suite all); repeat to merge documents",
     )
     parser.add_argument("--out", type=Path, default=Path("docs"), help="folder for ego_learning_curves.png")

@@ -340,15 +340,23 @@ def build_parser() -> argparse.ArgumentParser:
     add("--keep", choices=KEEP, default="last", help="the policy saved: the last weights or the best greedy "
         "evaluation's")  # fmt: skip
     start = parser.add_mutually_exclusive_group()
-    start.add_argument("--resume", action="store_true",
-                       help="continue the run in --out up to --timesteps (the steps already taken included)")
+    start.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --out up to --timesteps (the steps already taken included)",
+    )
     start.add_argument("--overwrite", action="store_true",
                        help="start afresh in an --out that holds a policy or a resume state; once the "
                        "new run is validated, the old folder is moved aside whole, to "
                        "OUT.replaced-N")  # fmt: skip
     logging = parser.add_mutually_exclusive_group()
-    logging.add_argument("--tensorboard", dest="tensorboard", action="store_true", default=None,
-                         help="require TensorBoard logs (default: log when tensorboard is installed)")
+    logging.add_argument(
+        "--tensorboard",
+        dest="tensorboard",
+        action="store_true",
+        default=None,
+        help="require TensorBoard logs (default: log when tensorboard is installed)",
+    )
     logging.add_argument("--no-tensorboard", dest="tensorboard", action="store_false",
                          help="no TensorBoard logs")  # fmt: skip
     return parser

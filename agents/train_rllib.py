@@ -115,8 +115,9 @@ def sb3_state_dict(rllib_state: dict[str, np.ndarray], layers: int) -> dict[str,
     return {name: tensor.float().contiguous() for name, tensor in state.items()}
 
 
-def export_policy(rllib_state: dict, env_id: str, env_config: dict, hidden: list[int], out: Path,
-                  training: dict) -> Path:
+def export_policy(
+    rllib_state: dict, env_id: str, env_config: dict, hidden: list[int], out: Path, training: dict
+) -> Path:
     """Write an RLlib PPO module as the project's policy folder (an SB3 PPO MlpPolicy)."""
     from stable_baselines3 import PPO
 

@@ -183,12 +183,21 @@ def markdown(document: dict) -> str:
     lines = [f"`{document['command']}` (engine {document['engine']}; {document['machine']['cpus']} CPUs, "
              f"load average {load['before'][0]:.1f} before, {load['after'][0]:.1f} after)", ""]  # fmt: skip
     if document["policies"]:
-        lines += ["| policy | crude (Wilson 95 %) | adaptive mean | median relative half-width | "
-                  "median acceleration factor | covered | median wall s |", "|---|---|---|---|---|---|---|"]
+        lines += [
+            "| policy | crude (Wilson 95 %) | adaptive mean | median relative half-width | "
+            "median acceleration factor | covered | median wall s |",
+            "|---|---|---|---|---|---|---|",
+        ]
         for name, r in document["policies"].items():
             crude = r["crude"]
-            crude_text = "-" if crude is None else (
-                f"{crude['value']:.3g} [{crude['low']:.3g}, {crude['high']:.3g}] ({crude['episodes']} ep.)")
+            crude_text = (
+                "-"
+                if crude is None
+                else (
+                    f"{crude['value']:.3g} [{crude['low']:.3g}, {crude['high']:.3g}] "
+                    f"({crude['episodes']} ep.)"
+                )
+            )
             width, factor = _number(r["median_relative_half_width"]), _number(r["median_acceleration_factor"])
             lines.append(f"| {name} | {crude_text} | {r['mean_adaptive']:.3g} | {width} | {factor} "
                          f"| {r['covered'] or '-'} | {r['median_wall_s']} |")  # fmt: skip
@@ -237,8 +246,18 @@ def main(argv: list[str] | None = None) -> int:
     load_before = os.getloadavg()
     if args.suite_only and not args.suite_policy:
         parser.error("--suite-only needs --suite-policy")
-    results = {} if args.suite_only else run(
-        policies, args.budget, args.crude_budget, args.repetitions, args.workers, args.exposure, args.engine
+    results = (
+        {}
+        if args.suite_only
+        else run(
+            policies,
+            args.budget,
+            args.crude_budget,
+            args.repetitions,
+            args.workers,
+            args.exposure,
+            args.engine,
+        )
     )
     suite_result = None
     if args.suite_policy:
@@ -247,7 +266,9 @@ def main(argv: list[str] | None = None) -> int:
     document = {
         "command": " ".join(["python benchmarks/bench_accelerated.py", *(argv or sys.argv[1:])]),
         "machine": {
-            "python": platform.python_version(), "workers": args.workers, "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "workers": args.workers,
+            "cpus": os.cpu_count(),
             "load_average_1_5_15_min": {"before": load_before, "after": os.getloadavg()},
         },
         "engine": args.engine,

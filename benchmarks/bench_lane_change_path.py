@@ -92,9 +92,7 @@ def main() -> None:
     for trajectory, label_index, speed in zip(samples, test.labels[chosen], speeds, strict=True):
         direction = Label.from_index(int(label_index)).direction
         needed = LANE_WIDTH if direction == "left" else -LANE_WIDTH
-        speed = (
-            float(trajectory[0, 0] / TIME_STEP) if not sampler.speed_conditioned else float(speed)
-        )
+        speed = float(trajectory[0, 0] / TIME_STEP) if not sampler.speed_conditioned else float(speed)
         grid, path, _ = follow_path(trajectory, needed, np.array([speed, 0.0]), 0.0, DT)
         knots_t, _, knots_left = complete_lane_change(trajectory, needed)
         misses.append(np.abs(np.interp(knots_t, grid, path[:, 1]) - knots_left).max())

@@ -102,7 +102,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=8000, help="simulated lane changes per evaluation")
     parser.add_argument(
-        "--table", required=True,
+        "--table",
+        required=True,
         help="the paper's Table 1 of real highD as JSON (fixed_window.rows: per vehicle type and direction)",
     )
     parser.add_argument("--only", default=None, help="fit one row, e.g. truck-left")

@@ -15,7 +15,10 @@ from gymnasium.utils.env_checker import check_env
 import transfusor_env  # noqa: F401  (registers the Transfusor environments)
 
 TRAINING_ONLY = (
-    "diffusers", "huggingface_hub", "transfusor_env.generation.train", "transfusor_env.generation.distill"
+    "diffusers",
+    "huggingface_hub",
+    "transfusor_env.generation.train",
+    "transfusor_env.generation.distill",
 )
 
 

@@ -69,8 +69,14 @@ def test_resume_continues_the_counters_buffer_and_curves_of_a_run(tmp_path):
 
     small = {"learning_starts": 20, "buffer_size": 500}
     kwargs = dict(
-        env_id=FAST, out=tmp_path, env_config={"duration": 5}, eval_freq=60, eval_episodes=1,
-        progress_bar=False, hyperparameters=small, checkpoint_freq=50,
+        env_id=FAST,
+        out=tmp_path,
+        env_config={"duration": 5},
+        eval_freq=60,
+        eval_episodes=1,
+        progress_bar=False,
+        hyperparameters=small,
+        checkpoint_freq=50,
     )
     train(TrainOptions(timesteps=120, **kwargs))
     first = json.loads((tmp_path / RESUME / STATE_JSON).read_text())

@@ -43,6 +43,8 @@ from transfusor_agents.train_options import TrainOptions
 from transfusor_env.files import run_folder_lock
 
 ROOT = Path(__file__).resolve().parents[2]
+
+
 def run_module(module: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
     """``python -m module args`` as a user runs it, from a folder outside the checkout."""
     environment = {

@@ -25,7 +25,13 @@ CELL_KEYS = {"label", "gap", "relative_speed", "episodes", "crashes", "crash_pro
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("stress")
     document = stress_test(
-        ["idm", "constant"], suite="all", episodes=2, out=out, workers=2, progress=False, plain_episodes=3,
+        ["idm", "constant"],
+        suite="all",
+        episodes=2,
+        out=out,
+        workers=2,
+        progress=False,
+        plain_episodes=3,
         **TINY,
     )
     return out, document
@@ -155,7 +161,7 @@ def test_a_render_paints_the_ego_unlike_every_label_and_names_each_colour():
     shown = with_legend(frame)
     assert shown.shape[1:] == frame.shape[1:] and (shown.shape[0] - frame.shape[0]) % LEGEND_ROW_HEIGHT == 0
     assert (shown[: frame.shape[0]] == frame).all()
-    strip = shown[frame.shape[0]:]
+    strip = shown[frame.shape[0] :]
     for colour in entries.values():
         assert (strip == colour).all(axis=-1).any(), f"the legend lacks {colour}"
 

@@ -76,6 +76,7 @@ TTC_THRESHOLD = 1.5  # s; time spent below it is reported
 CENTRED = 0.1  # m from the target lane's centre: highway-env's controller has completed the change
 CLEAR_BEHIND, CLEAR_AHEAD = 30.0, 150.0  # m cleared of background traffic around the scenario
 
+
 def label_level(label: str) -> str:
     """The aggressiveness of a cut-in label ('less', 'normal', 'over' or 'highway-env')."""
     return HIGHWAY_ENV_LABEL if label == HIGHWAY_ENV_LABEL else Label.parse(label).aggressiveness
@@ -102,8 +103,7 @@ def _canonical_label(label) -> str:
         return str(Label.parse(label))
     except ValueError:
         raise ValueError(
-            f"{_where('label')} has unknown label {label!r}; "
-            f"valid: {', '.join(CUT_IN_LABELS)}"
+            f"{_where('label')} has unknown label {label!r}; valid: {', '.join(CUT_IN_LABELS)}"
         ) from None
 
 
@@ -153,7 +153,7 @@ class CutInScenario(Section):
 
     label: object = setting(
         None,
-        'the cutter\'s label: a class string, `"highway-env"` (highway-env\'s lane-change controller), '
+        "the cutter's label: a class string, `\"highway-env\"` (highway-env's lane-change controller), "
         "a list (drawn uniformly) or a dict label -> weight; `None`: all 13",
     )
     onset_gap: tuple[float, float] = setting(

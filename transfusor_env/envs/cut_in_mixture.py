@@ -89,7 +89,8 @@ class TransfusorCutInMixEnv(gym.Env):
         self.render_mode = render_mode
         self.envs = {}
         for kind, key, env_class in (
-            ("traffic", "traffic", TransfusorHighwayFastEnv), ("cut-in", "cut_in", TransfusorCutInEnv)
+            ("traffic", "traffic", TransfusorHighwayFastEnv),
+            ("cut-in", "cut_in", TransfusorCutInEnv),
         ):
             try:
                 self.envs[kind] = env_class(self.config[key], render_mode)

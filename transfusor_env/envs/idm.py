@@ -79,10 +79,7 @@ class FastIDMVehicle(IDMVehicle):
         if ego_vehicle.lane and ego_vehicle.lane.speed_limit is not None:
             ego_target_speed = clip(ego_target_speed, 0, ego_vehicle.lane.speed_limit)
         acceleration = self.COMFORT_ACC_MAX * (
-            1
-            - np.power(
-                max(ego_vehicle.speed, 0) / abs(utils.not_zero(ego_target_speed)), self.DELTA
-            )
+            1 - np.power(max(ego_vehicle.speed, 0) / abs(utils.not_zero(ego_target_speed)), self.DELTA)
         )
         if front_vehicle:
             d = ego_vehicle.lane_distance_to(front_vehicle)

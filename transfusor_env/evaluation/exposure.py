@@ -111,7 +111,10 @@ def scenario_of(label: str, x: Sequence[float]) -> dict:
     """``{"label", "onset_gap", "relative_speed", "ego_speed"}`` of one cut-in, for ``cut_in_scenario``."""
     onset_gap, relative_speed, ego_speed = (float(v) for v in x)
     return {
-        "label": str(label), "onset_gap": onset_gap, "relative_speed": relative_speed, "ego_speed": ego_speed
+        "label": str(label),
+        "onset_gap": onset_gap,
+        "relative_speed": relative_speed,
+        "ego_speed": ego_speed,
     }
 
 

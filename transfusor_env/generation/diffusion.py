@@ -152,7 +152,8 @@ class Diffusion:
         steps_tensor = {t: torch.full((batch,), t, dtype=torch.long) for t in plan.timesteps}
         denoised_before = None
         # A deliberate twin of NumpyDiffusion.sample's loop (numpy_diffusion.py), which the environments
-        # run without torch: change both together; tests/generation/test_numpy_runtime.py checks every step agrees.
+        # run without torch: change both together; tests/generation/test_numpy_runtime.py checks every
+        # step agrees.
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bfloat16"):
             for i, t in enumerate(plan.timesteps):
                 noise = self.guided_noise(model, x, steps_tensor[t], class_index, speed, guidance).float()

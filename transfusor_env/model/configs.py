@@ -70,7 +70,6 @@ class TransfusorConfig(ArchitectureConfig):
     num_classes: int = 12
     gate: str = "condition"
 
-
     def __post_init__(self) -> None:
         self.check_architecture()
         if self.speed_dim < 0:
@@ -109,7 +108,6 @@ class CVAEConfig(ArchitectureConfig):
     num_classes: int = 12
     gate: str = "condition"
     kl_weight: float = 1e-3
-
 
     def __post_init__(self) -> None:
         self.check_architecture()

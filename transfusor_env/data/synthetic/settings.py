@@ -159,8 +159,10 @@ class CorpusSettings:
     profiles: dict[tuple[str, str], LaneChangeProfile] = field(default_factory=lambda: dict(PROFILES))
 
     def __post_init__(self) -> None:
-        if isinstance(self.recordings, bool) or not isinstance(self.recordings, int) or not (
-            1 <= self.recordings <= MAX_SYNTH_RECORDINGS
+        if (
+            isinstance(self.recordings, bool)
+            or not isinstance(self.recordings, int)
+            or not (1 <= self.recordings <= MAX_SYNTH_RECORDINGS)
         ):
             raise ValueError(
                 f"recordings (--recordings) must be an integer in 1..{MAX_SYNTH_RECORDINGS}, "

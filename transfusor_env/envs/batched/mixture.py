@@ -164,4 +164,3 @@ class BatchedCutInMixVecEnv(BatchedCutInVecEnv):
     """
 
     vector_class = BatchedCutInMixVectorEnv
-
