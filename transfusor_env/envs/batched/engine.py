@@ -146,6 +146,24 @@ class BatchedCutInEngine:
         self.start(range(self.n))
         return self.observe()
 
+    def reset_ended(self, observations: np.ndarray, infos: list[dict], ended: np.ndarray) -> None:
+        """Auto-reset in place: each ended slot's last observation and info move into its info
+        (``final_observation``, ``final_info``, as gymnasium's vector envs give them) and the slot
+        starts its next episode, whose first observation takes the row.
+
+        :param observations: the step's (N, ...) observations, written in place
+        :param infos: the step's infos, one per slot
+        :param ended: (N,) bool, the slots whose episode terminated or was truncated
+        """
+        ended = np.flatnonzero(ended)
+        for slot in ended:
+            infos[slot]["final_observation"] = observations[slot].copy()
+            infos[slot]["final_info"] = dict(infos[slot])
+            observations[slot] = 0.0
+        started = self.start(ended)
+        if len(started):
+            observations[started] = self.observe(started)
+
     def observe(self, rows: np.ndarray | None = None) -> np.ndarray:
         """The observations of ``rows`` (all by default); zeros for idle slots."""
         rows = np.arange(self.n) if rows is None else rows
@@ -366,12 +384,5 @@ class BatchedCutInEngine:
                     "decisions": self.records[slot].decisions,
                 }
             )
-        ended = np.flatnonzero(terminated | truncated)
-        for slot in ended:
-            infos[slot]["final_observation"] = observations[slot].copy()
-            infos[slot]["final_info"] = dict(infos[slot])
-            observations[slot] = 0.0
-        started = self.start(ended)
-        if len(started):
-            observations[started] = self.observe(started)
+        self.reset_ended(observations, infos, terminated | truncated)
         return observations, reward, terminated, truncated, infos

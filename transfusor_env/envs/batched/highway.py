@@ -454,12 +454,5 @@ class BatchedHighwayEngine(BatchedCutInEngine):
                     "steps": len(self.speeds[slot]),
                 }
             infos.append(info)
-        ended = np.flatnonzero(terminated | truncated)
-        for slot in ended:
-            infos[slot]["final_observation"] = observations[slot].copy()
-            infos[slot]["final_info"] = dict(infos[slot])
-            observations[slot] = 0.0
-        started = self.start(ended)
-        if len(started):
-            observations[started] = self.observe(started)
+        self.reset_ended(observations, infos, terminated | truncated)
         return observations, reward, terminated, truncated, infos
