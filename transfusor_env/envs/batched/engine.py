@@ -345,12 +345,14 @@ class BatchedCutInEngine:
             )
         return reward * on_road
 
-    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict]]:
-        """One decision of every active episode; ended ones restart in place.
+    def decide(
+        self, actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The part of a step every engine shares: the active slots act, the road is simulated for one
+        decision and observed, the active slots are rewarded and a crash terminates.
 
-        :returns: observations (the new episode's where one ended; the last one is in
-            ``info["final_observation"]``), rewards, terminated, truncated, infos (per slot;
-            ``info["cut_in"]`` for active slots, ``info["idle"]`` True for idle ones)
+        :param actions: (N,) the policy's actions, one per slot (idle slots' are ignored)
+        :returns: active (N,) bool, its rows, observations, rewards (0 for idle slots), terminated
         """
         actions = np.asarray(actions).reshape(self.n)
         active = self.active.copy()
@@ -360,8 +362,18 @@ class BatchedCutInEngine:
         observations = self.observe()
         reward = np.zeros(self.n)
         reward[rows] = self.rewards(rows)
+        terminated = active & self.vehicles.crashed[:, 0]
+        return active, rows, observations, reward, terminated
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict]]:
+        """One decision of every active episode; ended ones restart in place.
+
+        :returns: observations (the new episode's where one ended; the last one is in
+            ``info["final_observation"]``), rewards, terminated, truncated, infos (per slot;
+            ``info["cut_in"]`` for active slots, ``info["idle"]`` True for idle ones)
+        """
+        active, rows, observations, reward, terminated = self.decide(actions)
         v, e = self.vehicles, self.event
-        terminated = active & v.crashed[:, 0]
         settle = np.array([r.settle_time for r in self.records])
         settled = ~np.isnan(e.completed_at) & (e.elapsed - e.completed_at >= settle - 1e-9)
         truncated = active & (settled | (self.time >= self.duration))

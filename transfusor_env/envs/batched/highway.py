@@ -417,16 +417,8 @@ class BatchedHighwayEngine(BatchedCutInEngine):
             ``info["cut_ins"]`` and, at the end, ``info["episode_summary"]`` as the per-episode env
             gives them; ``info["idle"]`` True for idle slots)
         """
-        actions = np.asarray(actions).reshape(self.n)
-        active = self.active.copy()
-        rows = np.flatnonzero(active)
-        self.time[rows] += self.decision_time
-        self._simulate(actions)
-        observations = self.observe()
-        reward = np.zeros(self.n)
-        reward[rows] = self.rewards(rows)
+        active, _, observations, reward, terminated = self.decide(actions)
         v = self.vehicles
-        terminated = active & v.crashed[:, 0]
         truncated = active & (self.time >= self.duration)
         infos: list[dict] = []
         for slot in range(self.n):
