@@ -122,9 +122,23 @@ def test_distil_writes_a_one_pass_student_and_resumes(teacher, tmp_path):
     assert np.load(tmp_path / "other" / BANK_FILE)["samples"].shape[0] == 8
 
 
+def test_the_peak_jerk_weight_sharpens_only_the_peak_jerk_blocks(teacher, tmp_path):
+    folder, data = teacher
+    options = EnergyDistillOptions(conditions=8, teacher_samples=2, batch_conditions=2, iterations=1)
+    scales = {}
+    for weight in (1.0, 4.0):
+        weighted = EnergyDistillOptions(**{**options.__dict__, "peak_jerk_weight": weight})
+        student = distil_energy(folder, data, tmp_path / f"run{weight:g}", weighted, command="test")
+        scales[weight] = np.array(read_config(student)["training"]["distillation"]["block_scales"])
+    np.testing.assert_allclose(scales[4.0][:-2], scales[1.0][:-2])
+    np.testing.assert_allclose(scales[4.0][-2:], scales[1.0][-2:] / 4, rtol=1e-4)
+
+
 def test_bad_options_and_cli_errors(teacher, tmp_path, capsys):
     with pytest.raises(ValueError, match="student_samples must be >= 2"):
         EnergyDistillOptions(student_samples=1)
+    with pytest.raises(ValueError, match="peak_jerk_weight must be a finite weight > 0"):
+        EnergyDistillOptions(peak_jerk_weight=0.0)
     with pytest.raises(ValueError, match="class_balance must be in"):
         EnergyDistillOptions(class_balance=1.5)
     with pytest.raises(SystemExit) as exit_info:

@@ -85,6 +85,8 @@ class EnergyDistillOptions:
     :param ema_decay: decay of the EMA of the student's weights (what is saved)
     :param speed_weight: weight of the squared error of the first longitudinal increment, which
         the asked initial speed fixes (in units of the longitudinal increments' spread); 0: none
+    :param peak_jerk_weight: weight of the peak-jerk block against the others (1: alike); a
+        block's weight divides its scale, so the distance sees it as if that much more precise
     :param speed_balance: a bank condition is trained on with weight count(its 5 m/s speed band)
         ** -x, so x = 1 trains every band alike (0: as drawn)
     :param class_balance: a condition's class is drawn with weight count(class) ** (1 - x), so
@@ -105,6 +107,7 @@ class EnergyDistillOptions:
     warmup_steps: int = 100
     ema_decay: float = 0.999
     speed_weight: float = 1.0
+    peak_jerk_weight: float = 1.0
     speed_balance: float = 0.5
     class_balance: float = 0.5
     uniform_speed_share: float = 0.2
@@ -130,6 +133,8 @@ class EnergyDistillOptions:
             raise ValueError("learning_rate must be > 0 and warmup_steps >= 0")
         if not (math.isfinite(self.speed_weight) and self.speed_weight >= 0):
             raise ValueError(f"speed_weight must be a finite weight >= 0, got {self.speed_weight}")
+        if not (math.isfinite(self.peak_jerk_weight) and self.peak_jerk_weight > 0):
+            raise ValueError(f"peak_jerk_weight must be a finite weight > 0, got {self.peak_jerk_weight}")
         if not 0 <= self.ema_decay < 1:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         for name in ("class_balance", "uniform_speed_share", "speed_balance"):
@@ -420,6 +425,7 @@ def distil_energy(
         parameter.requires_grad_(False)
     bank = load_or_sample_bank(out, checkpoint, data, options)
     scales = block_scales(bank.samples)
+    scales[-2:] /= options.peak_jerk_weight  # the peak-jerk blocks (longitudinal, lateral) come last
     teacher_features = distance_features(bank.samples, scales)
     student = copy.deepcopy(checkpoint.model).train()
     for parameter in student.parameters():
@@ -555,6 +561,12 @@ def main(argv: list[str] | None = None) -> None:
         help="weight of the initial speed's error",
     )
     parser.add_argument(
+        "--peak-jerk-weight",
+        type=float,
+        default=defaults.peak_jerk_weight,
+        help="weight of the peak-jerk block (1: as the others)",
+    )
+    parser.add_argument(
         "--speed-balance",
         type=float,
         default=defaults.speed_balance,
@@ -575,6 +587,7 @@ def main(argv: list[str] | None = None) -> None:
             learning_rate=args.lr,
             class_balance=args.class_balance,
             speed_weight=args.speed_weight,
+            peak_jerk_weight=args.peak_jerk_weight,
             speed_balance=args.speed_balance,
             seed=args.seed,
         )
