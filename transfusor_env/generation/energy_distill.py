@@ -471,7 +471,7 @@ def distil_energy(
         torch.nn.utils.clip_grad_norm_(student.parameters(), 1.0)
         optimizer.step()
         ema.update_parameters(student)
-        losses.append((float(energy.detach()), float(speed_term)))
+        losses.append((float(energy.detach()), float(speed_term.detach())))
         out_of_time = options.minutes is not None and wall >= 60 * options.minutes
         last = iteration == options.iterations - 1 or out_of_time
         if (iteration + 1) % options.checkpoint_every == 0 or last:
