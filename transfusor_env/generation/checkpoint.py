@@ -34,6 +34,7 @@ from transfusor_env.generation.checkpoint_files import (
     FLOAT_DTYPES,
     FORMAT_VERSION,
     SHIPPED,
+    TEACHER_CHECKPOINT,
     WEIGHTS_FILE,
     WEIGHTS_ID,
     Normalisation,
@@ -58,6 +59,7 @@ from transfusor_env.labels import LABELS
 __all__ = [
     "CONFIG_FILE",
     "DEFAULT_CHECKPOINT",
+    "TEACHER_CHECKPOINT",
     "FLOAT_DTYPES",
     "FORMAT_VERSION",
     "SHIPPED",

@@ -40,10 +40,11 @@ from transfusor_env.model.numpy_transfusor import NumpyTransfusor, parameter_sha
 FORMAT_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
-# transfusor_distilled: the transfusor distilled to 2 DDIM steps of one pass each (distill.py);
-# not the default: it falls short of the teacher's coverage on the rare "less" and "over" classes.
+# transfusor_distilled: the one-pass student of transfusor, distilled from the teacher's
+# stochastic, guided samples (energy_distill.py); not yet the default (docs/sampler.md says why).
 SHIPPED = ("transfusor", "transfusor_paper", "cvae", "transfusor_distilled")
 DEFAULT_CHECKPOINT = "transfusor"
+TEACHER_CHECKPOINT = "transfusor"  # what a distillation starts from when no teacher is named
 # Written into both files of a checkpoint; a config and weights that do not carry the same id
 # were not saved together.
 WEIGHTS_ID = "weights_id"

@@ -46,7 +46,7 @@ from torch.optim.swa_utils import AveragedModel
 
 from transfusor_env.files import atomic_write_text
 from transfusor_env.generation.checkpoint import (
-    DEFAULT_CHECKPOINT,
+    TEACHER_CHECKPOINT,
     Checkpoint,
     load_checkpoint,
     save_checkpoint,
@@ -307,7 +307,7 @@ def distil(
 ) -> list[Path]:
     """Distil a Transfusor checkpoint; writes one checkpoint per round, ``out/steps<n>``.
 
-    :param teacher: teacher checkpoint folder or shipped name (None: the shipped default)
+    :param teacher: teacher checkpoint folder or shipped name (None: the shipped teacher, transfusor)
     :param data: LaneChangeDataset npz file (the training split)
     :param out: folder of the rounds' checkpoints
     :param options: the distillation settings
@@ -316,7 +316,7 @@ def distil(
     """
     from transfusor_env.data.dataset import LaneChangeDataset
 
-    checkpoint: Checkpoint = load_checkpoint(teacher)
+    checkpoint: Checkpoint = load_checkpoint(TEACHER_CHECKPOINT if teacher is None else teacher)
     if not checkpoint.generative.is_diffusion:
         raise ValueError(
             f"only a transfusor checkpoint can be distilled, {checkpoint.path} is a {checkpoint.kind}"
@@ -358,7 +358,7 @@ def distil(
                 "data": data_info,
                 "options": dataclasses.asdict(options),
                 "distillation": {
-                    "teacher": DEFAULT_CHECKPOINT if teacher is None else str(teacher),
+                    "teacher": TEACHER_CHECKPOINT if teacher is None else str(teacher),
                     "guidance": guidance,
                     "rounds": [dataclasses.asdict(done) for done in (*rounds, this_round)],
                 },
@@ -400,7 +400,7 @@ def distil(
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--teacher", default="transfusor", help="teacher checkpoint folder or shipped name")
+    parser.add_argument("--teacher", default=TEACHER_CHECKPOINT, help="teacher checkpoint folder or name")
     parser.add_argument("--data", required=True, help="training split (LaneChangeDataset npz)")
     parser.add_argument("--out", required=True, help="folder of the rounds' checkpoints (out/steps<n>)")
     defaults = DistillOptions()

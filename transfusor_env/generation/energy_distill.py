@@ -50,7 +50,12 @@ from torch import nn
 from torch.optim.swa_utils import AveragedModel
 
 from transfusor_env.files import atomic_write, atomic_write_text, complete_replacements, replace_together
-from transfusor_env.generation.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from transfusor_env.generation.checkpoint import (
+    TEACHER_CHECKPOINT,
+    Checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
 from transfusor_env.generation.diffusion import Diffusion
 from transfusor_env.generation.numpy_diffusion import check_threads, run_threads
 from transfusor_env.generation.train import (
@@ -405,13 +410,13 @@ def distil_energy(
 ) -> Path:
     """Train a one-pass student; writes its checkpoint to ``out/student`` and returns that folder.
 
-    :param teacher: teacher checkpoint folder or shipped name (None: the shipped default)
+    :param teacher: teacher checkpoint folder or shipped name (None: the shipped teacher, transfusor)
     :param data: LaneChangeDataset npz file (the training split: the bank's conditions)
     :param out: run folder (the bank, the resumable state and the student)
     :param options: the distillation settings
     :param command: the command line to record (default: sys.argv)
     """
-    checkpoint: Checkpoint = load_checkpoint(teacher)
+    checkpoint: Checkpoint = load_checkpoint(TEACHER_CHECKPOINT if teacher is None else teacher)
     if not checkpoint.generative.is_diffusion:
         raise ValueError(
             f"only a transfusor checkpoint can be distilled, {checkpoint.path} is a {checkpoint.kind}"
@@ -502,7 +507,7 @@ def _save_student(folder, model, checkpoint, options, log, finished, teacher, da
         "options": dataclasses.asdict(options),
         "distillation": {
             "method": "energy distance to the teacher's samples",
-            "teacher": "transfusor" if teacher is None else str(teacher),
+            "teacher": TEACHER_CHECKPOINT if teacher is None else str(teacher),
             "teacher_sampling": checkpoint.config.get("sampling", {}),
             "guidance": float(checkpoint.config.get("sampling", {}).get("guidance", 1.0)),
             "block_scales": [round(float(scale), 6) for scale in scales],
@@ -532,7 +537,7 @@ def _save_student(folder, model, checkpoint, options, log, finished, teacher, da
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     defaults = EnergyDistillOptions()
-    parser.add_argument("--teacher", default="transfusor", help="teacher checkpoint folder or shipped name")
+    parser.add_argument("--teacher", default=TEACHER_CHECKPOINT, help="teacher checkpoint folder or name")
     parser.add_argument("--data", required=True, help="training split (LaneChangeDataset npz)")
     parser.add_argument("--out", required=True, help="run folder; the student is written to OUT/student")
     parser.add_argument("--conditions", type=int, default=defaults.conditions, help="conditions in the bank")
