@@ -430,6 +430,9 @@ def test_realism_targets_hold_peak_jerk_and_lateral_acceleration_to_twice_the_ce
     jerk, lateral = _realism_targets(report, measured(0.59, 0.21))
     assert jerk.met and "peak jerk <= 2 x ceiling (0.600)" in jerk.target
     assert not lateral.met and lateral.value == pytest.approx(0.21)
+    # The margin is signed by the target's direction: met above 0, missed below.
+    assert jerk.margin == pytest.approx(0.01) and lateral.margin == pytest.approx(-0.01)
+    assert jerk.to_dict()["margin"] == jerk.margin
 
 
 def test_student_targets_are_named_after_each_distilled_student_that_is_not_the_default(monkeypatch):

@@ -349,14 +349,20 @@ class Target:
     :param target: what is required, in words
     :param value: what was measured: a number, or in words where it is several (intervals, speeds)
     :param met: whether it is met
+    :param margin: for a number held to a bound, how far it lies on the passing side of it
+        (negative: missed by that much); None otherwise
     """
 
     target: str
     value: float | str
     met: bool
+    margin: float | None = None
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        fields = asdict(self)
+        if self.margin is None:
+            del fields["margin"]
+        return fields
 
 
 @dataclass

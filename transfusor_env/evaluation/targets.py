@@ -59,6 +59,7 @@ def _coverage_targets(
                     target=f"{name} {key}@{TARGET_THRESHOLD} m >= {against} ({required:.3f})",
                     value=value,
                     met=bool(value >= required),
+                    margin=value - required,
                 )
             )
     return results
@@ -112,6 +113,7 @@ def _realism_targets(report: EvaluationReport, ours: ModelResult) -> list[Target
                 target=f"W1 of {name} <= {TARGET_REALISM_SHARE:g} x ceiling ({required:.3f})",
                 value=value,
                 met=bool(value <= required),
+                margin=required - value,
             )
         )
     return results
@@ -124,16 +126,19 @@ def _fixed_bars(ours: ModelResult) -> list[Target]:
             target=f"direction accuracy >= {TARGET_DIRECTION_ACCURACY}",
             value=measures.direction_accuracy,
             met=measures.direction_accuracy >= TARGET_DIRECTION_ACCURACY,
+            margin=measures.direction_accuracy - TARGET_DIRECTION_ACCURACY,
         ),
         Target(
             target=f"aggressiveness accuracy >= {TARGET_AGGRESSIVENESS_ACCURACY}",
             value=measures.aggressiveness_accuracy,
             met=measures.aggressiveness_accuracy >= TARGET_AGGRESSIVENESS_ACCURACY,
+            margin=measures.aggressiveness_accuracy - TARGET_AGGRESSIVENESS_ACCURACY,
         ),
         Target(
             target=f"feasible share >= {TARGET_FEASIBLE_SHARE}",
             value=measures.feasibility.feasible_share,
             met=measures.feasibility.feasible_share >= TARGET_FEASIBLE_SHARE,
+            margin=measures.feasibility.feasible_share - TARGET_FEASIBLE_SHARE,
         ),
     ]
     following = ours.speed_following
@@ -145,6 +150,7 @@ def _fixed_bars(ours: ModelResult) -> list[Target]:
                 f"speed {low:g}-{high:g} m/s (worst)",
                 value=following.worst_median,
                 met=following.worst_median <= TARGET_SPEED_FOLLOWING,
+                margin=TARGET_SPEED_FOLLOWING - following.worst_median,
             )
         )
     memorised = measures.memorisation
@@ -203,6 +209,7 @@ def targets(
                 target=f"mean c1@{TARGET_THRESHOLD} m above {baseline}'s ({theirs_c1:.3f})",
                 value=mine,
                 met=bool(mine > theirs_c1),
+                margin=mine - theirs_c1,
             )
         )
     return results + _realism_targets(report, ours) + _fixed_bars(ours)
@@ -212,7 +219,7 @@ def student_targets(report: EvaluationReport) -> list[Target]:
     """The targets of every evaluated distilled student that is not the default (a candidate for
     it), each named after its model."""
     return [
-        Target(target=f"{name}: {target.target}", value=target.value, met=target.met)
+        Target(target=f"{name}: {target.target}", value=target.value, met=target.met, margin=target.margin)
         for name, result in report.models.items()
         if result.distilled and not result.default
         for target in targets(report, model=name)
