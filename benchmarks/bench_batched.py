@@ -30,7 +30,7 @@ reset 3.2 ms, path fitting 1.5 ms, the batched simulation 5.8 ms. The sampling a
 ratio near 14x at parity; more needs a cheaper network pass (transfusor_env/model/numpy_transfusor.py).
 
 Usage: python benchmarks/bench_batched.py [--episodes 1000] [--speed-episodes 300] [--batch 256]
-       [--policy ego_highway] [--seed 0] [--skip parity|speed] [--out FILE]
+       [--policy ego_highway] [--seed 0] [--skip parity|speed] [--checkpoint NAME] [--out FILE]
 """
 
 from __future__ import annotations
@@ -111,9 +111,11 @@ def _policy_actor(policy: str, env):
     return act
 
 
-def run_per_episode(episodes: list[Episode], driver: str, record: bool = True) -> list[Outcome]:
-    """Each episode on TransfusorCutIn-v0, as agents.stress_test.run_episode runs it."""
-    env = gym.make(CUT_IN_ENV)
+def run_per_episode(
+    episodes: list[Episode], driver: str, record: bool = True, config: dict | None = None
+) -> list[Outcome]:
+    """Each episode on TransfusorCutIn-v0 (with ``config``), as agents.stress_test.run_episode runs it."""
+    env = gym.make(CUT_IN_ENV, config=config)
     if driver in REFERENCE_DRIVERS:
         actor = reference_driver(driver, env)
     else:
@@ -137,16 +139,18 @@ def run_per_episode(episodes: list[Episode], driver: str, record: bool = True) -
 
 
 def run_batched(
-    episodes: list[Episode], driver: str, batch: int, record: bool = True
+    episodes: list[Episode], driver: str, batch: int, record: bool = True, config: dict | None = None
 ) -> tuple[list[Outcome], BatchedCutInEngine]:
     """The same episodes on the batched engine, ``batch`` at a time (slots refill from the list)."""
     if driver in REFERENCE_DRIVERS:
         actor = lambda engine: batched_driver(driver, engine)  # noqa: E731
     else:
-        policy = _policy_actor(driver, gym.make(CUT_IN_ENV))
+        policy = _policy_actor(driver, gym.make(CUT_IN_ENV, config=config))
         actor = lambda engine: policy  # noqa: E731
     tasks = [(e.seed, e.options) for e in episodes]
-    outcomes, engine = run_episodes(tasks, actor, batch, record=OBSERVED_DECISIONS if record else 0)
+    outcomes, engine = run_episodes(
+        tasks, actor, batch, config=config, record=OBSERVED_DECISIONS if record else 0
+    )
     return [Outcome(o.crashed, o.cut_in, o.observations) for o in outcomes], engine
 
 
@@ -195,14 +199,14 @@ def compare(episodes: list[Episode], reference: list[Outcome], batched: list[Out
     }
 
 
-def parity(episodes: int, policy: str, batch: int, seed: int) -> dict:
+def parity(episodes: int, policy: str, batch: int, seed: int, config: dict | None = None) -> dict:
     drivers = ("idm", "constant", policy)
     grid = grid_episodes(episodes, seed)
     result = {}
     for k, driver in enumerate(drivers):
         chosen = grid[k :: len(drivers)]
-        reference = run_per_episode(chosen, driver)
-        batched, _ = run_batched(chosen, driver, batch)
+        reference = run_per_episode(chosen, driver, config=config)
+        batched, _ = run_batched(chosen, driver, batch, config=config)
         result[driver] = compare(chosen, reference, batched)
     total = sum(r["episodes"] for r in result.values())
     result["all"] = {
@@ -218,15 +222,16 @@ def parity(episodes: int, policy: str, batch: int, seed: int) -> dict:
     return result
 
 
-def speed(episodes: int, batch: int, seed: int) -> dict:
+def speed(episodes: int, batch: int, seed: int, config: dict | None = None) -> dict:
     """Episodes per CPU second of both engines with the idm driver, on the same grid episodes."""
     grid = grid_episodes(episodes, seed + 7)
-    run_per_episode(grid[:2], "idm", record=False)  # warm-up: the sampler's checkpoint is loaded once
+    # warm-up: the sampler's checkpoint is loaded once
+    run_per_episode(grid[:2], "idm", record=False, config=config)
     started = time.process_time()
-    run_per_episode(grid, "idm", record=False)
+    run_per_episode(grid, "idm", record=False, config=config)
     per_episode_s = time.process_time() - started
     started = time.process_time()
-    _, engine = run_batched(grid, "idm", batch, record=False)
+    _, engine = run_batched(grid, "idm", batch, record=False, config=config)
     batched_s = time.process_time() - started
     return {
         "episodes": episodes,
@@ -255,17 +260,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--policy", default="ego_highway", help="the shipped policy of the parity runs")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--skip", default="", help="comma-separated sections to skip: parity, speed")
+    parser.add_argument(
+        "--checkpoint", default=None, help="the cutters' sampler checkpoint (default: the environments')"
+    )
     parser.add_argument("--out", default=None, help="also write the JSON document here")
     args = parser.parse_args(argv)
     skip = set(filter(None, args.skip.split(",")))
+    config = None if args.checkpoint is None else {"transfusor": {"checkpoint": args.checkpoint}}
     import torch
 
     torch.set_num_threads(1)
-    document: dict = {}
+    document: dict = {"checkpoint": args.checkpoint}
     if "speed" not in skip:
-        document["speed"] = speed(args.speed_episodes, args.batch, args.seed)
+        document["speed"] = speed(args.speed_episodes, args.batch, args.seed, config)
     if "parity" not in skip:
-        document["parity"] = parity(args.episodes, args.policy, args.batch, args.seed)
+        document["parity"] = parity(args.episodes, args.policy, args.batch, args.seed, config)
     text = json.dumps(document, indent=2)
     print(text)
     if args.out:

@@ -8,7 +8,7 @@ batched mixture (:class:`~transfusor_env.envs.batched.mixture.BatchedCutInMixVec
 time (one thread each) and wall time, their ratio, and with ``--profile`` the top functions by
 cumulative process time of a second, profiled batched run.
 
-    python benchmarks/bench_batched_training.py --steps 3000 --n-envs 64
+    python benchmarks/bench_batched_training.py --steps 3000 --n-envs 64 [--checkpoint NAME]
 """
 
 from __future__ import annotations
@@ -79,18 +79,24 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--n-envs", type=int, default=64, help="episodes of the batched VecEnv")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--profile", action="store_true", help="print the batched run's profile")
+    parser.add_argument(
+        "--checkpoint", default=None, help="the Transfusor vehicles' checkpoint (default: the environments')"
+    )
     args = parser.parse_args(argv)
+    sampler = {"transfusor": {"checkpoint": args.checkpoint}}
+    config = None if args.checkpoint is None else {"traffic": sampler, "cut_in": sampler}
     if args.steps < 1 or args.n_envs < 1:
         parser.error("--steps and --n-envs must be >= 1")
     torch.set_num_threads(1)  # one core each, as the issue's targets count
-    per_episode = DummyVecEnv([lambda: gym.make(ENV_ID)])
+    per_episode = DummyVecEnv([lambda: gym.make(ENV_ID, config=config)])
     per_episode.seed(args.seed)
     reference_cpu, reference_wall = steps_per_second(per_episode, args.steps, args.seed)
     per_episode.close()
-    batched = BatchedCutInMixVecEnv(args.n_envs)
+    batched = BatchedCutInMixVecEnv(args.n_envs, config)
     batched.seed(args.seed)
     batched_cpu, batched_wall = steps_per_second(batched, args.steps, args.seed)
-    print(f"{ENV_ID}, DQN ({HYPERPARAMS.name}), {args.steps} environment steps each")
+    checkpoint = args.checkpoint or "the default checkpoint"
+    print(f"{ENV_ID} ({checkpoint}), DQN ({HYPERPARAMS.name}), {args.steps} environment steps each")
     rows = (("per-episode DummyVecEnv(1)", reference_cpu, reference_wall),
             (f"batched VecEnv({args.n_envs})", batched_cpu, batched_wall))  # fmt: skip
     for name, cpu, wall in rows:
