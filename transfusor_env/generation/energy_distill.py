@@ -106,14 +106,14 @@ class EnergyDistillOptions:
     teacher_samples: int = 4
     student_samples: int = 4
     batch_conditions: int = 32
-    iterations: int = 3000
+    iterations: int = 6000
     minutes: float | None = None
     learning_rate: float = 1e-4
     warmup_steps: int = 100
     ema_decay: float = 0.999
     speed_weight: float = 1.0
     peak_jerk_weight: float = 1.0
-    speed_balance: float = 0.5
+    speed_balance: float = 0.75
     class_balance: float = 0.5
     uniform_speed_share: float = 0.2
     checkpoint_every: int = 100
