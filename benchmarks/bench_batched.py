@@ -29,6 +29,8 @@ time in the starts. Per batched episode
 reset 3.2 ms, path fitting 1.5 ms, the batched simulation 5.8 ms. The sampling alone caps the
 ratio near 14x at parity; more needs a cheaper network pass (transfusor_env/model/numpy_transfusor.py).
 
+With the one-pass student (--checkpoint transfusor_distilled): benchmarks/results/bench_batched_student.md.
+
 Usage: python benchmarks/bench_batched.py [--episodes 1000] [--speed-episodes 300] [--batch 256]
        [--policy ego_highway] [--seed 0] [--skip parity|speed] [--checkpoint NAME] [--out FILE]
 """
