@@ -430,7 +430,8 @@ def distil_energy(
         parameter.requires_grad_(False)
     bank = load_or_sample_bank(out, checkpoint, data, options)
     scales = block_scales(bank.samples)
-    scales[-2:] /= options.peak_jerk_weight  # the peak-jerk blocks (longitudinal, lateral) come last
+    channels = bank.samples.shape[-1]
+    scales[-channels:] /= options.peak_jerk_weight  # feature_blocks puts the peak jerks last, one per channel
     teacher_features = distance_features(bank.samples, scales)
     student = copy.deepcopy(checkpoint.model).train()
     for parameter in student.parameters():
