@@ -32,7 +32,8 @@ before any SubprocVecEnv worker starts) and, to resume, every file of the resume
 learning curves and ``best.json``. ``--overwrite`` then moves the old folder aside whole (one
 rename, to ``OUT.replaced-N``); a run holds its folder's lock while it writes. Bad input is one
 line on stderr and exit status 2; a failed write (a full disk) one line and exit status 1, the
-files left as they were at the last resume state.
+files left as they were at the last resume state. ``--resume`` of a run already at --timesteps
+(a re-launched job) trains and writes nothing, says so on stderr and exits 0.
 """
 
 from __future__ import annotations
@@ -100,6 +101,7 @@ from transfusor_agents.train_options import (  # noqa: F401  (the names callers 
 )
 from transfusor_agents.training_envs import CONFIG_ERRORS, evaluator, probe_env, training_env
 from transfusor_env.files import (
+    AlreadyTrained,
     FolderBusyError,
     atomic_write_text,
     move_aside,
@@ -225,7 +227,11 @@ class _TrainingRun:
         self.record.check_agrees(meta, out / RESUME)
         done = meta["num_timesteps"]
         if done >= self.plan.timesteps:
-            raise ValueError(f"{out} has trained {done} steps already: ask for more than that to resume")
+            raise AlreadyTrained(
+                f"--resume: {out} has trained {done} steps already, not fewer than --timesteps "
+                f"{self.plan.timesteps}: nothing to train, its policy is unchanged; give --timesteps above "
+                f"{done} to go on"
+            )
         kept = meta["hyperparameters"]
         check_hyperparameters(options.algo, kept, kept["policy_kwargs"], str(out / RESUME / STATE_JSON))
         curves = {name: trimmed_csv(out / name, header, done) for name, header in CURVES}
@@ -427,6 +433,11 @@ def _run(args: argparse.Namespace) -> int:
     )  # fmt: skip
     try:
         folder = train(options)
+    except AlreadyTrained as error:
+        # Not a failure: the run asked for is done (a re-launched job finds it so), and nothing was
+        # written, so it must not say "policy written".
+        print(f"agents.train: {error}", file=sys.stderr)
+        return 0
     except USER_ERRORS:  # some are OSErrors too: a user's error, not a failed write
         raise
     except WRITE_ERRORS as error:  # a full disk, a quota, a file size limit: every file stays whole

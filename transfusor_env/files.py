@@ -243,6 +243,13 @@ def atomic_savefig(figure, path: str | os.PathLike, **savefig_kwargs) -> Path:
     return path
 
 
+class AlreadyTrained(ValueError):
+    """A resumed run is already at (or past) the length asked for: nothing is trained or written.
+
+    Re-running a finished command is not a failure: the command lines report it and exit 0.
+    """
+
+
 class FolderBusyError(RuntimeError):
     """Another process holds the run folder's lock."""
 

@@ -8,6 +8,7 @@ from transfusor_agents.stress_test import stress_test
 from transfusor_agents.train import main as train_main
 from transfusor_agents.train import train
 from transfusor_agents.train_options import TrainOptions
+from transfusor_env.files import AlreadyTrained
 
 FAST = "TransfusorHighwayFast-v0"
 
@@ -97,8 +98,8 @@ def test_resume_continues_the_counters_buffer_and_curves_of_a_run(tmp_path):
     assert steps == sorted(steps) and steps[-1] <= 240
     config = json.loads((tmp_path / "policy.json").read_text())["training"]
     assert config["timesteps"] == 240 and config["resumed"]
-    with pytest.raises(ValueError, match="has trained 240 steps already"):
-        train(TrainOptions(timesteps=240, resume=True, **kwargs))
+    with pytest.raises(AlreadyTrained, match="has trained 240 steps already, not fewer than --timesteps 120"):
+        train(TrainOptions(timesteps=120, resume=True, **kwargs))
 
 
 @pytest.mark.slow

@@ -58,6 +58,11 @@ def test_agents_train_killed_anywhere_stays_readable_and_resumes(tmp_path):
     finished = run([*fresh, "--resume"] if (out / "resume" / "state.json").exists() else fresh, tmp_path)
     assert finished.returncode == 0, finished.stderr[-2000:]
     assert check_agents_run_readable(out) == 60
+    # Re-launched once more (a job scheduler's retry): nothing to train, nothing rewritten, exit 0.
+    policy = (out / "policy.safetensors").read_bytes()
+    again = run([*fresh, "--resume"], tmp_path)
+    assert again.returncode == 0 and "nothing to train" in again.stderr, again.stderr[-2000:]
+    assert (out / "policy.safetensors").read_bytes() == policy
     # A finished run extended and killed keeps its policy readable, then resumes to the new target.
     longer = [*AGENTS, *agents_train_argv(tmp_path / "A", "--resume", timesteps=90)]
     for delay in delays(2, whole):

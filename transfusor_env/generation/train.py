@@ -36,7 +36,13 @@ from safetensors.torch import load_file
 from torch.optim.swa_utils import AveragedModel
 from tqdm import tqdm
 
-from transfusor_env.files import atomic_write_text, move_aside, read_json, run_folder_lock
+from transfusor_env.files import (  # noqa: F401  (AlreadyTrained: the CLI imports it from here)
+    AlreadyTrained,
+    atomic_write_text,
+    move_aside,
+    read_json,
+    run_folder_lock,
+)
 from transfusor_env.generation.checkpoint import (
     CONFIG_FILE,
     WEIGHTS_FILE,
@@ -67,10 +73,6 @@ LOSS_LOG = "loss.csv"
 
 class TrainingDiverged(RuntimeError):
     """The loss or the weights became NaN or infinite; the last good checkpoint is kept."""
-
-
-class AlreadyTrained(ValueError):
-    """A resumed run is already at (or past) the epochs asked for: nothing is trained or written."""
 
 
 # What a user can change on the command line, named as `transfusor train` names it, for messages.
