@@ -202,3 +202,41 @@ def test_stress_test_runs_its_cut_in_suite_on_the_batched_engine():
             assert (ttc is None) == (b["min_ttc"][q] is None)
             assert ttc is None or b["min_ttc"][q] == pytest.approx(ttc, rel=0.01)
     assert documents["batched"]["timing"]["engine"] == "batched"
+
+
+def test_polygon_test_of_a_batch_gives_highway_envs_results_bit_for_bit():
+    from highway_env import utils
+    from highway_env.vehicle.objects import RoadObject
+
+    from transfusor_env.envs.batched.collision import box_polygons, polygons_intersecting
+
+    # Boxes within a few metres of each other (cars and trucks, small headings): most pairs touch
+    # or are about to, a few only on the last axis highway-env's loop tries.
+    rng = np.random.default_rng(0)
+    pairs, dt = 2000, 1 / 15
+    x, y = rng.uniform(0, 10, (2, pairs)), rng.uniform(-2, 2, (2, pairs))
+    x[1] += rng.uniform(-6, 6, pairs)
+    y[1] += rng.uniform(-3, 3, pairs)
+    heading, speed = rng.normal(0, 0.2, (2, pairs)), rng.uniform(0, 40, (2, pairs))
+    length, width = rng.choice([5.0, 12.0], (2, pairs)), np.full((2, pairs), 2.0)
+    polygons = [box_polygons(x[k], y[k], heading[k], length[k], width[k]) for k in range(2)]
+    direction = np.stack([np.cos(heading), np.sin(heading)], -1)
+    moved = [speed[k][:, None] * direction[k] * dt for k in range(2)]
+    intersecting, will_intersect, translation = polygons_intersecting(*polygons, *moved)
+    assert 0 < intersecting.sum() < will_intersect.sum() < pairs
+
+    class Box:
+        polygon = RoadObject.polygon
+
+    for p in range(pairs):
+        boxes = []
+        for k in range(2):
+            box = Box()
+            box.position, box.heading = np.array([x[k, p], y[k, p]]), float(heading[k, p])
+            box.LENGTH, box.WIDTH = length[k, p], width[k, p]
+            boxes.append(box.polygon())
+            assert np.array_equal(boxes[-1], polygons[k][p])
+        expected = utils.are_polygons_intersecting(*boxes, moved[0][p], moved[1][p])
+        assert (expected[0], expected[1]) == (intersecting[p], will_intersect[p]), p
+        if expected[1]:
+            assert np.array_equal(expected[2], translation[p]), p

@@ -61,11 +61,20 @@ def batched_run(engine_class, config, seeds, batch_sampling: bool = True) -> tup
     return results, (engine, changed)
 
 
+# Naturalistic cut-ins, frequent and from a wide gap range: the cut-in test runs on the arrays.
+CUTTING_IN = {
+    **TRAFFIC,
+    "transfusor": {"cut_in": {"probability_per_second": 5.0, "trigger_gap": [-5.0, 80.0]}},
+}
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("batch_sampling", [True, False])
-def test_traffic_episodes_match_the_per_episode_env(batch_sampling):
-    results, (engine, changed) = batched_run(BatchedHighwayEngine, TRAFFIC, SEEDS, batch_sampling)
-    env = TransfusorHighwayFastEnv(config=TRAFFIC)
+@pytest.mark.parametrize(
+    ("batch_sampling", "config"), [(True, TRAFFIC), (False, TRAFFIC), (True, CUTTING_IN)]
+)
+def test_traffic_episodes_match_the_per_episode_env(batch_sampling, config):
+    results, (engine, changed) = batched_run(BatchedHighwayEngine, config, SEEDS, batch_sampling)
+    env = TransfusorHighwayFastEnv(config=config)
     for seed in SEEDS:
         observations, crashed = per_episode_run(env, seed)
         got, got_crashed = results[seed]
@@ -79,6 +88,8 @@ def test_traffic_episodes_match_the_per_episode_env(batch_sampling):
     assert (changed & (kinds == IDM)).any()
     assert (kinds == PATH).any()
     assert any(engine.envs[slot].planner.lane_changes for slot in range(len(SEEDS)))
+    if config is CUTTING_IN:
+        assert any(engine.envs[slot].planner.cut_ins for slot in range(len(SEEDS)))
 
 
 @pytest.mark.slow

@@ -259,8 +259,6 @@ class CutInSettings(Section):
     """``config["transfusor"]["cut_in"]``: Transfusor-driven vehicles cutting in ahead of the ego."""
 
     PATH: ClassVar[str] = 'config["transfusor"]["cut_in"]'
-
-    PATH: ClassVar[str] = 'config["transfusor"]["cut_in"]'
     RENAMED: ClassVar[Mapping[str, str]] = {"gap": "trigger_gap"}
 
     enabled: bool = setting(True, "Transfusor-driven vehicles cut in ahead of the ego", flag)

@@ -246,23 +246,24 @@ class BatchedHighwayEngine(BatchedCutInEngine):
     def _consider(self, rows: np.ndarray, column: int) -> None:
         """LaneChangePlanner.consider of the column's vehicle in each of ``rows``: its draws in its order.
 
-        The cut-in test runs the planner's own ``_may_cut_in`` on the objects, only where its first
-        tests (the ego not crashed, a lane next to the ego's) pass; the spontaneous change's draws
-        need no objects.
+        The cut-in test (``_may_cut_in``: the ego not crashed, in a lane next to the vehicle's, the
+        gap along the ego's lane within the trigger range) runs on the arrays, with highway-env's
+        ``lane_distance_to`` in its order; the draws need no objects.
         """
         v, lanes = self.vehicles, self.road.lanes
-        near = ~v.crashed[rows, 0] & (np.abs(v.lane[rows, column] - v.lane[rows, 0]) == 1)
-        for row, next_to_ego in zip(rows.tolist(), near.tolist(), strict=True):
-            env = self.envs[row]
-            planner = env.planner
+        ego_lane = v.lane[rows, 0]
+        near = ~v.crashed[rows, 0] & (np.abs(v.lane[rows, column] - ego_lane) == 1)
+        along_vehicle, _ = self.road.local_coordinates(ego_lane, v.x[rows, column], v.y[rows, column])
+        along_ego, _ = self.road.local_coordinates(ego_lane, v.x[rows, 0], v.y[rows, 0])
+        gap = (along_vehicle - along_ego) - (v.length[rows, column] + v.length[rows, 0]) / 2
+        for row, next_to_ego, row_gap in zip(rows.tolist(), near.tolist(), gap.tolist(), strict=True):
+            planner = self.envs[row].planner
             settings = planner.settings
             cut_in = settings.cut_in
             if cut_in.enabled and next_to_ego:
-                self._sync(row, (0, column))
-                if (
-                    planner._may_cut_in(env.road.vehicles[column])
-                    and planner.rng.random() < cut_in.probability_per_second * planner.dt
-                ):
+                low, high = cut_in.trigger_gap
+                chance = cut_in.probability_per_second * planner.dt
+                if low <= row_gap <= high and planner.rng.random() < chance:
                     self._request(row, column, int(v.lane[row, 0]), "cut_in")
                     continue
             rate = settings.lane_change_rate
