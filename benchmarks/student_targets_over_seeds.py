@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import re
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -29,7 +28,6 @@ from transfusor_env.files import atomic_write_text
 from transfusor_env.generation.checkpoint import TEACHER_CHECKPOINT
 
 BASELINE = "cvae"
-BOUND = re.compile(r" \(-?[0-9.]+\)")  # the bound a target's words end with: it moves with the seed
 
 
 def evaluate_seed(seed: int, students: list[str], teacher: str, threads: int) -> dict[str, list[dict]]:
@@ -61,7 +59,8 @@ def summarise(per_seed: list[dict[str, list[dict]]]) -> dict[str, list[dict]]:
         rows: dict[str, list[dict]] = {}
         for seed_targets in per_seed:
             for target in seed_targets[student]:
-                rows.setdefault(BOUND.sub("", target["target"]), []).append(target)
+                # The key leaves out the bound's value, which moves with the seed.
+                rows.setdefault(target.get("key", target["target"]), []).append(target)
         out = []
         for name, seen in rows.items():
             margins = [t["margin"] for t in seen if t.get("margin") is not None]

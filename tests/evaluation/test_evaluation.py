@@ -433,6 +433,9 @@ def test_realism_targets_hold_peak_jerk_and_lateral_acceleration_to_twice_the_ce
     # The margin is signed by the target's direction: met above 0, missed below.
     assert jerk.margin == pytest.approx(0.01) and lateral.margin == pytest.approx(-0.01)
     assert jerk.to_dict()["margin"] == jerk.margin
+    # The key leaves out the bound, which moves with the seed: the same target keeps its key.
+    moved = _realism_targets(SimpleNamespace(ceiling=measured(0.35, 0.1)), measured(0.59, 0.21))[0]
+    assert moved.target != jerk.target and moved.key == jerk.key == "W1 of peak jerk <= 2 x ceiling"
 
 
 def test_student_targets_are_named_after_each_distilled_student_that_is_not_the_default(monkeypatch):
@@ -452,3 +455,4 @@ def test_student_targets_are_named_after_each_distilled_student_that_is_not_the_
     )
     named = module.student_targets(SimpleNamespace(models=models))
     assert asked == ["student"] and [t.target for t in named] == ["student: feasible"]
+    assert [t.key for t in named] == ["student: feasible"]

@@ -1,5 +1,5 @@
 """The over-seeds summary of benchmarks/student_targets_over_seeds.py: targets grouped across seeds
-whose bounds differ, margins averaged, verdicts by two standard errors."""
+whose bounds differ (by their keys), margins averaged, verdicts by two standard errors."""
 
 from __future__ import annotations
 
@@ -7,6 +7,8 @@ import importlib.util
 from pathlib import Path
 
 import pytest
+
+from transfusor_env.evaluation.results import Target
 
 SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "student_targets_over_seeds.py"
 
@@ -20,8 +22,9 @@ def script():
 
 
 def _target(words: str, value: float, margin: float | None) -> dict:
-    row = {"target": words, "value": value, "met": margin is None or margin >= 0}
-    return row if margin is None else {**row, "margin": margin}
+    """A target as ``transfusor evaluate --json`` writes it: its key is its words without the bound."""
+    key = words.rsplit(" (", 1)[0] if words.endswith(")") else None
+    return Target(words, value, margin is None or margin >= 0, margin, key).to_dict()
 
 
 def test_targets_are_grouped_across_seeds_and_judged_by_their_mean_margin(script):

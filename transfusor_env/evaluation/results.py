@@ -351,17 +351,21 @@ class Target:
     :param met: whether it is met
     :param margin: for a number held to a bound, how far it lies on the passing side of it
         (negative: missed by that much); None otherwise
+    :param key: the target without its bound's value, which moves with the seed and the split:
+        what names the same target across runs; None: ``target`` itself
     """
 
     target: str
     value: float | str
     met: bool
     margin: float | None = None
+    key: str | None = None
 
     def to_dict(self) -> dict:
         fields = asdict(self)
-        if self.margin is None:
-            del fields["margin"]
+        for name in ("margin", "key"):
+            if fields[name] is None:
+                del fields[name]
         return fields
 
 

@@ -54,12 +54,14 @@ def _coverage_targets(
             if value is None or bound is None:
                 continue
             required = floor(bound)
+            stable = f"{name} {key}@{TARGET_THRESHOLD} m >= {against}"
             results.append(
                 Target(
-                    target=f"{name} {key}@{TARGET_THRESHOLD} m >= {against} ({required:.3f})",
+                    target=f"{stable} ({required:.3f})",
                     value=value,
                     met=bool(value >= required),
                     margin=value - required,
+                    key=stable,
                 )
             )
     return results
@@ -107,13 +109,14 @@ def _realism_targets(report: EvaluationReport, ours: ModelResult) -> list[Target
             _class_mean_w1(report.ceiling.measures, feature),
         )
         required = TARGET_REALISM_SHARE * bound
-        name = feature.replace("_", " ")
+        stable = f"W1 of {feature.replace('_', ' ')} <= {TARGET_REALISM_SHARE:g} x ceiling"
         results.append(
             Target(
-                target=f"W1 of {name} <= {TARGET_REALISM_SHARE:g} x ceiling ({required:.3f})",
+                target=f"{stable} ({required:.3f})",
                 value=value,
                 met=bool(value <= required),
                 margin=required - value,
+                key=stable,
             )
         )
     return results
@@ -204,12 +207,14 @@ def targets(
     if baseline in models and baseline != model:
         mine = ours.measures.coverage.mean_c1(TARGET_THRESHOLD)
         theirs_c1 = models[baseline].measures.coverage.mean_c1(TARGET_THRESHOLD)
+        stable = f"mean c1@{TARGET_THRESHOLD} m above {baseline}'s"
         results.append(
             Target(
-                target=f"mean c1@{TARGET_THRESHOLD} m above {baseline}'s ({theirs_c1:.3f})",
+                target=f"{stable} ({theirs_c1:.3f})",
                 value=mine,
                 met=bool(mine > theirs_c1),
                 margin=mine - theirs_c1,
+                key=stable,
             )
         )
     return results + _realism_targets(report, ours) + _fixed_bars(ours)
@@ -219,7 +224,13 @@ def student_targets(report: EvaluationReport) -> list[Target]:
     """The targets of every evaluated distilled student that is not the default (a candidate for
     it), each named after its model."""
     return [
-        Target(target=f"{name}: {target.target}", value=target.value, met=target.met, margin=target.margin)
+        Target(
+            target=f"{name}: {target.target}",
+            value=target.value,
+            met=target.met,
+            margin=target.margin,
+            key=f"{name}: {target.key or target.target}",
+        )
         for name, result in report.models.items()
         if result.distilled and not result.default
         for target in targets(report, model=name)
