@@ -578,6 +578,12 @@ def main(argv: list[str] | None = None) -> None:
         default=defaults.speed_balance,
         help="train speed bands alike (1) or not (0)",
     )
+    parser.add_argument(
+        "--uniform-speed-share",
+        type=float,
+        default=defaults.uniform_speed_share,
+        help=f"share of bank conditions at a speed uniform over {SPEED_RANGE[0]:g}-{SPEED_RANGE[1]:g} m/s",
+    )
     parser.add_argument("--seed", type=int, default=defaults.seed, help="seed")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     args = parser.parse_args(argv)
@@ -595,6 +601,7 @@ def main(argv: list[str] | None = None) -> None:
             speed_weight=args.speed_weight,
             peak_jerk_weight=args.peak_jerk_weight,
             speed_balance=args.speed_balance,
+            uniform_speed_share=args.uniform_speed_share,
             seed=args.seed,
         )
         folder = distil_energy(
