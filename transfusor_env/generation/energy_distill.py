@@ -38,6 +38,7 @@ import copy
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -239,6 +240,14 @@ def sample_teacher_bank(
     )
 
 
+def read_bank(path: str | os.PathLike) -> tuple[dict, TeacherBank]:
+    """A saved bank (``OUT/teacher_samples.npz``): the settings it was drawn with, and the bank."""
+    with np.load(path, allow_pickle=False) as stored:
+        speed = torch.from_numpy(stored["speed"]) if stored["speed"].size else None
+        bank = TeacherBank(torch.from_numpy(stored["classes"]), speed, torch.from_numpy(stored["samples"]))
+        return json.loads(str(stored["settings"])), bank
+
+
 def load_or_sample_bank(
     folder: Path, checkpoint: Checkpoint, data: Path, options: EnergyDistillOptions
 ) -> TeacherBank:
@@ -249,12 +258,9 @@ def load_or_sample_bank(
     path = folder / BANK_FILE
     settings = {**options.bank_settings(), "teacher_weights_id": checkpoint.config.get("weights_id")}
     if path.is_file():
-        with np.load(path, allow_pickle=False) as stored:
-            if json.loads(str(stored["settings"])) == settings:
-                speed = torch.from_numpy(stored["speed"]) if stored["speed"].size else None
-                return TeacherBank(
-                    torch.from_numpy(stored["classes"]), speed, torch.from_numpy(stored["samples"])
-                )
+        stored_settings, bank = read_bank(path)
+        if stored_settings == settings:
+            return bank
     dataset = LaneChangeDataset.load(data)
     if len(dataset) == 0:
         raise ValueError(f"dataset {data} has no lane changes")
