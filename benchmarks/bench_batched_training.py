@@ -4,11 +4,13 @@ Side by side in one run: SB3's DQN with agents/hyperparams/dqn.yml's TransfusorC
 settings (MLP 256x256, its learning rate, buffer, warm-up, train frequency, target updates) learns
 for the same number of environment steps on (a) the per-episode env in a DummyVecEnv and (b) the
 batched mixture (:class:`~transfusor_env.envs.batched.mixture.BatchedCutInMixVecEnv`) with
-``--n-envs`` episodes in one process. Printed: each run's environment steps per second of process
-time (one thread each) and wall time, their ratio, and with ``--profile`` the top functions by
-cumulative process time of a second, profiled batched run.
+``--n-envs`` episodes in one process, in ``--rounds`` alternating rounds (a shared 2-core machine
+moves one run's speed by a quarter from one minute to the next). Printed: each round's environment
+steps per second of process time (one thread each) and wall time and their ratio, the median
+ratio over the rounds, and with ``--profile`` the top functions by cumulative process time of a
+last, profiled batched run.
 
-    python benchmarks/bench_batched_training.py --steps 3000 --n-envs 64 [--checkpoint NAME]
+    python benchmarks/bench_batched_training.py --steps 6000 --n-envs 64 --rounds 3 [--checkpoint NAME]
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import time
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
 import torch
 import yaml
 from stable_baselines3 import DQN
@@ -75,37 +78,47 @@ def profile_of(env, steps: int, seed: int) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--steps", type=int, default=3000, help="environment steps each run learns for")
+    parser.add_argument("--steps", type=int, default=6000, help="environment steps each run learns for")
     parser.add_argument("--n-envs", type=int, default=64, help="episodes of the batched VecEnv")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating per-episode and batched rounds")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--profile", action="store_true", help="print the batched run's profile")
+    parser.add_argument("--profile", action="store_true", help="print a batched run's profile")
     parser.add_argument(
         "--checkpoint", default=None, help="the Transfusor vehicles' checkpoint (default: the environments')"
     )
     args = parser.parse_args(argv)
     sampler = {"transfusor": {"checkpoint": args.checkpoint}}
     config = None if args.checkpoint is None else {"traffic": sampler, "cut_in": sampler}
-    if args.steps < 1 or args.n_envs < 1:
-        parser.error("--steps and --n-envs must be >= 1")
+    if args.steps < 1 or args.n_envs < 1 or args.rounds < 1:
+        parser.error("--steps, --n-envs and --rounds must be >= 1")
     torch.set_num_threads(1)  # one core each, as the issue's targets count
-    per_episode = DummyVecEnv([lambda: gym.make(ENV_ID, config=config)])
-    per_episode.seed(args.seed)
-    reference_cpu, reference_wall = steps_per_second(per_episode, args.steps, args.seed)
-    per_episode.close()
-    batched = BatchedCutInMixVecEnv(args.n_envs, config)
-    batched.seed(args.seed)
-    batched_cpu, batched_wall = steps_per_second(batched, args.steps, args.seed)
     checkpoint = args.checkpoint or "the default checkpoint"
-    print(f"{ENV_ID} ({checkpoint}), DQN ({HYPERPARAMS.name}), {args.steps} environment steps each")
-    rows = (("per-episode DummyVecEnv(1)", reference_cpu, reference_wall),
-            (f"batched VecEnv({args.n_envs})", batched_cpu, batched_wall))  # fmt: skip
-    for name, cpu, wall in rows:
-        print(f"{name:28s} {cpu:8.1f} steps/s process time, {wall:8.1f} steps/s wall")
-    cpu_ratio, wall_ratio = batched_cpu / reference_cpu, batched_wall / reference_wall
-    print(f"ratio: {cpu_ratio:.2f}x process time, {wall_ratio:.2f}x wall (target >= 10x)")
-    if args.profile:  # a second batched run, profiled (in process time)
+    print(f"{ENV_ID} ({checkpoint}), DQN ({HYPERPARAMS.name}), {args.steps} environment steps each run")
+    ratios = []
+    for round_index in range(args.rounds):
+        per_episode = DummyVecEnv([lambda: gym.make(ENV_ID, config=config)])
+        per_episode.seed(args.seed)
+        reference_cpu, reference_wall = steps_per_second(per_episode, args.steps, args.seed)
+        per_episode.close()
+        batched = BatchedCutInMixVecEnv(args.n_envs, config)
+        batched.seed(args.seed)
+        batched_cpu, batched_wall = steps_per_second(batched, args.steps, args.seed)
+        batched.close()
+        rows = (("per-episode DummyVecEnv(1)", reference_cpu, reference_wall),
+                (f"batched VecEnv({args.n_envs})", batched_cpu, batched_wall))  # fmt: skip
+        print(f"round {round_index + 1}:")
+        for name, cpu, wall in rows:
+            print(f"  {name:28s} {cpu:8.1f} steps/s process time, {wall:8.1f} steps/s wall")
+        ratios.append((batched_cpu / reference_cpu, batched_wall / reference_wall))
+        print(f"  ratio: {ratios[-1][0]:.2f}x process time, {ratios[-1][1]:.2f}x wall")
+    cpu_ratio, wall_ratio = (float(np.median([r[k] for r in ratios])) for k in (0, 1))
+    print(f"median ratio over {args.rounds} rounds: {cpu_ratio:.2f}x process time, {wall_ratio:.2f}x wall "
+          "(target >= 10x)")  # fmt: skip
+    if args.profile:  # a last batched run, profiled (in process time)
+        batched = BatchedCutInMixVecEnv(args.n_envs, config)
+        batched.seed(args.seed)
         print(profile_of(batched, args.steps, args.seed))
-    batched.close()
+        batched.close()
 
 
 if __name__ == "__main__":

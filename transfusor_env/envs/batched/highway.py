@@ -243,24 +243,30 @@ class BatchedHighwayEngine(BatchedCutInEngine):
             self.measured[(slot, column)] = [manoeuvre.cut_in, float("inf")]
         return True
 
-    def _consider(self, rows: np.ndarray, column: int) -> None:
+    def _cut_in_gaps(self) -> tuple[np.ndarray, np.ndarray]:
+        """(N, M) what ``_may_cut_in`` tests of every vehicle: whether the ego is not crashed and in
+        a lane next to it, and the bumper gap along the ego's lane (highway-env's
+        ``lane_distance_to`` in its order). Positions, lanes and crashes do not change within an act.
+        """
+        v = self.vehicles
+        ego_lane = v.lane[:, :1]
+        next_to_ego = ~v.crashed[:, :1] & (np.abs(v.lane - ego_lane) == 1)
+        along_vehicle, _ = self.road.local_coordinates(ego_lane, v.x, v.y)
+        along_ego, _ = self.road.local_coordinates(ego_lane, v.x[:, :1], v.y[:, :1])
+        return next_to_ego, (along_vehicle - along_ego) - (v.length + v.length[:, :1]) / 2
+
+    def _consider(self, rows: np.ndarray, column: int, next_to_ego: np.ndarray, gaps: np.ndarray) -> None:
         """LaneChangePlanner.consider of the column's vehicle in each of ``rows``: its draws in its order.
 
-        The cut-in test (``_may_cut_in``: the ego not crashed, in a lane next to the vehicle's, the
-        gap along the ego's lane within the trigger range) runs on the arrays, with highway-env's
-        ``lane_distance_to`` in its order; the draws need no objects.
+        The cut-in test runs on the arrays (:meth:`_cut_in_gaps`, for ``rows``); the draws need no
+        objects.
         """
         v, lanes = self.vehicles, self.road.lanes
-        ego_lane = v.lane[rows, 0]
-        near = ~v.crashed[rows, 0] & (np.abs(v.lane[rows, column] - ego_lane) == 1)
-        along_vehicle, _ = self.road.local_coordinates(ego_lane, v.x[rows, column], v.y[rows, column])
-        along_ego, _ = self.road.local_coordinates(ego_lane, v.x[rows, 0], v.y[rows, 0])
-        gap = (along_vehicle - along_ego) - (v.length[rows, column] + v.length[rows, 0]) / 2
-        for row, next_to_ego, row_gap in zip(rows.tolist(), near.tolist(), gap.tolist(), strict=True):
+        for row, near, row_gap in zip(rows.tolist(), next_to_ego.tolist(), gaps.tolist(), strict=True):
             planner = self.envs[row].planner
             settings = planner.settings
             cut_in = settings.cut_in
-            if cut_in.enabled and next_to_ego:
+            if cut_in.enabled and near:
                 low, high = cut_in.trigger_gap
                 chance = cut_in.probability_per_second * planner.dt
                 if low <= row_gap <= high and planner.rng.random() < chance:
@@ -305,6 +311,7 @@ class BatchedHighwayEngine(BatchedCutInEngine):
         rows, cols = np.nonzero(fires)
         wanted[rows, cols] = lane_change_targets(road, v, rows, cols)
         consider = deciding & transfusor
+        next_to_ego, gaps = self._cut_in_gaps()
         self.action_target = v.target_lane.copy()
         # MOBIL's own results depend on positions only; what depends on the order is the abort rule
         # (others' target lanes) and the generator's draws of Transfusor-driven vehicles.
@@ -323,7 +330,8 @@ class BatchedHighwayEngine(BatchedCutInEngine):
             self.action_target[:, column] = v.target_lane[:, column]
             eligible = consider[:, column] & ~self.following[:, column] & (self.cooldown[:, column] <= 0)
             if eligible.any():
-                self._consider(np.flatnonzero(eligible), int(column))
+                rows = np.flatnonzero(eligible)
+                self._consider(rows, int(column), next_to_ego[rows, column], gaps[rows, column])
         steering = steering_control(
             road, v, self.action_target, ControlledVehicle.KP_LATERAL, ControlledVehicle.KP_HEADING
         )
