@@ -198,7 +198,8 @@ def _default_sampling(sampler: str, spacing: str) -> dict:
 
 
 def _run_train(args: argparse.Namespace) -> int:
-    from transfusor_env.generation.train import AlreadyTrained, TrainingDiverged, TrainOptions, train
+    from transfusor_env.files import AlreadyTrained
+    from transfusor_env.generation.train import TrainingDiverged, TrainOptions, train
 
     _set_threads(args.threads)
     options = TrainOptions(

@@ -36,13 +36,7 @@ from safetensors.torch import load_file
 from torch.optim.swa_utils import AveragedModel
 from tqdm import tqdm
 
-from transfusor_env.files import (  # noqa: F401  (AlreadyTrained: the CLI imports it from here)
-    AlreadyTrained,
-    atomic_write_text,
-    move_aside,
-    read_json,
-    run_folder_lock,
-)
+from transfusor_env.files import AlreadyTrained, atomic_write_text, move_aside, read_json, run_folder_lock
 from transfusor_env.generation.checkpoint import (
     CONFIG_FILE,
     WEIGHTS_FILE,

@@ -76,8 +76,8 @@ def polygons_intersecting(
 
 def candidate_pairs(
     vehicles: VehicleArrays, dt: float, checks: np.ndarray | None = None
-) -> list[tuple[int, int, int]]:
-    """(row, i, j) pairs, j > i, that highway-env's check may find colliding, in its order.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rows, i, j) of the pairs, j > i, that highway-env's check may find colliding, in its order.
 
     :param checks: (N, M) the vehicles' ``check_collisions`` (a pair is checked where either is
         set, as in RoadObject.handle_collisions); None: every vehicle checks
@@ -99,21 +99,21 @@ def candidate_pairs(
         candidate &= checks[:, :, None] | checks[:, None, :]
     rows, first, second = np.nonzero(candidate)
     if not len(rows):
-        return []
+        return rows, first, second
     state = np.stack([v.x, v.y, v.diagonal, v.speed, v.heading, v.length, v.width], axis=-1).reshape(n * m, 7)
     keep = ~_boxes_clearly_apart(state, rows * m + first, rows * m + second, dt)
-    return list(zip(rows[keep].tolist(), first[keep].tolist(), second[keep].tolist(), strict=True))
+    return rows[keep], first[keep], second[keep]
 
 
 def handle_collisions(vehicles: VehicleArrays, dt: float, checks: np.ndarray | None = None) -> None:
     """Road.step's collision loop for every episode (after every vehicle has moved); ``checks``: see
     :func:`candidate_pairs`."""
-    pairs = candidate_pairs(vehicles, dt, checks)
-    if not pairs:
+    rows, first, second = candidate_pairs(vehicles, dt, checks)
+    if not len(rows):
         return
     v = vehicles
-    rows, first, second = (np.array(index) for index in zip(*pairs, strict=True))
-    # The pre-check of the first vehicle's class: the ego's np.linalg.norm, the traffic's squares.
+    # The pre-check of the first vehicle's class: the ego's np.linalg.norm (the square root of the
+    # sum of squares), the traffic's squares against the squared reach.
     dx, dy = v.x[rows, second] - v.x[rows, first], v.y[rows, second] - v.y[rows, first]
     reach = (v.diagonal[rows, first] + v.diagonal[rows, second]) / 2 + v.speed[rows, first] * dt
     ego = v.kind[rows, first] == EGO
